@@ -1,0 +1,36 @@
+# Two entry points for a fresh machine: `make demo` (the main job on a small built-in
+# default) and `make test` (the whole test suite). Each creates .venv on first use.
+PYTHON ?= python3
+VENV ?= .venv
+TORCH_SPEC ?= torch==2.13.0
+BIN := $(VENV)/bin
+DEMO_DIR ?= runs/demo
+
+.PHONY: install demo test lint bench clean
+
+$(BIN)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet "$(TORCH_SPEC)"
+	$(BIN)/pip install --quiet -e ".[dev]"
+	touch $@
+
+install: $(BIN)/.installed
+
+demo: $(BIN)/.installed
+	rm -rf $(DEMO_DIR)
+	$(BIN)/vep toy $(DEMO_DIR)/toy --tasks 2 --episodes 40 --seed 0
+	$(BIN)/vep values $(DEMO_DIR)/toy --gamma 0.95
+	$(BIN)/vep inspect $(DEMO_DIR)/toy --json $(DEMO_DIR)/toy_summary.json
+
+test: $(BIN)/.installed
+	$(BIN)/python -m pytest -q
+
+lint: $(BIN)/.installed
+	$(BIN)/ruff check .
+
+bench: $(BIN)/.installed
+	$(BIN)/python benchmarks/bench_values.py
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache

@@ -1,0 +1,41 @@
+"""vep-torchrl: Value Explicit Pretraining (VEP) for PyTorch and TorchRL."""
+
+from importlib.metadata import PackageNotFoundError, version
+
+from .data import (
+    DatasetMetadata,
+    DatasetProblem,
+    MonteCarloValue,
+    OfflineDataset,
+    OfflineDatasetWriter,
+    TaskInfo,
+    ValueIndex,
+    import_d4rl_atari,
+    import_dqn_replay,
+    import_torchrl_dataset,
+    make_toy_dataset,
+    monte_carlo_values,
+    normalize_per_task,
+)
+
+try:
+    __version__ = version("vep-torchrl")
+except PackageNotFoundError:  # running from a source tree that is not installed
+    __version__ = "0+unknown"
+
+__all__ = [
+    "DatasetMetadata",
+    "DatasetProblem",
+    "MonteCarloValue",
+    "OfflineDataset",
+    "OfflineDatasetWriter",
+    "TaskInfo",
+    "ValueIndex",
+    "__version__",
+    "import_d4rl_atari",
+    "import_dqn_replay",
+    "import_torchrl_dataset",
+    "make_toy_dataset",
+    "monte_carlo_values",
+    "normalize_per_task",
+]

@@ -1,0 +1,174 @@
+"""The ``vep`` command line: one command, a subcommand per stage (DESIGN.md section 8)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+__all__ = ["main"]
+
+
+def _bar(count: int, peak: int, width: int = 30) -> str:
+    return "#" * (round(width * count / peak) if peak else 0)
+
+
+def _print_summary(summary: dict, value_config: dict | None, out) -> None:
+    print(
+        f"frames {summary['frames']}  episodes {summary['episodes']}  frame shape "
+        f"{tuple(summary['frame_shape'])}",
+        file=out,
+    )
+    print(f"keys: {', '.join(summary['keys'])}", file=out)
+    header = f"{'task':<20} {'frames':>9} {'episodes':>8} {'ep len':>8} {'return':>8} {'rewarded':>9} {'ep w/ rew':>9}"
+    if value_config is not None:
+        header += f" {'valued':>9}"
+    print(header, file=out)
+    for t in summary["tasks"]:
+        line = (
+            f"{t['task']:<20} {t['frames']:>9} {t['episodes']:>8} {t['episode_length_mean']:>8.1f} "
+            f"{t['episode_return_mean']:>8.2f} {t['rewarded_frames']:>9} {t['episodes_with_reward']:>9}"
+        )
+        if value_config is not None:
+            line += f" {t.get('valued_frames', 0):>9}"
+        print(line, file=out)
+    if value_config is None:
+        print("values: none (add them with `vep values PATH --gamma 0.95`)", file=out)
+        return
+    print(f"values: {json.dumps(value_config, sort_keys=True)}", file=out)
+    for t in summary["tasks"]:
+        hist = t.get("value_histogram")
+        if not hist:
+            continue
+        print(f"value histogram of {t['task']} (frames with value > 0):", file=out)
+        peak = max(hist["counts"])
+        for lo, hi, c in zip(hist["edges"][:-1], hist["edges"][1:], hist["counts"], strict=True):
+            print(f"  ({lo:4.2f}, {hi:4.2f}] {c:>9} {_bar(c, peak)}", file=out)
+
+
+def _cmd_inspect(args) -> int:
+    from .data import OfflineDataset
+
+    try:
+        ds = OfflineDataset.load(args.path)
+    except (FileNotFoundError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    summary = ds.summary(bins=args.bins)
+    problems = ds.validate()
+    _print_summary(summary, ds.value_config, sys.stdout)
+    if args.json:
+        report = {"path": str(ds.path), "summary": summary, "values": ds.value_config,
+                  "problems": [{"key": p.key, "cause": p.cause} for p in problems]}
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(report, indent=2))
+        print(f"summary written to {args.json}")
+    if problems:
+        print(f"\n{len(problems)} problem(s):", file=sys.stderr)
+        for p in problems:
+            print(f"  {p}", file=sys.stderr)
+        return 1
+    print("valid: no problems found")
+    return 0
+
+
+def _cmd_values(args) -> int:
+    from .data import OfflineDataset
+
+    ds = OfflineDataset.load(args.path)
+    ds.add_values(
+        args.gamma,
+        reset_on_reward=args.reset_on_reward,
+        binarize=not args.raw_rewards,
+        normalize=args.normalize,
+        allow_open_end=args.allow_open_end,
+    )
+    v = ds.data.get("mc_value")
+    print(
+        f"wrote mc_value for {len(ds)} frames ({int((v > 0).sum())} with value > 0, max "
+        f"{float(v.max()):.4g}) to {ds.path / 'values'}"
+    )
+    return 0
+
+
+def _cmd_toy(args) -> int:
+    from .data import make_toy_dataset
+
+    ds = make_toy_dataset(args.tasks, args.episodes, seed=args.seed, max_steps=args.max_steps, path=args.path)
+    print(f"wrote {ds}")
+    return 0
+
+
+def _cmd_import(args) -> int:
+    from .data import import_d4rl_atari, import_dqn_replay, import_torchrl_dataset
+
+    if args.format == "d4rl-atari":
+        if not args.game:
+            print("error: d4rl-atari needs --game (the folder name under SOURCE)", file=sys.stderr)
+            return 2
+        ds = import_d4rl_atari(args.source, args.game, args.path, runs=args.runs, epochs=args.epochs,
+                               drop_padding=not args.keep_padding)
+    elif args.format == "dqn-replay":
+        ds = import_dqn_replay([args.source], args.path, task=args.task or Path(args.source).name,
+                               checkpoints=args.epochs, drop_padding=not args.keep_padding)
+    else:
+        ds = import_torchrl_dataset(args.source, args.path, task=args.task, pixels_key=args.pixels_key)
+    print(f"wrote {ds}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="vep", description="Value Explicit Pretraining for TorchRL.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("inspect", help="summarise and validate a dataset (exit 1 on problems)")
+    p.add_argument("path")
+    p.add_argument("--bins", type=int, default=10, help="value histogram bins")
+    p.add_argument("--json", help="also write the summary and problems to this JSON file")
+    p.set_defaults(func=_cmd_inspect)
+
+    p = sub.add_parser("values", help="compute Monte Carlo values (paper Eq. 3) into a dataset")
+    p.add_argument("path")
+    p.add_argument("--gamma", type=float, default=0.95)
+    p.add_argument("--reset-on-reward", action="store_true",
+                   help="stop each return at the next rewarded frame (the authors' Atari values)")
+    p.add_argument("--raw-rewards", action="store_true", help="use raw rewards instead of binarised ones")
+    p.add_argument("--normalize", action="store_true", help="scale values into (0, 1] per task")
+    p.add_argument("--allow-open-end", action="store_true",
+                   help="treat a final episode without done as truncated")
+    p.set_defaults(func=_cmd_values)
+
+    p = sub.add_parser("toy", help="generate the toy dataset (value visible in the frames)")
+    p.add_argument("path")
+    p.add_argument("--tasks", type=int, default=2)
+    p.add_argument("--episodes", type=int, default=20, help="episodes per task")
+    p.add_argument("--max-steps", type=int, default=120)
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=_cmd_toy)
+
+    p = sub.add_parser("import", help="import a published dataset from a local folder")
+    p.add_argument("format", choices=["d4rl-atari", "dqn-replay", "torchrl"])
+    p.add_argument("source", help="d4rl-atari root, a replay_logs folder, or a TorchRL memmap folder")
+    p.add_argument("path", help="the new dataset folder")
+    p.add_argument("--game", help="d4rl-atari: game folder under SOURCE")
+    p.add_argument("--runs", type=int, nargs="*", help="d4rl-atari: run numbers (default all)")
+    p.add_argument("--epochs", type=int, nargs="*", help="epochs / checkpoint numbers (default all)")
+    p.add_argument("--task", help="task name (default: from the folder)")
+    p.add_argument("--pixels-key", help="torchrl: the image key (default pixels or observation)")
+    p.add_argument("--keep-padding", action="store_true", help="keep Dopamine's black padding frames")
+    p.set_defaults(func=_cmd_import)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (FileNotFoundError, FileExistsError, ValueError, KeyError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,343 @@
+"""The offline dataset VEP pretrains from (DESIGN.md section 2).
+
+One flat, time-ordered TensorDict, one row per frame, stored with ``TensorDict.memmap`` and
+read through a TorchRL ``TensorStorage``. On disk::
+
+    PATH/metadata.json   task names and sources, frame shape, counts, versions
+    PATH/data/           the frames: pixels, ("next", reward/done/terminated/truncated),
+                         episode, task, step and optional extras (memmap TensorDict)
+    PATH/values/         "mc_value" and config.json, written by ``add_values``
+
+Raw frames are never rewritten; values live in their own folder so that recomputing them
+(another gamma, another mode) replaces that folder atomically and leaves the frames alone.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import (
+    ImmutableDatasetWriter,
+    RandomSampler,
+    TensorDictReplayBuffer,
+    TensorStorage,
+)
+
+from .schema import EPISODE, METADATA_FILE, PIXELS, TASK, VALUE, DatasetMetadata, TaskInfo
+from .values import MonteCarloValue
+from .writer import CHUNKS_DIR, DATA_DIR, OfflineDatasetWriter, copy_into_memmap
+
+__all__ = ["OfflineDataset"]
+
+VALUES_DIR = "values"
+VALUES_CONFIG = "config.json"
+
+
+class OfflineDataset:
+    """A multi-task dataset of frames and sparse rewards, without actions.
+
+    Build one with :meth:`from_arrays`, :meth:`from_episodes` or an
+    :class:`OfflineDatasetWriter`, load one with :meth:`load` (memory-mapped: the pixels are
+    not read into RAM), combine several with :meth:`concat`, add Monte Carlo values with
+    :meth:`add_values` and sample it through :meth:`as_replay_buffer`.
+    """
+
+    def __init__(
+        self,
+        data: TensorDictBase,
+        metadata: DatasetMetadata,
+        path: str | os.PathLike | None = None,
+        value_config: Mapping[str, Any] | None = None,
+    ):
+        if data.batch_dims != 1:
+            raise ValueError(f"dataset tensors must be flat [N], got batch size {tuple(data.batch_size)}.")
+        self.data = data
+        self.metadata = metadata
+        self.path = Path(path) if path is not None else None
+        self.value_config = dict(value_config) if value_config is not None else None
+
+    # -- construction ---------------------------------------------------------------
+    @classmethod
+    def from_arrays(
+        cls,
+        pixels: Any,
+        reward: Any,
+        *,
+        done: Any = None,
+        terminated: Any = None,
+        truncated: Any = None,
+        task: int | Any = 0,
+        tasks: Sequence[TaskInfo | str | dict] = ("task_0",),
+        extra: Mapping[str, Any] | None = None,
+        allow_open_end: bool = False,
+        path: str | os.PathLike | None = None,
+    ) -> OfflineDataset:
+        """A dataset from numpy/torch arrays of whole episodes, in time order.
+
+        ``task`` is one task id for all frames or an ``[N]`` array of ids into ``tasks``.
+        With ``path`` the dataset is written there and returned memory-mapped.
+        """
+        writer = OfflineDatasetWriter(path, tasks, chunk_frames=1 << 62)
+        writer.add_frames(
+            pixels, reward, done=done, terminated=terminated, truncated=truncated,
+            task=task, extra=extra, allow_open_end=allow_open_end,
+        )
+        return writer.close()
+
+    @classmethod
+    def from_episodes(
+        cls,
+        episodes: Iterable[Mapping[str, Any]],
+        *,
+        tasks: Sequence[TaskInfo | str | dict] = ("task_0",),
+        path: str | os.PathLike | None = None,
+        chunk_frames: int = 50_000,
+    ) -> OfflineDataset:
+        """A dataset from an iterator of episodes, appended in chunks.
+
+        Each episode is a mapping with ``"pixels"`` (uint8 ``[T, C, H, W]``), ``"reward"``
+        (``[T]``) and optionally ``"task"`` (id or name, default 0), ``"terminated"``
+        (bool, default ``True``; ``False`` marks a truncated episode) and ``"extra"``.
+        """
+        writer = OfflineDatasetWriter(path, tasks, chunk_frames=chunk_frames)
+        for i, ep in enumerate(episodes):
+            missing = {"pixels", "reward"} - set(ep)
+            if missing:
+                raise ValueError(f"episode {i} lacks {sorted(missing)}; it has {sorted(ep)}.")
+            writer.add_episode(
+                ep["pixels"],
+                ep["reward"],
+                task=ep.get("task", 0),
+                terminated=bool(ep.get("terminated", True)),
+                extra=ep.get("extra"),
+            )
+        return writer.close()
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> OfflineDataset:
+        """Open a dataset folder memory-mapped (pixels stay on disk until indexed)."""
+        path = Path(path)
+        if not path.exists():
+            raise FileNotFoundError(f"no dataset at {path}.")
+        if not (path / METADATA_FILE).exists() and (path / CHUNKS_DIR).exists():
+            raise ValueError(
+                f"{path} is an unfinished dataset (chunks only). Finish it with "
+                f"OfflineDatasetWriter({str(path)!r}, tasks, resume=True).close()."
+            )
+        metadata = DatasetMetadata.load(path)
+        data_dir = path / DATA_DIR
+        if not (data_dir / "meta.json").exists():
+            raise FileNotFoundError(f"{data_dir} is missing: the dataset's frames are gone.")
+        data = TensorDict.load_memmap(data_dir)
+        value_config = None
+        values_dir = path / VALUES_DIR
+        if values_dir.exists():
+            values = TensorDict.load_memmap(values_dir)
+            if values.batch_size != data.batch_size:
+                raise ValueError(
+                    f"{values_dir} holds {values.numel()} values for {data.numel()} frames; "
+                    "recompute them with add_values()."
+                )
+            data.update(values)
+            value_config = json.loads((values_dir / VALUES_CONFIG).read_text())
+        return cls(data, metadata, path=path, value_config=value_config)
+
+    def save(self, path: str | os.PathLike) -> OfflineDataset:
+        """Write the dataset to a new folder and return it memory-mapped from there."""
+        path = Path(path)
+        if (path / METADATA_FILE).exists() or (path / DATA_DIR).exists():
+            raise FileExistsError(f"{path} already holds a dataset; choose another path.")
+        path.mkdir(parents=True, exist_ok=True)
+        frames = self.data.exclude(VALUE)
+        copy_into_memmap([frames], path / DATA_DIR)
+        if self.has_values:
+            self._write_values(path, self.data.get(VALUE), self.value_config)
+        self.metadata.save(path)
+        return OfflineDataset.load(path)
+
+    @staticmethod
+    def concat(datasets: Sequence[OfflineDataset], path: str | os.PathLike | None = None) -> OfflineDataset:
+        """One multi-task dataset from several; tasks with the same name merge.
+
+        Episode ids are renumbered to stay unique. Monte Carlo values are not carried over
+        (a per-task normalisation depends on all frames of a task): call :meth:`add_values`
+        on the result.
+        """
+        if not datasets:
+            raise ValueError("concat needs at least one dataset.")
+        shapes = {tuple(d.metadata.frame_shape) for d in datasets}
+        if len(shapes) > 1:
+            raise ValueError(f"datasets have different frame shapes {sorted(shapes)}; resize them first.")
+        tasks: list[TaskInfo] = []
+        parts = []
+        offset = 0
+        for i, ds in enumerate(datasets):
+            remap = []
+            for t in ds.metadata.tasks:
+                names = [u.name for u in tasks]
+                if t.name in names:
+                    known = tasks[names.index(t.name)]
+                    if (known.env, known.behaviour_policy) != (t.env, t.behaviour_policy) and None not in (known.env, t.env):
+                        raise ValueError(
+                            f"task {t.name!r} comes from env {known.env!r} in one dataset and "
+                            f"{t.env!r} in dataset {i}; rename one of them."
+                        )
+                    remap.append(names.index(t.name))
+                else:
+                    tasks.append(t)
+                    remap.append(len(tasks) - 1)
+            frames = ds.data.exclude(VALUE).clone(recurse=False)
+            frames.set(TASK, torch.tensor(remap, dtype=torch.long)[ds.data.get(TASK)])
+            frames.set(EPISODE, ds.data.get(EPISODE) + offset)
+            offset += ds.num_episodes
+            parts.append(frames)
+        keys = [sorted(map(str, p.keys(True, True))) for p in parts]
+        if any(k != keys[0] for k in keys):
+            raise ValueError(f"datasets have different keys: {keys}.")
+        metadata = DatasetMetadata(
+            tasks=tasks,
+            frame_shape=tuple(datasets[0].metadata.frame_shape),
+            num_frames=sum(len(d) for d in datasets),
+            num_episodes=offset,
+            extra={"concatenated_from": [str(d.path) if d.path else "<memory>" for d in datasets]},
+        )
+        if path is None:
+            return OfflineDataset(torch.cat(parts), metadata)
+        path = Path(path)
+        if (path / METADATA_FILE).exists() or (path / DATA_DIR).exists():
+            raise FileExistsError(f"{path} already holds a dataset; choose another path.")
+        path.mkdir(parents=True, exist_ok=True)
+        copy_into_memmap(parts, path / DATA_DIR)
+        metadata.save(path)
+        return OfflineDataset.load(path)
+
+    # -- values ---------------------------------------------------------------------
+    @property
+    def has_values(self) -> bool:
+        return VALUE in self.data.keys()
+
+    def add_values(
+        self,
+        gamma: float = 0.95,
+        *,
+        reset_on_reward: bool = False,
+        binarize: bool = True,
+        normalize: bool = False,
+        allow_open_end: bool = False,
+    ) -> OfflineDataset:
+        """Compute ``"mc_value"`` (paper Eq. 3) for every frame; persisted if on disk.
+
+        See :class:`MonteCarloValue` for the options. Replaces earlier values.
+        """
+        transform = MonteCarloValue(
+            gamma,
+            reset_on_reward=reset_on_reward,
+            binarize=binarize,
+            normalize=normalize,
+            allow_open_end=allow_open_end,
+            task_names=self.task_names,
+        )
+        values = transform._values(self.data)
+        config = transform.config()
+        if self.path is not None:
+            self._write_values(self.path, values, config)
+        self.data.set(VALUE, values)
+        self.value_config = config
+        return self
+
+    @staticmethod
+    def _write_values(path: Path, values: torch.Tensor, config: Mapping[str, Any]) -> None:
+        target = path / VALUES_DIR
+        tmp = path / f".tmp_{VALUES_DIR}"
+        old = path / f".old_{VALUES_DIR}"
+        for stale in (tmp, old):
+            if stale.exists():
+                shutil.rmtree(stale)
+        TensorDict({VALUE: values}, batch_size=values.shape).memmap(tmp, num_threads=0)
+        (tmp / VALUES_CONFIG).write_text(json.dumps(dict(config), indent=2, sort_keys=True))
+        if target.exists():
+            os.rename(target, old)
+        os.rename(tmp, target)
+        if old.exists():
+            shutil.rmtree(old)
+
+    def value_index(self, value_key: str = VALUE):
+        """A :class:`ValueIndex` over this dataset's values (computed with :meth:`add_values`)."""
+        from .value_index import ValueIndex
+
+        return ValueIndex.from_tensordict(self.data, value_key=value_key, num_tasks=self.num_tasks)
+
+    # -- access ---------------------------------------------------------------------
+    def __len__(self) -> int:
+        return self.data.numel()
+
+    @property
+    def task_names(self) -> list[str]:
+        return self.metadata.task_names
+
+    @property
+    def num_tasks(self) -> int:
+        return len(self.metadata.tasks)
+
+    @property
+    def num_episodes(self) -> int:
+        return self.metadata.num_episodes
+
+    @property
+    def frame_shape(self) -> tuple[int, ...]:
+        return tuple(self.data.get(PIXELS).shape[1:])
+
+    def as_storage(self) -> TensorStorage:
+        """The frames as a TorchRL ``TensorStorage`` (no copy)."""
+        return TensorStorage(self.data)
+
+    def as_replay_buffer(
+        self,
+        sampler=None,
+        *,
+        batch_size: int | None = None,
+        transform=None,
+        generator: torch.Generator | None = None,
+        prefetch: int | None = None,
+        **kwargs,
+    ) -> TensorDictReplayBuffer:
+        """A read-only ``TensorDictReplayBuffer`` over the dataset.
+
+        ``sampler`` defaults to ``RandomSampler``; the buffer's ``generator`` seeds it.
+        """
+        return TensorDictReplayBuffer(
+            storage=self.as_storage(),
+            writer=ImmutableDatasetWriter(),
+            sampler=sampler if sampler is not None else RandomSampler(),
+            batch_size=batch_size,
+            transform=transform,
+            generator=generator,
+            prefetch=prefetch,
+            **kwargs,
+        )
+
+    def validate(self):
+        """Every problem found, each a :class:`DatasetProblem` with its key and cause."""
+        from .validation import validate_dataset
+
+        return validate_dataset(self.data, self.metadata, self.value_config)
+
+    def summary(self, bins: int = 10) -> dict[str, Any]:
+        from .validation import summarize_dataset
+
+        return summarize_dataset(self.data, self.metadata, bins=bins)
+
+    def __repr__(self) -> str:
+        where = str(self.path) if self.path else "memory"
+        return (
+            f"OfflineDataset(frames={len(self)}, episodes={self.num_episodes}, "
+            f"tasks={self.task_names}, frame_shape={self.frame_shape}, values="
+            f"{self.value_config if self.has_values else None}, at={where})"
+        )

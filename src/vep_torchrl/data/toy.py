@@ -1,0 +1,95 @@
+"""A small generated dataset whose Monte Carlo value is visible in the frames.
+
+Each episode is a suboptimal random walk of a marker up a vertical track towards a goal
+line: a step up with probability ``p_up``, down otherwise. Reaching the goal gives reward 1
+and ends the episode; episodes that run out of time are truncated without a reward, so a
+dataset holds both successes and failures, like the paper's suboptimal demonstrations.
+The value of a frame is therefore a function of the marker's height, while each task
+draws the track with its own background pattern, brightness and marker shape: a
+representation that relates frames across tasks by value must ignore those.
+
+It needs no environment and no download, so the README's demo and the tests can use it.
+"""
+
+from __future__ import annotations
+
+import os
+
+import torch
+
+from .dataset import OfflineDataset
+from .schema import TaskInfo
+from .writer import OfflineDatasetWriter
+
+__all__ = ["make_toy_dataset", "render_toy_frames"]
+
+
+def render_toy_frames(height: torch.Tensor, task: int, size: int = 84, track: int = 20) -> torch.Tensor:
+    """uint8 ``[T, 1, size, size]`` frames of a marker at ``height`` (0..track) for ``task``."""
+    ys = torch.arange(size).view(1, size, 1)
+    xs = torch.arange(size).view(1, 1, size)
+    period = 5 + 3 * (task % 4)
+    base = 40 + 50 * (task % 3)
+    stripes = ((xs + ys * (task % 2)) // period) % 2
+    frame = (base + 30 * stripes).expand(height.numel(), size, size).clone()
+    goal_row = size // 10
+    frame[:, goal_row : goal_row + 2, :] = 250
+    margin = size // 10
+    span = size - 3 * margin
+    row = (size - 2 * margin - (height.float() / track) * span).long().view(-1, 1, 1)
+    half = 3 + task % 3
+    col = size // 2 + (task % 5 - 2) * (size // 8)
+    marker = ((ys - row).abs() <= half) & ((xs - col).abs() <= half)
+    if task % 2:  # a diamond instead of a square
+        marker &= ((ys - row).abs() + (xs - col).abs()) <= half
+    frame = torch.where(marker, torch.full_like(frame, 255 - 20 * (task % 3)), frame)
+    return frame.to(torch.uint8).unsqueeze(1)
+
+
+def make_toy_dataset(
+    num_tasks: int = 2,
+    episodes_per_task: int = 20,
+    *,
+    track: int = 20,
+    max_steps: int = 120,
+    size: int = 84,
+    seed: int = 0,
+    path: str | os.PathLike | None = None,
+) -> OfflineDataset:
+    """Generate the toy dataset (deterministic for a given ``seed``)."""
+    if num_tasks < 1 or episodes_per_task < 1:
+        raise ValueError("num_tasks and episodes_per_task must be >= 1.")
+    gen = torch.Generator().manual_seed(seed)
+    tasks = [
+        TaskInfo(
+            name=f"toy_{t}",
+            env="vep_torchrl.data.toy",
+            behaviour_policy=f"random walk, p_up={0.55 + 0.1 * (t % 3):.2f}",
+            seed=seed,
+        )
+        for t in range(num_tasks)
+    ]
+    writer = OfflineDatasetWriter(
+        path, tasks, extra_metadata={"generator": "make_toy_dataset", "track": track, "max_steps": max_steps}
+    )
+    for t in range(num_tasks):
+        p_up = 0.55 + 0.1 * (t % 3)
+        for _ in range(episodes_per_task):
+            moves = torch.where(torch.rand(max_steps, generator=gen) < p_up, 1, -1)
+            height = torch.cumsum(moves, 0).clamp(min=0)
+            height = torch.cat([torch.zeros(1, dtype=torch.long), height[:-1]])
+            reached = (height >= track - 1) & (moves == 1)
+            success = bool(reached.any())
+            length = int(reached.nonzero()[0]) + 1 if success else max_steps
+            height = height[:length].clamp(max=track)
+            reward = torch.zeros(length)
+            if success:
+                reward[-1] = 1.0
+            writer.add_episode(
+                render_toy_frames(height, t, size=size, track=track),
+                reward,
+                task=t,
+                terminated=success,
+                extra={"state": height.float().unsqueeze(-1)},
+            )
+    return writer.close()

@@ -1,0 +1,223 @@
+"""Checks of the dataset contract (DESIGN.md section 2) and the summary ``vep inspect`` prints."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+
+from .schema import (
+    DONE,
+    EPISODE,
+    PIXELS,
+    REWARD,
+    STEP,
+    TASK,
+    TERMINATED,
+    TRUNCATED,
+    VALUE,
+    DatasetMetadata,
+)
+from .values import monte_carlo_values, normalize_per_task
+
+__all__ = ["DatasetProblem", "validate_dataset", "summarize_dataset"]
+
+
+@dataclass(frozen=True)
+class DatasetProblem:
+    """One thing wrong with a dataset: the key it concerns and what is wrong."""
+
+    key: str
+    cause: str
+
+    def __str__(self) -> str:
+        return f"{self.key}: {self.cause}"
+
+
+def _key(k) -> str:
+    return "/".join(k) if isinstance(k, tuple) else str(k)
+
+
+def _first(mask: torch.Tensor) -> int:
+    return int(mask.nonzero()[0])
+
+
+_SCHEMA = {
+    PIXELS: (torch.uint8, None),
+    REWARD: (None, (1,)),
+    DONE: (torch.bool, (1,)),
+    TERMINATED: (torch.bool, (1,)),
+    TRUNCATED: (torch.bool, (1,)),
+    EPISODE: (torch.int64, ()),
+    TASK: (torch.int64, ()),
+    STEP: (torch.int64, ()),
+}
+
+
+def validate_dataset(
+    data: TensorDictBase,
+    metadata: DatasetMetadata,
+    value_config: Mapping[str, Any] | None = None,
+) -> list[DatasetProblem]:
+    """Every violation of the dataset contract found in ``data`` and its metadata."""
+    problems: list[DatasetProblem] = []
+
+    def bad(key, cause: str) -> None:
+        problems.append(DatasetProblem(_key(key), cause))
+
+    n = data.numel()
+    keys = set(data.keys(include_nested=True, leaves_only=True))
+    for key, (dtype, tail) in _SCHEMA.items():
+        if key not in keys:
+            bad(key, "missing")
+            continue
+        t = data.get(key)
+        if dtype is not None and t.dtype != dtype:
+            bad(key, f"dtype is {t.dtype}, expected {dtype}")
+        if tail is not None and tuple(t.shape[1:]) != tail:
+            bad(key, f"shape is {tuple(t.shape)}, expected {(n, *tail)}")
+    if PIXELS in keys:
+        shape = tuple(data.get(PIXELS).shape[1:])
+        if len(shape) != 3:
+            bad(PIXELS, f"shape is {(n, *shape)}, expected [N, C, H, W]")
+        if tuple(metadata.frame_shape) != shape:
+            bad(PIXELS, f"frames are {shape} but metadata.json says {tuple(metadata.frame_shape)}")
+    if metadata.num_frames != n:
+        bad("metadata", f"num_frames is {metadata.num_frames} but the data holds {n} frames")
+    if problems or n == 0:
+        if n == 0:
+            bad("data", "the dataset holds no frames")
+        return problems  # the checks below need the schema
+
+    reward = data.get(REWARD).reshape(-1)
+    done = data.get(DONE).reshape(-1)
+    term = data.get(TERMINATED).reshape(-1)
+    trunc = data.get(TRUNCATED).reshape(-1)
+    episode = data.get(EPISODE)
+    task = data.get(TASK)
+    step = data.get(STEP)
+
+    if reward.is_floating_point() and not bool(torch.isfinite(reward).all()):
+        i = _first(~torch.isfinite(reward))
+        bad(REWARD, f"non-finite reward {reward[i].item()} at frame {i}")
+    if not torch.equal(done, term | trunc):
+        bad(DONE, f"differs from terminated | truncated at frame {_first(done != (term | trunc))}")
+    if bool((term & trunc).any()):
+        bad(TRUNCATED, f"frame {_first(term & trunc)} is both terminated and truncated")
+    if not bool(done[-1]):
+        bad(DONE, f"the last frame ({n - 1}) does not end an episode")
+    change = episode[1:] != episode[:-1]
+    if not torch.equal(change, done[:-1]):
+        i = _first(change != done[:-1])
+        cause = "episode id changes without a done flag" if bool(change[i]) else "a done flag inside an episode"
+        bad(EPISODE, f"{cause} at frames {i}->{i + 1}: episodes must be contiguous and time-ordered")
+    starts = torch.ones(n, dtype=torch.bool)
+    starts[1:] = change
+    n_episodes = int(starts.sum())
+    if torch.unique(episode).numel() != n_episodes:
+        bad(EPISODE, "an episode id appears in more than one run of frames: ids must be unique")
+    if n_episodes != metadata.num_episodes:
+        bad("metadata", f"num_episodes is {metadata.num_episodes} but the data holds {n_episodes}")
+    if bool((step[starts] != 0).any()):
+        bad(STEP, f"the episode starting at frame {_first(starts & (step != 0))} does not start at step 0")
+    inc = step[1:] - step[:-1]
+    wrong = (~starts[1:]) & (inc != 1)
+    if bool(wrong.any()):
+        i = _first(wrong)
+        bad(STEP, f"step goes {int(step[i])} -> {int(step[i + 1])} at frames {i}->{i + 1}")
+    if bool(((task < 0) | (task >= len(metadata.tasks))).any()):
+        bad(TASK, f"ids must lie in 0..{len(metadata.tasks) - 1} (the tasks in metadata.json)")
+    elif bool(((task[1:] != task[:-1]) & ~done[:-1]).any()):
+        i = _first((task[1:] != task[:-1]) & ~done[:-1])
+        bad(TASK, f"the task changes inside an episode at frames {i}->{i + 1}")
+
+    if VALUE in keys:
+        problems.extend(_check_values(data, metadata, value_config, reward, done, task))
+    return problems
+
+
+def _check_values(data, metadata, value_config, reward, done, task) -> list[DatasetProblem]:
+    value = data.get(VALUE)
+    out = []
+    if value.shape != (data.numel(),) or value.dtype != torch.float32:
+        return [DatasetProblem(VALUE, f"expected float32 [N], got {value.dtype} {tuple(value.shape)}")]
+    if not bool(torch.isfinite(value).all()):
+        return [DatasetProblem(VALUE, f"non-finite value at frame {_first(~torch.isfinite(value))}")]
+    if value_config is None:
+        return [DatasetProblem(VALUE, "present without the settings it was computed with (values/config.json)")]
+    expected = monte_carlo_values(
+        reward,
+        done,
+        gamma=value_config["gamma"],
+        reset_on_reward=value_config["reset_on_reward"],
+        binarize=value_config["binarize"],
+        allow_open_end=True,  # an open end is reported on its own above
+    )
+    if value_config.get("normalize"):
+        expected = normalize_per_task(expected, task)
+    mismatch = ~torch.isclose(value, expected, rtol=1e-5, atol=1e-7)
+    if bool(mismatch.any()):
+        i = _first(mismatch)
+        out.append(
+            DatasetProblem(
+                VALUE,
+                f"{int(mismatch.sum())} value(s) disagree with the rewards under {dict(value_config)} "
+                f"(first at frame {i}: stored {value[i].item():.6g}, expected {expected[i].item():.6g}); "
+                "recompute them with add_values()",
+            )
+        )
+    for t, info in enumerate(metadata.tasks):
+        in_task = task == t
+        if bool(in_task.any()) and not bool((value[in_task] > 0).any()):
+            out.append(DatasetProblem(VALUE, f"task {info.name!r} has no frame with a non-zero value"))
+    return out
+
+
+def summarize_dataset(data: TensorDictBase, metadata: DatasetMetadata, bins: int = 10) -> dict[str, Any]:
+    """Per-task counts (frames, episodes, rewards, lengths, returns) and a value histogram."""
+    reward = data.get(REWARD).reshape(-1).double()
+    done = data.get(DONE).reshape(-1)
+    episode = data.get(EPISODE)
+    task = data.get(TASK)
+    value = data.get(VALUE) if VALUE in data.keys() else None
+    tasks = []
+    for t, info in enumerate(metadata.tasks):
+        m = task == t
+        ep_ids, ep_index = torch.unique(episode[m], return_inverse=True)
+        lengths = torch.bincount(ep_index, minlength=ep_ids.numel())
+        returns = torch.zeros(ep_ids.numel(), dtype=torch.float64).index_add_(0, ep_index, reward[m])
+        row: dict[str, Any] = {
+            "task": info.name,
+            "frames": int(m.sum()),
+            "episodes": int(ep_ids.numel()),
+            "terminated_episodes": int((done[m] & data.get(TERMINATED).reshape(-1)[m]).sum()),
+            "rewarded_frames": int((reward[m] > 0).sum()),
+            "negative_reward_frames": int((reward[m] < 0).sum()),
+            "episode_length_mean": float(lengths.double().mean()) if lengths.numel() else 0.0,
+            "episode_length_min": int(lengths.min()) if lengths.numel() else 0,
+            "episode_length_max": int(lengths.max()) if lengths.numel() else 0,
+            "episode_return_mean": float(returns.mean()) if returns.numel() else 0.0,
+            "episodes_with_reward": int((returns > 0).sum()),
+        }
+        if value is not None:
+            v = value[m]
+            pos = v[v > 0]
+            row["valued_frames"] = int(pos.numel())
+            if pos.numel():
+                hi = max(1.0, float(pos.max()))
+                counts = torch.histc(pos.double(), bins=bins, min=0.0, max=hi)
+                row["value_histogram"] = {
+                    "edges": [hi * i / bins for i in range(bins + 1)],
+                    "counts": [int(c) for c in counts],
+                }
+        tasks.append(row)
+    return {
+        "frames": data.numel(),
+        "episodes": metadata.num_episodes,
+        "frame_shape": list(metadata.frame_shape),
+        "keys": sorted(_key(k) for k in data.keys(include_nested=True, leaves_only=True)),
+        "tasks": tasks,
+    }
