@@ -184,7 +184,7 @@ class OfflineDataset:
                 names = [u.name for u in tasks]
                 if t.name in names:
                     known = tasks[names.index(t.name)]
-                    if (known.env, known.behaviour_policy) != (t.env, t.behaviour_policy) and None not in (known.env, t.env):
+                    if known.env != t.env and None not in (known.env, t.env):
                         raise ValueError(
                             f"task {t.name!r} comes from env {known.env!r} in one dataset and "
                             f"{t.env!r} in dataset {i}; rename one of them."

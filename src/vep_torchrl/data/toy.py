@@ -51,7 +51,7 @@ def make_toy_dataset(
     episodes_per_task: int = 20,
     *,
     track: int = 20,
-    max_steps: int = 120,
+    max_steps: int = 100,
     size: int = 84,
     seed: int = 0,
     path: str | os.PathLike | None = None,
@@ -64,7 +64,7 @@ def make_toy_dataset(
         TaskInfo(
             name=f"toy_{t}",
             env="vep_torchrl.data.toy",
-            behaviour_policy=f"random walk, p_up={0.55 + 0.1 * (t % 3):.2f}",
+            behaviour_policy=f"random walk, p_up={0.6 + 0.04 * (t % 3):.2f}",
             seed=seed,
         )
         for t in range(num_tasks)
@@ -73,7 +73,7 @@ def make_toy_dataset(
         path, tasks, extra_metadata={"generator": "make_toy_dataset", "track": track, "max_steps": max_steps}
     )
     for t in range(num_tasks):
-        p_up = 0.55 + 0.1 * (t % 3)
+        p_up = 0.6 + 0.04 * (t % 3)
         for _ in range(episodes_per_task):
             moves = torch.where(torch.rand(max_steps, generator=gen) < p_up, 1, -1)
             height = torch.cumsum(moves, 0).clamp(min=0)

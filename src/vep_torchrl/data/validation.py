@@ -134,7 +134,7 @@ def validate_dataset(
         i = _first((task[1:] != task[:-1]) & ~done[:-1])
         bad(TASK, f"the task changes inside an episode at frames {i}->{i + 1}")
 
-    if VALUE in keys:
+    if VALUE in keys and bool(torch.isfinite(reward).all()):
         problems.extend(_check_values(data, metadata, value_config, reward, done, task))
     return problems
 
