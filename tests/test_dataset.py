@@ -107,7 +107,7 @@ def test_writer_keeps_finished_chunks_after_a_crash_and_resumes(tmp_path):
     gen = torch.Generator().manual_seed(1)
     eps = episodes(gen, 30)
     path = tmp_path / "ds"
-    with pytest.raises(RuntimeError, match="collector died"):  # noqa: PT012
+    with pytest.raises(RuntimeError, match="collector died"):
         with OfflineDatasetWriter(path, ["t"], chunk_frames=20) as w:
             for i, e in enumerate(eps):
                 if i == 20:

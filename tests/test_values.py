@@ -129,7 +129,7 @@ def test_dense_rewards_over_a_long_episode():
 def test_non_finite_rewards_are_rejected_with_their_frame(bad):
     reward = torch.zeros(5)
     reward[3] = bad
-    with pytest.raises(ValueError, match="non-finite.*frame 3"):
+    with pytest.raises(ValueError, match=r"non-finite.*frame 3"):
         monte_carlo_values(reward, torch.ones(5, dtype=torch.bool), gamma=0.9)
 
 
@@ -250,7 +250,7 @@ def test_transform_as_replay_buffer_transform_on_slices():
 def test_transform_refuses_env_pipelines():
     pytest.importorskip("gymnasium")
     env = GymEnv("CartPole-v1")
-    with pytest.raises(RuntimeError, match="cannot run in an\\s+environment's step"):
+    with pytest.raises(RuntimeError, match=r"cannot run in an\s+environment's step"):
         TransformedEnv(env, MonteCarloValue(0.95))
 
 

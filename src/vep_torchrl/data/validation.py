@@ -23,7 +23,7 @@ from .schema import (
 )
 from .values import monte_carlo_values, normalize_per_task
 
-__all__ = ["DatasetProblem", "validate_dataset", "summarize_dataset"]
+__all__ = ["DatasetProblem", "summarize_dataset", "validate_dataset"]
 
 
 @dataclass(frozen=True)

@@ -27,7 +27,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.envs.transforms import Transform
 
-__all__ = ["monte_carlo_values", "MonteCarloValue", "normalize_per_task"]
+__all__ = ["MonteCarloValue", "monte_carlo_values", "normalize_per_task"]
 
 
 def _flat(name: str, x: torch.Tensor) -> torch.Tensor:

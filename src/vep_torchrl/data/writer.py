@@ -217,7 +217,7 @@ class OfflineDatasetWriter:
         if chunks and not resume:
             raise FileExistsError(
                 f"{self.path} holds {len(chunks)} chunk(s) of an unfinished dataset; pass "
-                "resume=True (vep: --resume) to continue it, or delete the folder."
+                "resume=True to continue it, or delete the folder."
             )
         self._chunk_root.mkdir(parents=True, exist_ok=True)
         for stale in self._chunk_root.glob(".tmp_*"):
@@ -357,7 +357,8 @@ class OfflineDatasetWriter:
             tmp = self._chunk_root / f".tmp_{name}"
             if tmp.exists():
                 shutil.rmtree(tmp)
-            td.memmap(tmp, num_threads=0)
+            # copy_existing: frames may still be views of a source memmap (importers)
+            td.memmap(tmp, num_threads=0, copy_existing=True)
             info = {
                 "frames": td.numel(),
                 "first_episode": int(td[EPISODE][0]),

@@ -29,14 +29,13 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
-import torch
 from tqdm.auto import tqdm
 
 from ..dataset import OfflineDataset
 from ..schema import TaskInfo
 from ..writer import OfflineDatasetWriter
 
-__all__ = ["import_d4rl_atari", "import_dqn_replay", "read_gzip_npy", "iter_gzip_npy_rows"]
+__all__ = ["import_d4rl_atari", "import_dqn_replay", "iter_gzip_npy_rows", "read_gzip_npy"]
 
 PADDING_FRAMES = 3  # Dopamine's stack_size - 1
 
@@ -56,10 +55,17 @@ def _open_npy(f):
     return shape, dtype
 
 
+def _corrupted(path, e: Exception) -> ValueError:
+    return ValueError(f"{path} is truncated or corrupted ({type(e).__name__}: {e}); download it again.")
+
+
 def read_gzip_npy(path: str | os.PathLike) -> np.ndarray:
     """Read a whole gzip-compressed ``.npy`` array (never unpickles)."""
-    with gzip.open(path, "rb") as f:
-        return np.load(f, allow_pickle=False)
+    try:
+        with gzip.open(path, "rb") as f:
+            return np.load(f, allow_pickle=False)
+    except (EOFError, OSError, ValueError) as e:
+        raise _corrupted(path, e) from None
 
 
 def iter_gzip_npy_rows(path: str | os.PathLike, rows: int) -> Iterator[np.ndarray]:
@@ -70,7 +76,10 @@ def iter_gzip_npy_rows(path: str | os.PathLike, rows: int) -> Iterator[np.ndarra
         left = shape[0]
         while left:
             k = min(rows, left)
-            buf = f.read(k * row_bytes)
+            try:
+                buf = f.read(k * row_bytes)
+            except (EOFError, OSError) as e:
+                raise _corrupted(path, e) from None
             if len(buf) != k * row_bytes:
                 raise ValueError(f"{path} ends early: it is truncated or corrupted.")
             yield np.frombuffer(buf, dtype=dtype).reshape(k, *shape[1:])
@@ -120,20 +129,26 @@ def _padding_candidates(terminal: np.ndarray) -> np.ndarray:
 
 
 def _import_checkpoint(writer: OfflineDatasetWriter, files: dict[str, Path], task: int,
-                       drop_padding: bool, block_frames: int, progress) -> None:
+                       drop_padding: bool, block_frames: int, progress) -> int:
+    """Append one checkpoint's frames to ``writer``; returns the number of rows read."""
     reward = read_gzip_npy(files["reward"]).astype(np.float32).reshape(-1)
     terminal = read_gzip_npy(files["terminal"]).astype(bool).reshape(-1)
     n = reward.shape[0]
+    if n == 0:
+        raise ValueError(f"{files['reward']} holds no rows.")
     if terminal.shape[0] != n:
         raise ValueError(f"{files['terminal']} has {terminal.shape[0]} rows but {files['reward']} has {n}.")
-    with gzip.open(files["observation"], "rb") as f:
-        obs_shape, _ = _open_npy(f)
+    try:
+        with gzip.open(files["observation"], "rb") as f:
+            obs_shape, _ = _open_npy(f)
+    except (EOFError, OSError) as e:
+        raise _corrupted(files["observation"], e) from None
     if obs_shape[0] != n:
         raise ValueError(f"{files['observation']} has {obs_shape[0]} rows but {files['reward']} has {n}.")
     candidates = _padding_candidates(terminal) if drop_padding else np.zeros(n, dtype=bool)
     truncated = np.zeros(n, dtype=bool)
     truncated[-1] = not terminal[-1]  # the file boundary cuts the last episode
-    blocks = _episode_blocks(np.flatnonzero(terminal | truncated), n, block_frames)
+    blocks = _episode_blocks(np.flatnonzero(terminal | truncated).tolist(), n, block_frames)
     rows = iter_gzip_npy_rows(files["observation"], block_frames)
     buffer = np.zeros((0,), dtype=np.uint8)
     for start, stop in blocks:
@@ -163,6 +178,7 @@ def _import_checkpoint(writer: OfflineDatasetWriter, files: dict[str, Path], tas
             allow_open_end=True,
         )
         progress.update(stop - start)
+    return n
 
 
 def import_dqn_replay(
@@ -194,6 +210,11 @@ def import_dqn_replay(
                 "terminal.gz (d4rl-atari) or $store$_observation_ckpt.N.gz files (DQN Replay)."
             )
         if checkpoints is not None:
+            if _ckpt_number(files[0]) is None:
+                raise ValueError(
+                    f"{folder} is a d4rl-atari folder (one checkpoint); checkpoints= selects "
+                    "$store$ files. Select d4rl-atari folders with import_d4rl_atari(epochs=...)."
+                )
             files = [f for f in files if _ckpt_number(f) in set(checkpoints)]
         all_files.extend(files)
     if not all_files:
@@ -205,8 +226,7 @@ def import_dqn_replay(
     read = 0
     with tqdm(desc=f"import {info.name}", unit="frame") as progress:
         for files in all_files:
-            _import_checkpoint(writer, files, 0, drop_padding, block_frames, progress)
-            read = progress.n
+            read += _import_checkpoint(writer, files, 0, drop_padding, block_frames, progress)
     writer.extra_metadata.update(frames_read=read, padding_frames_dropped=read - writer.num_frames)
     return writer.close()
 

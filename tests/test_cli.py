@@ -1,0 +1,62 @@
+"""The `vep` command line: toy, values, inspect (summary, validation and exit codes)."""
+
+import json
+import subprocess
+import sys
+
+import torch
+
+from vep_torchrl import OfflineDataset
+from vep_torchrl.cli import main
+
+
+def test_toy_values_inspect_pipeline(tmp_path, capsys):
+    path = tmp_path / "toy"
+    assert main(["toy", str(path), "--tasks", "2", "--episodes", "8", "--seed", "3"]) == 0
+    assert main(["values", str(path), "--gamma", "0.9", "--reset-on-reward"]) == 0
+    capsys.readouterr()
+    assert main(["inspect", str(path), "--json", str(tmp_path / "summary.json")]) == 0
+    out = capsys.readouterr().out
+    assert "toy_0" in out and "toy_1" in out and "value histogram of toy_0" in out
+    assert "valid: no problems found" in out
+    report = json.loads((tmp_path / "summary.json").read_text())
+    ds = OfflineDataset.load(path)
+    assert report["summary"]["frames"] == len(ds)
+    assert report["values"] == {"gamma": 0.9, "reset_on_reward": True, "binarize": True, "normalize": False}
+    assert report["problems"] == []
+
+
+def test_inspect_reports_problems_with_key_and_cause_and_fails(tmp_path, capsys):
+    path = tmp_path / "toy"
+    main(["toy", str(path), "--tasks", "1", "--episodes", "5"])
+    ds = OfflineDataset.load(path)
+    step = ds.data["step"]
+    step[4] = 42  # corrupt the memmap on disk
+    capsys.readouterr()
+    assert main(["inspect", str(path)]) == 1
+    err = capsys.readouterr().err
+    assert "1 problem(s)" in err and "step: step goes" in err and "frames 3->4" in err
+
+
+def test_errors_exit_2_with_a_message(tmp_path, capsys):
+    assert main(["inspect", str(tmp_path / "missing")]) == 2
+    assert "no dataset at" in capsys.readouterr().err
+    path = tmp_path / "toy"
+    main(["toy", str(path), "--episodes", "3"])
+    assert main(["toy", str(path)]) == 2
+    assert "already holds a finished dataset" in capsys.readouterr().err
+    assert main(["import", "d4rl-atari", str(tmp_path), str(tmp_path / "out")]) == 2
+    assert "needs --game" in capsys.readouterr().err
+
+
+def test_values_without_reward_names_the_task(tmp_path, capsys):
+    ds = OfflineDataset.from_arrays(torch.zeros(4, 1, 2, 2, dtype=torch.uint8), torch.zeros(4),
+                                    done=torch.tensor([0, 1, 0, 1]).bool(), tasks=["Pong"], path=tmp_path / "d")
+    assert len(ds) == 4
+    assert main(["values", str(tmp_path / "d")]) == 2
+    assert "'Pong' (task 0) has 4 frames but none with a non-zero value" in capsys.readouterr().err
+
+
+def test_module_entry_point_runs():
+    done = subprocess.run([sys.executable, "-m", "vep_torchrl.cli", "--help"], capture_output=True, text=True)
+    assert done.returncode == 0 and "inspect" in done.stdout and "values" in done.stdout
