@@ -27,14 +27,21 @@ from vep_torchrl import monte_carlo_values
 from vep_torchrl.data.schema import package_versions
 
 
-def make_buffer(frames: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Atari-like layout: episodes of 500-3000 frames, ~2% of frames rewarded."""
+def make_buffer(frames: int, seed: int, layout: str = "geometric") -> tuple[torch.Tensor, torch.Tensor]:
+    """~2% of frames rewarded; episode ends either with probability 1/1000 per frame
+    ("geometric": mean length 1000 with a long tail, the layout behind DESIGN.md's ~14 s
+    reward2go figure) or every 500-3000 frames ("uniform": reward2go pads less here)."""
     gen = torch.Generator().manual_seed(seed)
     reward = (torch.rand(frames, 1, generator=gen) < 0.02).float()
-    lengths = torch.randint(500, 3000, (frames // 500 + 1,), generator=gen)
-    ends = torch.cumsum(lengths, 0) - 1
-    done = torch.zeros(frames, 1, dtype=torch.bool)
-    done[ends[ends < frames], 0] = True
+    if layout == "geometric":
+        done = torch.rand(frames, 1, generator=gen) < 1e-3
+    elif layout == "uniform":
+        lengths = torch.randint(500, 3000, (frames // 500 + 1,), generator=gen)
+        ends = torch.cumsum(lengths, 0) - 1
+        done = torch.zeros(frames, 1, dtype=torch.bool)
+        done[ends[ends < frames], 0] = True
+    else:
+        raise ValueError(f"unknown layout {layout!r}; use 'geometric' or 'uniform'.")
     done[-1] = True
     return reward, done
 
@@ -55,8 +62,8 @@ def _high_water_mib() -> float:
     raise RuntimeError("no VmHWM in /proc/self/status")
 
 
-def _peak_child(name, frames, seed, reset, gamma, queue):
-    reward, done = make_buffer(frames, seed)
+def _peak_child(name, frames, seed, layout, reset, gamma, queue):
+    reward, done = make_buffer(frames, seed, layout)
     small_done = done[:1000].clone()
     small_done[-1] = True
     run(name, reward[:1000], small_done, reset, gamma)  # warm-up: lazy initialisation
@@ -65,10 +72,10 @@ def _peak_child(name, frames, seed, reset, gamma, queue):
     queue.put(_high_water_mib() - base)
 
 
-def peak_extra_mib(name, frames, seed, reset, gamma) -> float:
+def peak_extra_mib(name, frames, seed, layout, reset, gamma) -> float:
     ctx = mp.get_context("spawn")
     queue = ctx.Queue()
-    p = ctx.Process(target=_peak_child, args=(name, frames, seed, reset, gamma, queue))
+    p = ctx.Process(target=_peak_child, args=(name, frames, seed, layout, reset, gamma, queue))
     p.start()
     out = queue.get()
     p.join()
@@ -81,40 +88,47 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--gamma", type=float, default=0.95)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--layouts", nargs="+", default=["geometric", "uniform"], choices=["geometric", "uniform"])
     parser.add_argument("--no-memory", action="store_true", help="skip the child-process memory runs")
     parser.add_argument("--json", help="write the results to this file")
     args = parser.parse_args()
 
-    reward, done = make_buffer(args.frames, args.seed)
-    print(f"{args.frames:,} frames, {int(done.sum()):,} episodes, {int((reward > 0).sum()):,} rewarded; "
-          f"gamma {args.gamma}; torch threads {torch.get_num_threads()}")
+    print(f"{args.frames:,} frames, gamma {args.gamma}, torch threads {torch.get_num_threads()}")
     rows = []
-    for reset in (False, True):
-        best = {"ours": float("inf"), "reward2go": float("inf")}
-        out = {}
-        for _ in range(args.repeats):
-            for name in best:  # alternate so that machine noise hits both alike
-                t0 = time.perf_counter()
-                out[name] = run(name, reward, done, reset, args.gamma)
-                best[name] = min(best[name], time.perf_counter() - t0)
-        diff = (out["ours"] - out["reward2go"]).abs()
-        row = {
-            "mode": "reset_on_reward" if reset else "episode",
-            "ours_s": best["ours"],
-            "reward2go_s": best["reward2go"],
-            "speedup": best["reward2go"] / best["ours"],
-            "max_abs_diff": float(diff.max()),
-            "max_rel_diff_where_ge_1e-3": float((diff / out["reward2go"].abs())[out["reward2go"].abs() >= 1e-3].max()),
-        }
-        if not args.no_memory:
-            row["ours_peak_extra_mib"] = peak_extra_mib("ours", args.frames, args.seed, reset, args.gamma)
-            row["reward2go_peak_extra_mib"] = peak_extra_mib("reward2go", args.frames, args.seed, reset, args.gamma)
-        rows.append(row)
+    for layout in args.layouts:
+        reward, done = make_buffer(args.frames, args.seed, layout)
+        lengths = torch.diff(torch.cat([torch.tensor([-1]), done.squeeze(-1).nonzero().squeeze(-1)]))
+        print(f"layout {layout}: {int(done.sum()):,} episodes (longest {int(lengths.max()):,} frames), "
+              f"{int((reward > 0).sum()):,} rewarded frames")
+        for reset in (False, True):
+            best = {"ours": float("inf"), "reward2go": float("inf")}
+            out = {}
+            for _ in range(args.repeats):
+                for name in best:  # alternate so that machine noise hits both alike
+                    t0 = time.perf_counter()
+                    out[name] = run(name, reward, done, reset, args.gamma)
+                    best[name] = min(best[name], time.perf_counter() - t0)
+            diff = (out["ours"] - out["reward2go"]).abs()
+            big = out["reward2go"].abs() >= 1e-3
+            row = {
+                "layout": layout,
+                "mode": "reset_on_reward" if reset else "episode",
+                "ours_s": best["ours"],
+                "reward2go_s": best["reward2go"],
+                "speedup": best["reward2go"] / best["ours"],
+                "max_abs_diff": float(diff.max()),
+                "max_rel_diff_where_ge_1e-3": float((diff[big] / out["reward2go"][big].abs()).max()),
+            }
+            if not args.no_memory:
+                for name in best:
+                    row[f"{name}_peak_extra_mib"] = peak_extra_mib(name, args.frames, args.seed, layout, reset, args.gamma)
+            rows.append(row)
+            del out, diff
 
-    print(f"\n{'mode':<16} {'ours s':>8} {'r2go s':>8} {'speed-up':>9} {'max |diff|':>11} {'max rel':>9}"
+    print(f"\n{'layout':<10} {'mode':<16} {'ours s':>8} {'r2go s':>8} {'speed-up':>9} {'max |diff|':>11} {'max rel':>9}"
           + ("" if args.no_memory else f" {'ours MiB':>9} {'r2go MiB':>9}"))
     for r in rows:
-        line = (f"{r['mode']:<16} {r['ours_s']:>8.3f} {r['reward2go_s']:>8.3f} {r['speedup']:>8.1f}x "
+        line = (f"{r['layout']:<10} {r['mode']:<16} {r['ours_s']:>8.3f} {r['reward2go_s']:>8.3f} {r['speedup']:>8.1f}x "
                 f"{r['max_abs_diff']:>11.2e} {r['max_rel_diff_where_ge_1e-3']:>9.1e}")
         if not args.no_memory:
             line += f" {r['ours_peak_extra_mib']:>9.0f} {r['reward2go_peak_extra_mib']:>9.0f}"
