@@ -141,11 +141,13 @@ def monte_carlo_values(
         g_events = _suffix_linear_scan(r_events, coef)
     # Position in `events` of the next event at or after each frame.
     nxt = torch.cumsum(is_event, 0, dtype=torch.int32).sub_(is_event.int())
-    steps = events.int()[nxt].sub_(torch.arange(n, dtype=torch.int32))
+    # index_select: about twice as fast as advanced indexing for these 1-D gathers.
+    steps = torch.index_select(events.int(), 0, nxt).sub_(torch.arange(n, dtype=torch.int32))
     # A float64 table of gamma^k keeps every value within one float32 rounding; a
     # vectorised float32 pow is off by up to 1e-5 relative.
     discount = torch.pow(float(gamma), torch.arange(int(steps.max()) + 1, dtype=torch.float64))
-    values = discount.float()[steps].mul_(g_events.float()[nxt])
+    values = torch.index_select(discount.float(), 0, steps)
+    values.mul_(torch.index_select(g_events.float(), 0, nxt))
     return values.reshape(out_shape)
 
 
