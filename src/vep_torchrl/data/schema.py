@@ -11,6 +11,8 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
+import torch
+
 PIXELS = "pixels"
 REWARD = ("next", "reward")
 DONE = ("next", "done")
@@ -23,6 +25,26 @@ VALUE = "mc_value"
 
 FORMAT_VERSION = 1
 METADATA_FILE = "metadata.json"
+
+
+def first_boundary_mismatch(episode: torch.Tensor, done: torch.Tensor) -> tuple[int, str] | None:
+    """The first ``i`` where "the episode id changes after frame i" disagrees with ``done[i]``,
+    with the cause; ``None`` when episodes are contiguous runs ended by ``done``."""
+    change = episode[1:] != episode[:-1]
+    bad = change != done[:-1]
+    if not bool(bad.any()):
+        return None
+    i = int(bad.nonzero()[0])
+    if bool(change[i]):
+        return i, "the episode id changes without a done flag"
+    return i, "a done flag is followed by a frame of the same episode"
+
+
+def first_step_mismatch(step: torch.Tensor, done: torch.Tensor) -> int | None:
+    """The first ``i`` where ``step[i + 1]`` is not ``step[i] + 1`` (or 0 after a done)."""
+    expected = torch.where(done[:-1], 0, step[:-1] + 1)
+    bad = step[1:] != expected
+    return int(bad.nonzero()[0]) if bool(bad.any()) else None
 
 
 def package_versions() -> dict[str, str]:

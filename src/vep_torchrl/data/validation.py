@@ -20,6 +20,8 @@ from .schema import (
     TRUNCATED,
     VALUE,
     DatasetMetadata,
+    first_boundary_mismatch,
+    first_step_mismatch,
 )
 from .values import monte_carlo_values, normalize_per_task
 
@@ -109,24 +111,19 @@ def validate_dataset(
         bad(TRUNCATED, f"frame {_first(term & trunc)} is both terminated and truncated")
     if not bool(done[-1]):
         bad(DONE, f"the last frame ({n - 1}) does not end an episode")
-    change = episode[1:] != episode[:-1]
-    if not torch.equal(change, done[:-1]):
-        i = _first(change != done[:-1])
-        cause = "episode id changes without a done flag" if bool(change[i]) else "a done flag inside an episode"
+    mismatch = first_boundary_mismatch(episode, done)
+    if mismatch is not None:
+        i, cause = mismatch
         bad(EPISODE, f"{cause} at frames {i}->{i + 1}: episodes must be contiguous and time-ordered")
-    starts = torch.ones(n, dtype=torch.bool)
-    starts[1:] = change
-    n_episodes = int(starts.sum())
+    n_episodes = int((episode[1:] != episode[:-1]).sum()) + 1
     if torch.unique(episode).numel() != n_episodes:
         bad(EPISODE, "an episode id appears in more than one run of frames: ids must be unique")
     if n_episodes != metadata.num_episodes:
         bad("metadata", f"num_episodes is {metadata.num_episodes} but the data holds {n_episodes}")
-    if bool((step[starts] != 0).any()):
-        bad(STEP, f"the episode starting at frame {_first(starts & (step != 0))} does not start at step 0")
-    inc = step[1:] - step[:-1]
-    wrong = (~starts[1:]) & (inc != 1)
-    if bool(wrong.any()):
-        i = _first(wrong)
+    if int(step[0]) != 0:
+        bad(STEP, f"the first frame has step {int(step[0])}, not 0")
+    i = first_step_mismatch(step, done)
+    if i is not None:
         bad(STEP, f"step goes {int(step[i])} -> {int(step[i + 1])} at frames {i}->{i + 1}")
     if bool(((task < 0) | (task >= len(metadata.tasks))).any()):
         bad(TASK, f"ids must lie in 0..{len(metadata.tasks) - 1} (the tasks in metadata.json)")

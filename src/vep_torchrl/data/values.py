@@ -27,6 +27,8 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.envs.transforms import Transform
 
+from .schema import first_boundary_mismatch, first_step_mismatch
+
 __all__ = ["MonteCarloValue", "monte_carlo_values", "normalize_per_task"]
 
 
@@ -180,27 +182,18 @@ def _check_episode_order(
     keys = tensordict.keys(include_nested=True)
     if episode_key in keys:
         ep = tensordict.get(episode_key).reshape(-1)
-        change = ep[1:] != ep[:-1]
-        bad = change != done[:-1]
-        if bool(bad.any()):
-            i = int(bad.nonzero()[0])
-            what = (
-                "the episode id changes without a done flag"
-                if bool(change[i])
-                else "a done flag is followed by a frame of the same episode"
-            )
+        mismatch = first_boundary_mismatch(ep, done)
+        if mismatch is not None:
+            i, cause = mismatch
             raise ValueError(
-                f"episodes are not contiguous and time-ordered at frames {i}->{i + 1}: {what} "
+                f"episodes are not contiguous and time-ordered at frames {i}->{i + 1}: {cause} "
                 f"(episode {int(ep[i])} -> {int(ep[i + 1])}). Monte Carlo values need whole "
                 "episodes in order; compute them on the dataset, not on a random sample."
             )
     if step_key in keys:
         st = tensordict.get(step_key).reshape(-1)
-        expected = torch.ones_like(st[1:])
-        expected = torch.where(done[:-1], -st[:-1], expected)  # next frame starts at 0
-        bad = (st[1:] - st[:-1]) != expected
-        if bool(bad.any()):
-            i = int(bad.nonzero()[0])
+        i = first_step_mismatch(st, done)
+        if i is not None:
             raise ValueError(
                 f"frames are not time-ordered at {i}->{i + 1}: step {int(st[i])} is followed by "
                 f"step {int(st[i + 1])}. Sort each episode by step before computing values."
