@@ -244,7 +244,7 @@ class OfflineDataset:
             allow_open_end=allow_open_end,
             task_names=self.task_names,
         )
-        values = transform._values(self.data)
+        values = transform.compute(self.data)
         config = transform.config()
         if self.path is not None:
             self._write_values(self.path, values, config)

@@ -1,24 +1,37 @@
 """Per-task sorted Monte Carlo values (Algorithm 1, lines 3-4).
 
 The paper keeps, for every task, "a dictionary mapping sorted value estimates to frame
-indices" and queries it by binary search. :class:`ValueIndex` is that index as two flat
-tensors and answers a whole batch of range queries with one ``torch.searchsorted`` call.
+indices" and queries it by binary search. :class:`ValueIndex` is that index as flat
+tensors and answers a whole batch of range queries at once.
 
-Frames with value 0 (after an episode's last reward) are left out (line 3). The sort key
-of a frame is ``(task << 32) | bits(value)``: for non-negative float32 values the IEEE bit
-pattern orders like the value, so one int64 ``searchsorted`` over all tasks is exact, with
-no floating-point offset between tasks.
+Frames with value 0 (after an episode's last reward) are left out (line 3). Frames are
+sorted by ``(task, value)``; for non-negative float32 values the IEEE bit pattern orders
+like the value, so the int64 key ``(task << 32) | bits(value)`` sorts all tasks in one go
+with no floating-point offset between them.
+
+Why a lookup table and not ``torch.searchsorted`` alone: a binary search over millions of
+keys costs a cache miss per level, about 0.5 us per query here, which caps a triplet
+sampler near 0.3M triplets/s. Sparse-reward values are few and discrete (``gamma**k``), so
+the index keeps the *distinct* values of each task, cuts each task's value range into
+equal-width bins, and records for every bin the first distinct value inside it. A query
+then reads one table entry and compares against the handful of distinct values in its bin:
+a fixed number of small tensor operations, exact, whatever the number of frames. Bins that
+hold more distinct values than the scan width fall back to ``searchsorted`` over the
+distinct values, for the queries that land in them only.
 """
 
 from __future__ import annotations
 
+import math
+
+import numpy as np
 import torch
 from tensordict import TensorDictBase
 
 from .schema import TASK, VALUE
+from .segments import draw_from_segments
 
 __all__ = ["ValueIndex"]
-
 
 def _float_bits(x: torch.Tensor) -> torch.Tensor:
     """int64 keys ordering like the non-negative float32 values ``x`` (negatives -> 0)."""
@@ -33,14 +46,26 @@ class ValueIndex:
         task: ``[N]`` task ids (default: one task).
         num_tasks: number of tasks (default: ``task.max() + 1``); tasks without valued
             frames are allowed here, the samplers decide whether that is an error.
+        max_table_size: upper bound on the bin table's length (int64 entries, shared by
+            all tasks); the default, ``2**22``, is 32 MiB.
 
     Attributes:
         index: ``[M]`` dataset indices of the valued frames, sorted by (task, value).
-        values: ``[M]`` their values.
+        values: ``[M]`` their values (float32, as stored).
         offsets: ``[num_tasks + 1]``; task ``t`` owns positions ``offsets[t]:offsets[t+1]``.
+
+    Bounds are rounded to float32, the precision of the stored values, and then compared
+    exactly: ``v`` is in ``[lo, hi]`` when ``float32(lo) <= v <= float32(hi)``.
     """
 
-    def __init__(self, values: torch.Tensor, task: torch.Tensor | None = None, num_tasks: int | None = None):
+    def __init__(
+        self,
+        values: torch.Tensor,
+        task: torch.Tensor | None = None,
+        num_tasks: int | None = None,
+        *,
+        max_table_size: int = 2**22,
+    ):
         values = torch.as_tensor(values).reshape(-1)
         if task is None:
             task = torch.zeros(values.shape, dtype=torch.long)
@@ -60,14 +85,78 @@ class ValueIndex:
         self.num_tasks = inferred if num_tasks is None else int(num_tasks)
         if self.num_tasks < inferred:
             raise ValueError(f"task ids reach {inferred - 1} but num_tasks is {self.num_tasks}.")
+        if max_table_size < max(self.num_tasks, 1):
+            raise ValueError(f"max_table_size must be at least num_tasks ({self.num_tasks}).")
         keep = (values > 0).nonzero().squeeze(-1)
-        keys = (task[keep] << 32) | _float_bits(values[keep])
-        self._keys, order = torch.sort(keys)
+        keys, order = torch.sort((task[keep] << 32) | _float_bits(values[keep]))
         self.index = keep[order]
         self.values = values[self.index].float()
-        self.offsets = torch.searchsorted(
-            self._keys, torch.arange(self.num_tasks + 1, dtype=torch.long) << 32
-        )
+        self.offsets = torch.searchsorted(keys, torch.arange(self.num_tasks + 1, dtype=torch.long) << 32)
+        # numpy views of the same memory for the hot path
+        self._index, self._offsets, self._values = self.index.numpy(), self.offsets.numpy(), self.values.numpy()
+        self._build_table(keys, max_table_size)
+
+    def _build_table(self, keys: torch.Tensor, max_table_size: int) -> None:
+        # Distinct (task, value) keys, and the first sorted position of each.
+        dkeys, counts = torch.unique_consecutive(keys, return_counts=True)
+        dtask = dkeys >> 32
+        dvalue = (dkeys & 0xFFFFFFFF).to(torch.int32).view(torch.float32)
+        busiest = int(torch.bincount(dtask).max()) if dtask.numel() else 1
+        # Many more bins than distinct values, as far as memory allows: sparse-reward values
+        # gamma**k crowd together near 0, and a query landing among them needs the fallback.
+        wanted = 1 << math.ceil(math.log2(64 * busiest))
+        # Bin 0 of each task is kept empty for queries x <= 0, the lower edge of windows
+        # around small g: every stored value is > 0, so they need no comparison at all.
+        self._bins = max(2, min(wanted + 1, max_table_size // max(self.num_tasks, 1)))
+        top = float(dvalue.max()) if dvalue.numel() else 1.0
+        self._scale = np.float32((self._bins - 1) / top)
+        dvalue = dvalue.numpy()
+        code = dtask.numpy() * self._bins + self._bin_of(dvalue)
+        nbins = self.num_tasks * self._bins
+        table = np.searchsorted(code, np.arange(nbins + 1, dtype=np.int64))
+        occupancy = table[1:] - table[:-1]
+        # A bin with one distinct value answers "first >= x" with one comparison; an empty
+        # bin needs none (+inf); a crowded one (NaN) falls back to a binary search.
+        single = np.full(nbins, np.inf, dtype=np.float32)
+        one = occupancy == 1
+        single[one] = dvalue[table[:-1][one]]
+        single[occupancy > 1] = np.nan
+        self._crowded = bool((occupancy > 1).any())
+        # One 8-byte row per bin (first distinct index as int32, the single value's float32
+        # bits): a query touches one cache line, not two.
+        if dkeys.numel() >= 2**31:
+            raise ValueError("ValueIndex supports fewer than 2**31 distinct values.")
+        self._bin_rows = np.stack([table[:-1].astype(np.int32), single.view(np.int32)], -1)
+        self._dkeys = dkeys.numpy()
+        self._dstart = np.concatenate([[0], counts.cumsum(0).numpy()])
+        self._dvalue = dvalue
+
+    def _bin_of(self, x: np.ndarray) -> np.ndarray:
+        # The same monotone float32 map for stored values and queries: a value in a lower
+        # bin than the query is smaller than it, one in a higher bin is larger. Values > 0
+        # land in bins >= 1; queries x < 0 in bin 0.
+        b = x * self._scale
+        b += np.float32(1.0)
+        return np.minimum(np.maximum(b, 0, out=b), self._bins - 1, out=b).astype(np.int64)
+
+    def first_at_least(self, task: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """Sorted position of the first frame of ``task`` with ``value >= x``.
+
+        The hot path of every value sampler, on numpy arrays (int64 ``task`` and float32
+        ``x``, broadcasting together) because at a few thousand queries the per-operation
+        cost of torch dominates: callers batch their queries into one call.
+        """
+        code = task * self._bins + self._bin_of(x)
+        rows = self._bin_rows[code]
+        single = rows[..., 1].view(np.float32)
+        distinct = rows[..., 0] + (single < x)
+        if self._crowded:
+            crowded = np.isnan(single)
+            if crowded.any():
+                bits = np.broadcast_to(x, code.shape)[crowded].view(np.int32).astype(np.int64)
+                query = (np.broadcast_to(task, code.shape)[crowded] << 32) | np.maximum(bits, 0)
+                distinct[crowded] = np.searchsorted(self._dkeys, query)
+        return self._dstart.take(distinct)
 
     @classmethod
     def from_tensordict(
@@ -94,6 +183,16 @@ class ValueIndex:
         """``[num_tasks]`` number of valued frames of each task."""
         return self.offsets[1:] - self.offsets[:-1]
 
+    @property
+    def num_distinct(self) -> torch.Tensor:
+        """``[num_tasks]`` number of distinct values of each task."""
+        return torch.from_numpy(np.bincount(self._dkeys >> 32, minlength=self.num_tasks))
+
+    def distinct_values(self, task: int) -> torch.Tensor:
+        """The sorted distinct values of a task (float64)."""
+        lo, hi = np.searchsorted(self._dkeys, np.array([task, task + 1], dtype=np.int64) << 32)
+        return torch.from_numpy(self._dvalue[lo:hi].astype(np.float64))
+
     def value_range(self, task: int) -> tuple[float, float]:
         """Smallest and largest value of a task (raises if it has no valued frame)."""
         lo, hi = int(self.offsets[task]), int(self.offsets[task + 1])
@@ -102,20 +201,26 @@ class ValueIndex:
         return float(self.values[lo]), float(self.values[hi - 1])
 
     def bounds(self, task: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Positions ``[start, stop)`` of the frames of ``task`` with ``lo <= value <= hi``.
+        """Sorted positions ``[start, stop)`` of the frames of ``task`` with ``lo <= value <= hi``.
 
-        All arguments broadcast to one batch shape; the bounds are compared in float32,
-        the precision of the stored values.
+        All arguments broadcast to one batch shape; ``lo > hi`` is an empty range.
         """
-        task, lo, hi = torch.broadcast_tensors(torch.as_tensor(task).long(), torch.as_tensor(lo), torch.as_tensor(hi))
+        task, lo, hi = torch.broadcast_tensors(
+            torch.as_tensor(task).long(), torch.as_tensor(lo).float(), torch.as_tensor(hi).float()
+        )
         if task.numel() and (int(task.min()) < 0 or int(task.max()) >= self.num_tasks):
             raise ValueError(f"task ids must lie in 0..{self.num_tasks - 1}.")
-        base = task << 32
-        lo32, hi32 = lo.float(), hi.float()
-        start = torch.searchsorted(self._keys, base | _float_bits(lo32), side="left")
-        stop = torch.searchsorted(self._keys, base | _float_bits(hi32), side="right")
-        stop = torch.maximum(stop, start)  # lo > hi: an empty range
-        return start, stop
+        flat = [t.reshape(-1).numpy() for t in (task, lo, hi)]
+        start, stop = self._bounds(*flat)
+        return torch.from_numpy(start).view(task.shape), torch.from_numpy(stop).view(task.shape)
+
+    def _bounds(self, task: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`bounds` on flat numpy arrays: int64 ``task``, float32 ``lo`` and ``hi``."""
+        # value <= hi  <=>  not (value >= nextafter(hi)): both ends become "first at least".
+        edges = np.concatenate([lo, np.nextafter(hi, np.float32(np.inf))])
+        both = self.first_at_least(np.concatenate([task, task]), edges)
+        start, stop = both[: task.size], both[task.size :]
+        return start, np.maximum(stop, start)
 
     def count(self, task: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
         """Number of frames of ``task`` with ``lo <= value <= hi``, for each query."""
@@ -138,24 +243,20 @@ class ValueIndex:
             ``(index, found)``: dataset indices, and ``False`` where no frame qualifies
             (those entries of ``index`` are -1).
         """
-        task = torch.as_tensor(task).long()
         start, stop = self.bounds(task, lo, hi)
-        task = task.expand_as(start)
-        first = self.offsets[task]
-        last = self.offsets[task + 1]
+        shape = start.shape
+        task = torch.as_tensor(task).long().expand(shape).reshape(-1).numpy()
+        u = torch.rand(shape, dtype=torch.float64, generator=generator).reshape(-1).numpy()
+        start, stop = start.reshape(-1).numpy(), stop.reshape(-1).numpy()
         if outside:
-            below = start - first
-            total = below + (last - stop)
+            first, last = self._offsets.take(task), self._offsets.take(task + 1)
+            pos, found = draw_from_segments(first, start - first, stop, last - stop, u)
         else:
-            total = stop - start
-        # float64 draws: u * total stays exact enough to reach every one of 2^31 frames.
-        u = torch.rand(start.shape, dtype=torch.float64, generator=generator)
-        k = torch.minimum((u * total).long(), (total - 1).clamp_min(0))
-        if outside:
-            pos = torch.where(k < below, first + k, stop + (k - below))
-        else:
-            pos = start + k
-        found = total > 0
-        pos = torch.where(found, pos, 0).clamp_(max=max(len(self) - 1, 0))
-        index = torch.where(found, self.index[pos] if len(self) else pos, -1)
-        return index, found
+            pos, found = draw_from_segments(start, stop - start, stop, 0, u)
+        return torch.from_numpy(self.gather(pos, found)).view(shape), torch.from_numpy(found).view(shape)
+
+    def gather(self, position: np.ndarray, found: np.ndarray) -> np.ndarray:
+        """Dataset indices at sorted ``position`` where ``found``, -1 elsewhere."""
+        if not len(self):
+            return np.full(position.shape, -1, dtype=np.int64)
+        return np.where(found, self._index.take(np.where(found, position, 0)), -1)

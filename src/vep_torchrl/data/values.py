@@ -272,7 +272,8 @@ class MonteCarloValue(Transform):
             return f"{self.task_names[t]!r} (task {t})"
         return f"task {t}"
 
-    def _values(self, tensordict: TensorDictBase) -> torch.Tensor:
+    def compute(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The values of ``tensordict`` (``[N]`` or ``[B, T]``), without writing them."""
         reward_key, done_key = self.in_keys
         reward = tensordict.get(reward_key)
         done = tensordict.get(done_key)
@@ -332,7 +333,7 @@ class MonteCarloValue(Transform):
                 )
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        tensordict.set(self.out_keys[0], self._values(tensordict))
+        tensordict.set(self.out_keys[0], self.compute(tensordict))
         return tensordict
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:

@@ -1,0 +1,151 @@
+"""The common base of the vep-torchrl samplers: an index built once, batches drawn from it.
+
+Every sampler here needs a summary of the whole storage (sorted values, episode bounds)
+that is too costly to rebuild per batch and must be rebuilt after every write. The base
+class owns that life cycle; a subclass writes two methods:
+
+- ``_build(data)`` reads the flat ``[N]`` TensorDict of the storage (memory-mapped leaves
+  are viewed, not read) and returns any index object;
+- ``_draw(index, batch_size, generator)`` returns ``(index, info)`` like
+  ``Sampler.sample``, drawing every random number from ``generator``.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data.replay_buffers import Sampler
+from torchrl.data.replay_buffers.storages import Storage, TensorStorage
+
+__all__ = ["IndexedSampler"]
+
+_STATE_FILE = "sampler_state.json"
+
+
+class IndexedSampler(Sampler):
+    """Base class: caches an index over the storage and invalidates it on every write.
+
+    The cache is keyed on the storage's identity, length and write revision, so writes
+    through the buffer (``extend``/``add``), writes from another process sharing the
+    storage, ``rb.empty()`` and ``rb.loads()`` all trigger a rebuild on the next draw.
+
+    Draws depend only on the storage and the configuration (``requires_shared_state`` is
+    ``False``), so copies in ``DataLoader`` workers sample correctly. ``state_dict`` holds
+    the running counters in :attr:`stats`; ``dumps``/``loads`` write them, with the
+    configuration, as JSON.
+    """
+
+    requires_shared_state = False
+
+    def __init__(self) -> None:
+        self._cache: tuple[tuple, Any] | None = None
+        self._lock = threading.Lock()
+        self.stats: dict[str, int] = {"batches": 0, "samples": 0, "redraws": 0}
+
+    # -- for subclasses ---------------------------------------------------------------
+    def _build(self, data: TensorDictBase) -> Any:
+        raise NotImplementedError
+
+    def _draw(self, index: Any, batch_size: int, generator: torch.Generator | None) -> tuple[torch.Tensor, dict]:
+        raise NotImplementedError
+
+    def config(self) -> dict[str, Any]:
+        """The constructor arguments, JSON-serialisable (recorded by ``dumps`` and runs)."""
+        return {}
+
+    # -- the Sampler interface ----------------------------------------------------------
+    def sample(self, storage: Storage, batch_size: int) -> tuple[torch.Tensor, dict]:
+        if batch_size <= 0:
+            raise ValueError(f"batch_size must be positive, got {batch_size}.")
+        index = self.index_for(storage)
+        out, info = self._draw(index, batch_size, self._rng)
+        self.stats["batches"] += 1
+        self.stats["samples"] += batch_size
+        return out, info
+
+    def index_for(self, storage: Storage) -> Any:
+        """The index over ``storage``, built on first use and after every write."""
+        key = (id(storage), len(storage), getattr(storage, "_mutation_revision", None))
+        cache = self._cache
+        if cache is not None and cache[0] == key:
+            return cache[1]
+        with self._lock:  # prefetching threads must not build it twice
+            if self._cache is None or self._cache[0] != key:
+                self._cache = (key, self._build(self._storage_data(storage)))
+            return self._cache[1]
+
+    def _storage_data(self, storage: Storage) -> TensorDictBase:
+        if not isinstance(storage, TensorStorage):
+            raise TypeError(
+                f"{type(self).__name__} needs a TensorStorage holding TensorDicts (TensorStorage, "
+                f"LazyTensorStorage, LazyMemmapStorage), got {type(storage).__name__}."
+            )
+        if len(storage) == 0:
+            raise RuntimeError("Cannot sample from an empty storage: write data to the buffer first.")
+        if getattr(storage, "ndim", 1) != 1:
+            raise ValueError(
+                f"{type(self).__name__} needs a flat storage (ndim=1, one row per frame), got "
+                f"ndim={storage.ndim}: store frames with LazyMemmapStorage(..., ndim=1)."
+            )
+        data = storage.get(slice(None))
+        if not isinstance(data, TensorDictBase):
+            raise TypeError(f"{type(self).__name__} needs TensorDict data in the storage, got {type(data).__name__}.")
+        return data
+
+    def _invalidate(self) -> None:
+        self._cache = None
+
+    def extend(self, index: torch.Tensor) -> None:
+        self._invalidate()
+
+    def add(self, index: int) -> None:
+        self._invalidate()
+
+    def _empty(self) -> None:
+        self._invalidate()
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"stats": dict(self.stats)}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.stats.update({k: int(v) for k, v in state_dict.get("stats", {}).items()})
+        self._invalidate()
+
+    def dumps(self, path) -> None:
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        payload = {"class": type(self).__name__, "config": self.config(), "state": self.state_dict()}
+        (path / _STATE_FILE).write_text(json.dumps(payload, indent=2))
+
+    def loads(self, path) -> None:
+        file = Path(path) / _STATE_FILE
+        if not file.exists():
+            raise FileNotFoundError(f"no sampler state at {file}: was it written by {type(self).__name__}.dumps?")
+        payload = json.loads(file.read_text())
+        if payload.get("class") != type(self).__name__:
+            raise ValueError(f"{file} holds the state of a {payload.get('class')}, not of a {type(self).__name__}.")
+        if payload.get("config") != json.loads(json.dumps(self.config())):
+            raise ValueError(
+                f"{file} was written by a {type(self).__name__} configured as {payload.get('config')}; "
+                f"this one is configured as {self.config()}. Build the sampler with the saved configuration."
+            )
+        self.load_state_dict(payload["state"])
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = super().__getstate__()
+        state["_cache"] = None
+        state["_lock"] = None
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._lock = threading.Lock()
+
+    def __repr__(self) -> str:
+        args = ", ".join(f"{k}={v!r}" for k, v in self.config().items())
+        return f"{type(self).__name__}({args})"
