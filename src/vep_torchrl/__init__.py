@@ -17,6 +17,15 @@ from .data import (
     monte_carlo_values,
     normalize_per_task,
 )
+from .data.episode_index import EpisodeIndex
+from .samplers import (
+    IndexedSampler,
+    OccupancySampler,
+    TemporalValueSampler,
+    TimeContrastiveSampler,
+    ValueTripletSampler,
+    VIPSampler,
+)
 
 try:
     __version__ = version("vep-torchrl")
@@ -26,11 +35,18 @@ except PackageNotFoundError:  # running from a source tree that is not installed
 __all__ = [
     "DatasetMetadata",
     "DatasetProblem",
+    "EpisodeIndex",
+    "IndexedSampler",
     "MonteCarloValue",
+    "OccupancySampler",
     "OfflineDataset",
     "OfflineDatasetWriter",
     "TaskInfo",
+    "TemporalValueSampler",
+    "TimeContrastiveSampler",
+    "VIPSampler",
     "ValueIndex",
+    "ValueTripletSampler",
     "__version__",
     "import_d4rl_atari",
     "import_dqn_replay",

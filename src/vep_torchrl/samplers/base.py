@@ -4,8 +4,8 @@ Every sampler here needs a summary of the whole storage (sorted values, episode 
 that is too costly to rebuild per batch and must be rebuilt after every write. The base
 class owns that life cycle; a subclass writes two methods:
 
-- ``_build(data)`` reads the flat ``[N]`` TensorDict of the storage (memory-mapped leaves
-  are viewed, not read) and returns any index object;
+- ``_build(data, storage)`` reads the flat ``[N]`` TensorDict of the storage (memory-mapped
+  leaves are viewed, not read) and returns any index object;
 - ``_draw(index, batch_size, generator)`` returns ``(index, info)`` like
   ``Sampler.sample``, drawing every random number from ``generator``.
 """
@@ -48,7 +48,7 @@ class IndexedSampler(Sampler):
         self.stats: dict[str, int] = {"batches": 0, "samples": 0, "redraws": 0}
 
     # -- for subclasses ---------------------------------------------------------------
-    def _build(self, data: TensorDictBase) -> Any:
+    def _build(self, data: TensorDictBase, storage: Storage) -> Any:
         raise NotImplementedError
 
     def _draw(self, index: Any, batch_size: int, generator: torch.Generator | None) -> tuple[torch.Tensor, dict]:
@@ -76,7 +76,7 @@ class IndexedSampler(Sampler):
             return cache[1]
         with self._lock:  # prefetching threads must not build it twice
             if self._cache is None or self._cache[0] != key:
-                self._cache = (key, self._build(self._storage_data(storage)))
+                self._cache = (key, self._build(self._storage_data(storage), storage))
             return self._cache[1]
 
     def _storage_data(self, storage: Storage) -> TensorDictBase:
@@ -96,6 +96,18 @@ class IndexedSampler(Sampler):
         if not isinstance(data, TensorDictBase):
             raise TypeError(f"{type(self).__name__} needs TensorDict data in the storage, got {type(data).__name__}.")
         return data
+
+    @staticmethod
+    def _ring_cursor(storage: Storage) -> int | None:
+        """The last row a full ring buffer wrote (older data follows it), else ``None``."""
+        if len(storage) < storage.max_size:
+            return None
+        cursor = getattr(storage, "_last_cursor", None)
+        if isinstance(cursor, range):
+            cursor = cursor[-1] if len(cursor) else None
+        elif isinstance(cursor, torch.Tensor):
+            cursor = int(cursor.reshape(-1)[-1]) if cursor.numel() else None
+        return None if cursor is None else int(cursor)
 
     def _invalidate(self) -> None:
         self._cache = None

@@ -30,6 +30,28 @@ TaskChoice = Literal["any", "same", "other"]
 _CHOICES = ("any", "same", "other")
 
 
+def read_values(
+    data: TensorDictBase, value_key: NestedKey, task_key: NestedKey, values: MonteCarloValue | None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``[N]`` values and task ids of a flat storage, computing values when asked to."""
+    keys = data.keys(include_nested=True)
+    if value_key in keys:
+        value = data.get(value_key)
+    elif values is not None:
+        value = values.compute(data)
+    else:
+        raise KeyError(
+            f"the storage has no {value_key!r} entry: add Monte Carlo values first "
+            "(OfflineDataset.add_values(gamma=...), the MonteCarloValue transform), or pass "
+            "values=MonteCarloValue(gamma=...) to compute them from the rewards."
+        )
+    value = value.reshape(len(data), -1)
+    if value.shape[1] != 1:
+        raise ValueError(f"{value_key!r} must hold one value per frame, got shape {tuple(value.shape)}.")
+    task = data.get(task_key).reshape(-1).long() if task_key in keys else torch.zeros(len(data), dtype=torch.long)
+    return value.reshape(-1), task
+
+
 @dataclass
 class _TripletIndex:
     values: ValueIndex
@@ -152,26 +174,8 @@ class ValueTripletSampler(IndexedSampler):
         return f"task {t}"
 
     # -- index ----------------------------------------------------------------------------
-    def _read_values(self, data: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
-        keys = data.keys(include_nested=True)
-        if self.value_key in keys:
-            values = data.get(self.value_key)
-        elif self.values is not None:
-            values = self.values.compute(data)
-        else:
-            raise KeyError(
-                f"the storage has no {self.value_key!r} entry: add Monte Carlo values first "
-                "(OfflineDataset.add_values(gamma=...), the MonteCarloValue transform), or pass "
-                "values=MonteCarloValue(gamma=...) to compute them from the rewards."
-            )
-        values = values.reshape(len(data), -1)
-        if values.shape[1] != 1:
-            raise ValueError(f"{self.value_key!r} must hold one value per frame, got shape {tuple(values.shape)}.")
-        task = data.get(self.task_key).reshape(-1) if self.task_key in keys else torch.zeros(len(data), dtype=torch.long)
-        return values.reshape(-1), task.long()
-
-    def _build(self, data: TensorDictBase) -> _TripletIndex:
-        values, task = self._read_values(data)
+    def _build(self, data: TensorDictBase, storage) -> _TripletIndex:
+        values, task = read_values(data, self.value_key, self.task_key, self.values)
         num_tasks = int(task.max()) + 1
         if self.tasks is not None and self.tasks[-1] >= num_tasks:
             raise ValueError(f"tasks={self.tasks} but the storage holds task ids 0..{num_tasks - 1} only.")
