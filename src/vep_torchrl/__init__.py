@@ -19,6 +19,7 @@ from .data import (
 )
 from .data.episode_index import EpisodeIndex
 from .samplers import (
+    EpisodeSampler,
     IndexedSampler,
     OccupancySampler,
     TemporalValueSampler,
@@ -36,6 +37,7 @@ __all__ = [
     "DatasetMetadata",
     "DatasetProblem",
     "EpisodeIndex",
+    "EpisodeSampler",
     "IndexedSampler",
     "MonteCarloValue",
     "OccupancySampler",
