@@ -38,6 +38,51 @@ def _float_bits(x: torch.Tensor) -> torch.Tensor:
     return x.float().clamp_min(0.0).contiguous().view(torch.int32).long()
 
 
+class _LinearBins:
+    """``x -> 1 + floor(x * scale)``, clipped: equal-width bins over ``(0, top]``; bin 0 is
+    for ``x <= 0``. The same monotone float32 map for stored values and queries: a value in
+    a lower bin than a query is smaller than it, one in a higher bin is larger."""
+
+    def __init__(self, top: float, size: int):
+        self.size = size
+        self._scale = np.float32((size - 1) / top)
+        #: each bin's share of the query range (0, top]
+        self.widths = np.concatenate([[0.0], np.full(size - 1, 1.0 / (size - 1))])
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        b = x * self._scale
+        b += np.float32(1.0)
+        return np.minimum(np.maximum(b, 0, out=b), self.size - 1, out=b).astype(np.int64)
+
+
+class _LogBins:
+    """Bins on the float32 bit pattern (piecewise-linear in log2): ``2**k`` bins per octave
+    from ``top * 2**-12`` up; bin 1 holds ``(0, top * 2**-12)`` and bin 0 ``x <= 0``."""
+
+    OCTAVES = 12
+
+    def __init__(self, top: float, size: int):
+        low = np.float32(top * 2.0**-self.OCTAVES)
+        self._base = int(low.view(np.int32))
+        span = int(np.float32(top).view(np.int32)) - self._base
+        per_octave = max(1, (size - 2) // (self.OCTAVES + 1))
+        self._shift = max(0, 23 - int(math.log2(per_octave)))
+        self.size = (span >> self._shift) + 3
+        edges = (self._base + (np.arange(self.size - 2, dtype=np.int64) << self._shift)).astype(np.int32)
+        lows = np.concatenate([[0.0, 0.0], edges.view(np.float32).astype(np.float64)])
+        highs = np.concatenate([lows[1:], [top]])
+        self.widths = np.clip(highs, 0, top) - np.clip(lows, 0, top)
+        self.widths /= top
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        bits = x.view(np.int32)
+        b = (bits - self._base) >> self._shift
+        b += 2
+        np.minimum(np.maximum(b, 1, out=b), self.size - 1, out=b)
+        b *= bits > 0
+        return b.astype(np.int64)
+
+
 class ValueIndex:
     """Frames of each task sorted by value, for batched "value in [lo, hi]" queries.
 
@@ -99,45 +144,40 @@ class ValueIndex:
     def _build_table(self, keys: torch.Tensor, max_table_size: int) -> None:
         # Distinct (task, value) keys, and the first sorted position of each.
         dkeys, counts = torch.unique_consecutive(keys, return_counts=True)
-        dtask = dkeys >> 32
-        dvalue = (dkeys & 0xFFFFFFFF).to(torch.int32).view(torch.float32)
-        busiest = int(torch.bincount(dtask).max()) if dtask.numel() else 1
-        # Many more bins than distinct values, as far as memory allows: sparse-reward values
-        # gamma**k crowd together near 0, and a query landing among them needs the fallback.
-        wanted = 1 << math.ceil(math.log2(64 * busiest))
-        # Bin 0 of each task is kept empty for queries x <= 0, the lower edge of windows
-        # around small g: every stored value is > 0, so they need no comparison at all.
-        self._bins = max(2, min(wanted + 1, max_table_size // max(self.num_tasks, 1)))
-        top = float(dvalue.max()) if dvalue.numel() else 1.0
-        self._scale = np.float32((self._bins - 1) / top)
-        dvalue = dvalue.numpy()
-        code = dtask.numpy() * self._bins + self._bin_of(dvalue)
-        nbins = self.num_tasks * self._bins
-        table = np.searchsorted(code, np.arange(nbins + 1, dtype=np.int64))
-        occupancy = table[1:] - table[:-1]
-        # A bin with one distinct value answers "first >= x" with one comparison; an empty
-        # bin needs none (+inf); a crowded one (NaN) falls back to a binary search.
-        single = np.full(nbins, np.inf, dtype=np.float32)
-        one = occupancy == 1
-        single[one] = dvalue[table[:-1][one]]
-        single[occupancy > 1] = np.nan
-        self._crowded = bool((occupancy > 1).any())
-        # One 8-byte row per bin (first distinct index as int32, the single value's float32
-        # bits): a query touches one cache line, not two.
         if dkeys.numel() >= 2**31:
             raise ValueError("ValueIndex supports fewer than 2**31 distinct values.")
-        self._bin_rows = np.stack([table[:-1].astype(np.int32), single.view(np.int32)], -1)
         self._dkeys = dkeys.numpy()
         self._dstart = np.concatenate([[0], counts.cumsum(0).numpy()])
-        self._dvalue = dvalue
-
-    def _bin_of(self, x: np.ndarray) -> np.ndarray:
-        # The same monotone float32 map for stored values and queries: a value in a lower
-        # bin than the query is smaller than it, one in a higher bin is larger. Values > 0
-        # land in bins >= 1; queries x < 0 in bin 0.
-        b = x * self._scale
-        b += np.float32(1.0)
-        return np.minimum(np.maximum(b, 0, out=b), self._bins - 1, out=b).astype(np.int64)
+        self._dvalue = (dkeys & 0xFFFFFFFF).to(torch.int32).view(torch.float32).numpy()
+        dtask = self._dkeys >> 32
+        busiest = int(np.bincount(dtask).max()) if dtask.size else 1
+        # Enough bins to separate distinct values, few enough to stay in a core's cache
+        # (a table lookup per query is the whole cost), as far as max_table_size allows.
+        budget = max(64, min(1 << math.ceil(math.log2(8 * busiest)), max_table_size // max(self.num_tasks, 1)))
+        top = float(self._dvalue.max()) if dtask.size else 1.0
+        # Two bin maps: linear suits values spread evenly, logarithmic (float32 bits) suits
+        # sparse-reward values gamma**k, which crowd towards 0. Keep the one whose crowded
+        # bins cover less of the query range.
+        best = None
+        for bin_map in (_LinearBins(top, budget), _LogBins(top, budget)):
+            code = dtask * bin_map.size + bin_map(self._dvalue)
+            first = np.searchsorted(code, np.arange(self.num_tasks * bin_map.size + 1, dtype=np.int64))
+            occupancy = first[1:] - first[:-1]
+            crowded = occupancy > 1
+            share = float(np.tile(bin_map.widths, self.num_tasks)[crowded].sum()) / max(self.num_tasks, 1)
+            if best is None or share < best[0]:
+                best = (share, bin_map, first, occupancy)
+        self.crowded_share, self._bin_map, first, occupancy = best
+        # A bin with one distinct value answers "first >= x" with one comparison; an empty
+        # bin needs none (+inf); a crowded one (NaN) falls back to a binary search. Each
+        # bin is one int64 (first distinct index, float32 bits of the single value): one
+        # cache line per query.
+        single = np.full(occupancy.size, np.inf, dtype=np.float32)
+        one = occupancy == 1
+        single[one] = self._dvalue[first[:-1][one]]
+        single[occupancy > 1] = np.nan
+        self._crowded = bool((occupancy > 1).any())
+        self._bins_table = (first[:-1].astype(np.int64) & 0xFFFFFFFF) | (single.view(np.int32).astype(np.int64) << 32)
 
     def first_at_least(self, task: np.ndarray, x: np.ndarray) -> np.ndarray:
         """Sorted position of the first frame of ``task`` with ``value >= x``.
@@ -146,10 +186,10 @@ class ValueIndex:
         ``x``, broadcasting together) because at a few thousand queries the per-operation
         cost of torch dominates: callers batch their queries into one call.
         """
-        code = task * self._bins + self._bin_of(x)
-        rows = self._bin_rows[code]
-        single = rows[..., 1].view(np.float32)
-        distinct = rows[..., 0] + (single < x)
+        code = task * self._bin_map.size + self._bin_map(x)
+        pair = self._bins_table.take(code).view(np.int32)  # (first, single bits) little-endian
+        single = pair[..., 1::2].view(np.float32)
+        distinct = pair[..., 0::2] + (single < x)
         if self._crowded:
             crowded = np.isnan(single)
             if crowded.any():

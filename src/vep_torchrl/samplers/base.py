@@ -36,15 +36,29 @@ class IndexedSampler(Sampler):
 
     Draws depend only on the storage and the configuration (``requires_shared_state`` is
     ``False``), so copies in ``DataLoader`` workers sample correctly. ``state_dict`` holds
-    the running counters in :attr:`stats`; ``dumps``/``loads`` write them, with the
-    configuration, as JSON.
+    the running counters in :attr:`stats` and any drawn-ahead batches; ``dumps``/``loads``
+    write them, with the configuration, as JSON.
+
+    Args:
+        draw_ahead: draw this many batches per call to ``_draw`` and serve them one by one.
+            A batch costs a fixed number of array operations whatever its size, so this
+            multiplies index-only throughput. The batches are the same i.i.d. draws; only
+            the moment the generator is consumed changes. Served batches are discarded when
+            the storage is written, the batch size changes, or the generator's state is not
+            the one the sampler left (it was reseeded or drawn from elsewhere), so reseeding
+            still reproduces. Pays off with a dedicated generator (the buffer's).
     """
 
     requires_shared_state = False
 
-    def __init__(self) -> None:
+    def __init__(self, *, draw_ahead: int = 1) -> None:
+        if int(draw_ahead) != draw_ahead or draw_ahead < 1:
+            raise ValueError(f"draw_ahead must be an integer >= 1, got {draw_ahead!r}.")
+        self.draw_ahead = int(draw_ahead)
         self._cache: tuple[tuple, Any] | None = None
+        self._pool: dict[str, Any] | None = None
         self._lock = threading.Lock()
+        self._pool_lock = threading.Lock()
         self.stats: dict[str, int] = {"batches": 0, "samples": 0, "redraws": 0}
 
     # -- for subclasses ---------------------------------------------------------------
@@ -56,17 +70,45 @@ class IndexedSampler(Sampler):
 
     def config(self) -> dict[str, Any]:
         """The constructor arguments, JSON-serialisable (recorded by ``dumps`` and runs)."""
-        return {}
+        return {"draw_ahead": self.draw_ahead}
 
     # -- the Sampler interface ----------------------------------------------------------
     def sample(self, storage: Storage, batch_size: int) -> tuple[torch.Tensor, dict]:
         if batch_size <= 0:
             raise ValueError(f"batch_size must be positive, got {batch_size}.")
         index = self.index_for(storage)
-        out, info = self._draw(index, batch_size, self._rng)
+        if self.draw_ahead == 1:
+            out, info = self._draw(index, batch_size, self._rng)
+        else:
+            with self._pool_lock:  # prefetching threads must not serve one batch twice
+                out, info = self._from_pool(index, batch_size)
         self.stats["batches"] += 1
         self.stats["samples"] += batch_size
         return out, info
+
+    def _from_pool(self, index: Any, batch_size: int) -> tuple[torch.Tensor, dict]:
+        generator = self._rng if self._rng is not None else torch.default_generator
+        pool = self._pool
+        stale = (
+            pool is None
+            or pool["next"] >= self.draw_ahead
+            or pool["batch_size"] != batch_size
+            or (pool["index_of"] is not None and pool["index_of"] is not index)
+            or not torch.equal(generator.get_state(), pool["rng_state"])
+        )
+        if stale:
+            out, info = self._draw(index, batch_size * self.draw_ahead, self._rng)
+            pool = self._pool = {
+                "index_of": index,
+                "batch_size": batch_size,
+                "next": 0,
+                "index": out,
+                "info": info,
+                "rng_state": generator.get_state(),
+            }
+        part = slice(pool["next"] * batch_size, (pool["next"] + 1) * batch_size)
+        pool["next"] += 1
+        return pool["index"][part], {k: v[part] for k, v in pool["info"].items()}
 
     def index_for(self, storage: Storage) -> Any:
         """The index over ``storage``, built on first use and after every write."""
@@ -111,6 +153,7 @@ class IndexedSampler(Sampler):
 
     def _invalidate(self) -> None:
         self._cache = None
+        self._pool = None
 
     def extend(self, index: torch.Tensor) -> None:
         self._invalidate()
@@ -122,11 +165,33 @@ class IndexedSampler(Sampler):
         self._invalidate()
 
     def state_dict(self) -> dict[str, Any]:
-        return {"stats": dict(self.stats)}
+        state: dict[str, Any] = {"stats": dict(self.stats)}
+        pool = self._pool
+        if pool is not None and pool["next"] < self.draw_ahead:
+            # the undrawn batches, so that a resumed run serves what an uninterrupted one would
+            state["pool"] = {
+                "batch_size": pool["batch_size"],
+                "next": pool["next"],
+                "index": pool["index"].tolist(),
+                "info": {k: v.tolist() for k, v in pool["info"].items()},
+                "info_dtype": {k: str(v.dtype).removeprefix("torch.") for k, v in pool["info"].items()},
+                "rng_state": pool["rng_state"].tolist(),
+            }
+        return state
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         self.stats.update({k: int(v) for k, v in state_dict.get("stats", {}).items()})
         self._invalidate()
+        pool = state_dict.get("pool")
+        if pool is not None:
+            self._pool = {
+                "index_of": None,  # valid for the next index built (the restored storage)
+                "batch_size": int(pool["batch_size"]),
+                "next": int(pool["next"]),
+                "index": torch.tensor(pool["index"], dtype=torch.long),
+                "info": {k: torch.tensor(v, dtype=getattr(torch, pool["info_dtype"][k])) for k, v in pool["info"].items()},
+                "rng_state": torch.tensor(pool["rng_state"], dtype=torch.uint8),
+            }
 
     def dumps(self, path) -> None:
         path = Path(path)
@@ -151,12 +216,15 @@ class IndexedSampler(Sampler):
     def __getstate__(self) -> dict[str, Any]:
         state = super().__getstate__()
         state["_cache"] = None
+        state["_pool"] = None
         state["_lock"] = None
+        state["_pool_lock"] = None
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
         self._lock = threading.Lock()
+        self._pool_lock = threading.Lock()
 
     def __repr__(self) -> str:
         args = ", ".join(f"{k}={v!r}" for k, v in self.config().items())

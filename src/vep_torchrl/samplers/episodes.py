@@ -22,14 +22,21 @@ class EpisodeSampler(IndexedSampler):
     and at a full ring buffer's write cursor (so no episode spans old and new data).
     """
 
-    def __init__(self, *, episode_key: NestedKey = EPISODE, done_key: NestedKey = DONE, task_key: NestedKey = TASK):
-        super().__init__()
+    def __init__(
+        self,
+        *,
+        episode_key: NestedKey = EPISODE,
+        done_key: NestedKey = DONE,
+        task_key: NestedKey = TASK,
+        draw_ahead: int = 1,
+    ):
+        super().__init__(draw_ahead=draw_ahead)
         self.episode_key = episode_key
         self.done_key = done_key
         self.task_key = task_key
 
     def config(self) -> dict[str, Any]:
-        return {"episode_key": self.episode_key, "done_key": self.done_key, "task_key": self.task_key}
+        return {"episode_key": self.episode_key, "done_key": self.done_key, "task_key": self.task_key, **super().config()}
 
     def _episodes(self, data: TensorDictBase, storage: Storage) -> EpisodeIndex:
         return EpisodeIndex.from_tensordict(

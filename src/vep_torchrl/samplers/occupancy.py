@@ -61,6 +61,7 @@ class OccupancySampler(EpisodeSampler):
             over the rest of the episode).
         negative: where negatives come from, see above.
         episode_key, done_key, task_key: where episode bounds and tasks are read.
+        draw_ahead: batches drawn per call, see :class:`IndexedSampler`.
     """
 
     def __init__(

@@ -54,6 +54,7 @@ class TemporalValueSampler(EpisodeSampler):
             (the authors' ``--temperature -1``).
         max_len: the positive is 1 to ``max_len`` steps after the anchor (1, 2 or 4 there).
         tasks_per_sample: ``S`` (2 in the authors' runs).
+        draw_ahead: batches drawn per call, see :class:`IndexedSampler`.
     """
 
     def __init__(
@@ -68,8 +69,9 @@ class TemporalValueSampler(EpisodeSampler):
         done_key: NestedKey = DONE,
         values: MonteCarloValue | None = None,
         max_redraws: int = 16,
+        draw_ahead: int = 1,
     ):
-        super().__init__(episode_key=episode_key, done_key=done_key, task_key=task_key)
+        super().__init__(episode_key=episode_key, done_key=done_key, task_key=task_key, draw_ahead=draw_ahead)
         if v_thresh is not None and not float(v_thresh) > 0.0:
             raise ValueError(f"v_thresh must be > 0 or None (unbounded), got {v_thresh!r}.")
         if int(max_len) != max_len or max_len < 1:

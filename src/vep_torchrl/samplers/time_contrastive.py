@@ -46,6 +46,7 @@ class TimeContrastiveSampler(EpisodeSampler):
         same_side: the negative lies on the positive's side of the anchor (the VEP
             authors' TCN baseline); needs ``neg_radius=None``.
         episode_key, done_key, task_key: where episode bounds and tasks are read.
+        draw_ahead: batches drawn per call, see :class:`IndexedSampler`.
     """
 
     def __init__(self, d_thresh: int = 1, *, neg_radius: int | None = None, same_side: bool = False, **keys):

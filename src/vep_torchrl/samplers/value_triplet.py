@@ -105,6 +105,8 @@ class ValueTripletSampler(IndexedSampler):
         task_names: names for error messages, indexed by task id.
         max_redraws: rounds of redraws before an error (only float32 edge cases and
             ``negative_from="anchor"`` need more than one).
+        draw_ahead: batches drawn per call and served one by one (faster index-only
+            sampling, same draws), see :class:`~vep_torchrl.samplers.IndexedSampler`.
 
     Examples:
         >>> from vep_torchrl import ValueTripletSampler, make_toy_dataset
@@ -128,8 +130,9 @@ class ValueTripletSampler(IndexedSampler):
         values: MonteCarloValue | None = None,
         task_names: Sequence[str] | None = None,
         max_redraws: int = 16,
+        draw_ahead: int = 1,
     ):
-        super().__init__()
+        super().__init__(draw_ahead=draw_ahead)
         if not (isinstance(v_thresh, (int, float)) and 0.0 < float(v_thresh) < 1.0):
             raise ValueError(f"v_thresh must lie in (0, 1) (g and the values lie in (0, 1]), got {v_thresh!r}.")
         for name, choice in (("positive_task", positive_task), ("negative_task", negative_task)):
@@ -153,7 +156,7 @@ class ValueTripletSampler(IndexedSampler):
         self.values = values
         self.task_names = list(task_names) if task_names is not None else None
         self.max_redraws = int(max_redraws)
-        self._v32 = np.float32(self.v_thresh)
+        self._plus_minus = np.array([-self.v_thresh, self.v_thresh], dtype=np.float32)
 
     def config(self) -> dict[str, Any]:
         return {
@@ -166,6 +169,7 @@ class ValueTripletSampler(IndexedSampler):
             "negative_from": self.negative_from,
             "values": None if self.values is None else self.values.config(),
             "max_redraws": self.max_redraws,
+            **super().config(),
         }
 
     def _name(self, t: int) -> str:
@@ -279,8 +283,8 @@ class ValueTripletSampler(IndexedSampler):
 
     def _edges(self, center: np.ndarray) -> np.ndarray:
         """``[center - v, center + v]`` (float32 arithmetic) as two "first at least" edges ``[2, ...]``."""
-        edges = np.stack([center - self._v32, center + self._v32])
-        edges[1] = np.nextafter(edges[1], np.float32(np.inf))
+        edges = center + self._plus_minus.reshape((2,) + (1,) * center.ndim)
+        np.nextafter(edges[1], np.float32(np.inf), out=edges[1])
         return edges
 
     def _triplets(self, ix: _TripletIndex, g: np.ndarray, tasks: np.ndarray, u: np.ndarray):

@@ -28,6 +28,7 @@ class VIPSampler(EpisodeSampler):
 
     Args:
         episode_key, done_key, task_key: where episode bounds and tasks are read.
+        draw_ahead: batches drawn per call, see :class:`IndexedSampler`.
     """
 
     def _build(self, data, storage):
