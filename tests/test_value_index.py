@@ -122,3 +122,59 @@ def test_from_dataset_and_seeded_draws():
     a = ix.sample(torch.tensor([0, 1] * 50), 0.2, 0.5, generator=torch.Generator().manual_seed(5))
     b = ix.sample(torch.tensor([0, 1] * 50), 0.2, 0.5, generator=torch.Generator().manual_seed(5))
     assert torch.equal(a[0], b[0])
+
+
+def _brute_first_at_least(values, task, q_task, x):
+    """Sorted position of the first valued frame of q_task with value >= x, by counting."""
+    valued = values > 0
+    before = ((task[None] < q_task[:, None]) & valued[None]).sum(1)
+    smaller = ((task[None] == q_task[:, None]) & valued[None] & (values[None] < x[:, None])).sum(1)
+    return before + smaller
+
+
+@pytest.mark.parametrize("layout", ["geometric", "dense", "spiky"])
+def test_table_lookups_match_brute_force_at_and_around_every_value(layout):
+    """Both bin maps, crowded bins and their fallback: exact at the values, one float32
+    step either side of them, below 0 and above the maximum."""
+    gen = torch.Generator().manual_seed(11)
+    n, tasks = 4000, 3
+    if layout == "geometric":  # gamma**k: crowds towards 0 (log2 bins)
+        values = (0.95 ** torch.randint(0, 1500, (n,), generator=gen).double()).float()
+    elif layout == "dense":  # spread evenly (linear bins)
+        values = torch.rand(n, generator=gen)
+    else:  # a few values repeated many times plus tiny ones
+        values = torch.tensor([1.0, 0.5, 0.25, 1e-30, 3e-30])[torch.randint(0, 5, (n,), generator=gen)]
+    values[torch.rand(n, generator=gen) < 0.2] = 0.0
+    task = torch.randint(0, tasks, (n,), generator=gen)
+    ix = ValueIndex(values, task, max_table_size=512)  # a small table forces crowded bins
+    assert ix._crowded
+    distinct = torch.unique(values[values > 0])
+    probes = torch.cat([
+        distinct,
+        torch.nextafter(distinct, torch.full_like(distinct, 2.0)),
+        torch.nextafter(distinct, torch.zeros_like(distinct)),
+        torch.tensor([-1.0, -0.0, 0.0, 1e-45, 2.0, 1e30]),
+        torch.rand(500, generator=gen),
+    ])
+    q_task = torch.randint(0, tasks, (probes.numel(),), generator=gen)
+    got = ix.first_at_least(q_task.numpy(), probes.numpy())
+    assert got.tolist() == _brute_first_at_least(values, task, q_task, probes).tolist()
+
+
+def test_both_bin_maps_are_chosen_where_they_fit():
+    gen = torch.Generator().manual_seed(12)
+    geometric = (0.95 ** torch.randint(0, 1500, (5000,), generator=gen).double()).float()
+    dense = torch.rand(200_000, generator=gen)
+    assert type(ValueIndex(geometric)._bin_map).__name__ == "_LogBins"
+    assert type(ValueIndex(dense)._bin_map).__name__ == "_LinearBins"
+    # gamma**k values are separated completely by log2 bins: only the lowest bin is crowded
+    assert ValueIndex(geometric).crowded_share <= 2.0**-12
+
+
+def test_distinct_values_per_task():
+    values = torch.tensor([0.5, 0.5, 0.25, 0.0, 1.0, 0.25])
+    task = torch.tensor([0, 0, 0, 1, 1, 1])
+    ix = ValueIndex(values, task)
+    assert ix.num_distinct.tolist() == [2, 2]
+    assert ix.distinct_values(0).tolist() == [0.25, 0.5]
+    assert ix.distinct_values(1).tolist() == [0.25, 1.0]
