@@ -30,9 +30,10 @@ _STATE_FILE = "sampler_state.json"
 class IndexedSampler(Sampler):
     """Base class: caches an index over the storage and invalidates it on every write.
 
-    The cache is keyed on the storage's identity, length and write revision, so writes
-    through the buffer (``extend``/``add``), writes from another process sharing the
-    storage, ``rb.empty()`` and ``rb.loads()`` all trigger a rebuild on the next draw.
+    The cache is keyed on the storage's identity, length and write revision (and on what
+    :meth:`_cache_token` adds), so writes through the buffer (``extend``/``add``), writes
+    from another process sharing the storage, ``rb.empty()`` and ``rb.loads()`` all trigger
+    a rebuild on the next draw.
 
     Draws depend only on the storage and the configuration (``requires_shared_state`` is
     ``False``), so copies in ``DataLoader`` workers sample correctly. ``state_dict`` holds
@@ -112,7 +113,7 @@ class IndexedSampler(Sampler):
 
     def index_for(self, storage: Storage) -> Any:
         """The index over ``storage``, built on first use and after every write."""
-        key = (id(storage), len(storage), getattr(storage, "_mutation_revision", None))
+        key = (id(storage), len(storage), getattr(storage, "_mutation_revision", None), self._cache_token(storage))
         cache = self._cache
         if cache is not None and cache[0] == key:
             return cache[1]
@@ -144,12 +145,19 @@ class IndexedSampler(Sampler):
         """The last row a full ring buffer wrote (older data follows it), else ``None``."""
         if len(storage) < storage.max_size:
             return None
-        cursor = getattr(storage, "_last_cursor", None)
-        if isinstance(cursor, range):
-            cursor = cursor[-1] if len(cursor) else None
-        elif isinstance(cursor, torch.Tensor):
-            cursor = int(cursor.reshape(-1)[-1]) if cursor.numel() else None
-        return None if cursor is None else int(cursor)
+        cursor = getattr(storage, "_last_cursor_index", None)
+        if cursor is None:
+            # TorchRL 0.15's TensorStorage.loads does not restore the storage's cursor; the
+            # writer of the buffer it is attached to does restore its own.
+            for buffer in getattr(storage, "_attached_entities", ()):
+                writer_cursor = getattr(getattr(buffer, "_writer", None), "_cursor", None)
+                if isinstance(writer_cursor, int):
+                    return (writer_cursor - 1) % storage.max_size
+        return cursor
+
+    def _cache_token(self, storage: Storage) -> Any:
+        """Extra state the index depends on, beyond the storage's writes (see subclasses)."""
+        return None
 
     def _invalidate(self) -> None:
         self._cache = None

@@ -26,7 +26,7 @@ from ..data.segments import draw_from_segments
 from ..data.value_index import ValueIndex
 from ..data.values import MonteCarloValue
 from .episodes import EpisodeSampler
-from .value_triplet import read_values
+from .value_triplet import _value_token, read_values
 
 __all__ = ["TemporalValueSampler"]
 
@@ -98,8 +98,11 @@ class TemporalValueSampler(EpisodeSampler):
             **super().config(),
         }
 
+    def _cache_token(self, storage) -> Any:
+        return _value_token(storage, self.value_key)
+
     def _build(self, data, storage) -> _TemporalIndex:
-        value, task = read_values(data, self.value_key, self.task_key, self.values)
+        value, task = read_values(data, self.value_key, self.task_key, self.values, self._ring_cursor(storage))
         index = ValueIndex(value, task)
         tasks = np.flatnonzero(index.sizes.numpy() > 0)
         if tasks.size < self.tasks_per_sample:

@@ -8,6 +8,7 @@ Frames with value 0 are never drawn.
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -31,14 +32,22 @@ _CHOICES = ("any", "same", "other")
 
 
 def read_values(
-    data: TensorDictBase, value_key: NestedKey, task_key: NestedKey, values: MonteCarloValue | None
+    data: TensorDictBase,
+    value_key: NestedKey,
+    task_key: NestedKey,
+    values: MonteCarloValue | None,
+    cursor: int | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """``[N]`` values and task ids of a flat storage, computing values when asked to."""
+    """``[N]`` values and task ids of a flat storage, computing values when asked to.
+
+    ``cursor`` is a full ring buffer's last written row: computed values then follow time
+    order, oldest row (``cursor + 1``) first, not storage order.
+    """
     keys = data.keys(include_nested=True)
     if value_key in keys:
         value = data.get(value_key)
     elif values is not None:
-        value = values.compute(data)
+        value = _computed_values(data, values, cursor)
     else:
         raise KeyError(
             f"the storage has no {value_key!r} entry: add Monte Carlo values first "
@@ -50,6 +59,26 @@ def read_values(
         raise ValueError(f"{value_key!r} must hold one value per frame, got shape {tuple(value.shape)}.")
     task = data.get(task_key).reshape(-1).long() if task_key in keys else torch.zeros(len(data), dtype=torch.long)
     return value.reshape(-1), task
+
+
+def _computed_values(data: TensorDictBase, values: MonteCarloValue, cursor: int | None) -> torch.Tensor:
+    n = len(data)
+    needed = data.select(*values.in_keys, values.task_key, values.episode_key, values.step_key, strict=False)
+    if cursor is None or cursor == n - 1:
+        return values.compute(needed)
+    order = (torch.arange(n) + cursor + 1) % n  # oldest row first
+    out = torch.empty(n, dtype=torch.float32)
+    out[order] = values.compute(needed[order]).float()
+    return out
+
+
+def _value_token(storage, value_key: NestedKey) -> int | None:
+    """Where the storage's value entry lives in memory (``None`` without one)."""
+    content = getattr(storage, "_storage", None)
+    if not isinstance(content, TensorDictBase):
+        return None
+    value = content.get(value_key, None)
+    return None if value is None else value.untyped_storage().data_ptr()
 
 
 @dataclass
@@ -72,7 +101,7 @@ class ValueTripletSampler(IndexedSampler):
 
     ``sample`` returns a ``[B, 3]`` index (anchor, positive, negative) into the storage, so
     ``TensorDictReplayBuffer.sample()`` yields a ``[B, 3]`` TensorDict, with two entries
-    added per triplet: ``"g"`` (float64, the drawn value) and ``"sampled_task"`` (the tasks
+    added per triplet: ``"g"`` (float32, the drawn value) and ``"sampled_task"`` (the tasks
     ``i, j, k`` along the last dimension).
 
     The constraints are tested with ``g - v_thresh`` and ``g + v_thresh`` rounded to float32,
@@ -133,7 +162,7 @@ class ValueTripletSampler(IndexedSampler):
         draw_ahead: int = 1,
     ):
         super().__init__(draw_ahead=draw_ahead)
-        if not (isinstance(v_thresh, (int, float)) and 0.0 < float(v_thresh) < 1.0):
+        if not (isinstance(v_thresh, numbers.Real) and 0.0 < float(v_thresh) < 1.0):
             raise ValueError(f"v_thresh must lie in (0, 1) (g and the values lie in (0, 1]), got {v_thresh!r}.")
         for name, choice in (("positive_task", positive_task), ("negative_task", negative_task)):
             if choice not in _CHOICES:
@@ -178,8 +207,13 @@ class ValueTripletSampler(IndexedSampler):
         return f"task {t}"
 
     # -- index ----------------------------------------------------------------------------
+    def _cache_token(self, storage) -> Any:
+        # Replacing the value entry (OfflineDataset.add_values with another gamma) does not
+        # write through the buffer: the entry's memory tells.
+        return _value_token(storage, self.value_key)
+
     def _build(self, data: TensorDictBase, storage) -> _TripletIndex:
-        values, task = read_values(data, self.value_key, self.task_key, self.values)
+        values, task = read_values(data, self.value_key, self.task_key, self.values, self._ring_cursor(storage))
         num_tasks = int(task.max()) + 1
         if self.tasks is not None and self.tasks[-1] >= num_tasks:
             raise ValueError(f"tasks={self.tasks} but the storage holds task ids 0..{num_tasks - 1} only.")
