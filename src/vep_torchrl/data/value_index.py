@@ -33,6 +33,8 @@ from .segments import draw_from_segments
 
 __all__ = ["ValueIndex"]
 
+_SCAN = 16  # distinct values a crowded bin's queries compare against before a binary search
+
 def _float_bits(x: torch.Tensor) -> torch.Tensor:
     """int64 keys ordering like the non-negative float32 values ``x`` (negatives -> 0)."""
     return x.float().clamp_min(0.0).contiguous().view(torch.int32).long()
@@ -56,31 +58,25 @@ class _LinearBins:
 
 
 class _LogBins:
-    """Bins on the float32 bit pattern (piecewise-linear in log2): ``2**k`` bins per octave
-    from ``top * 2**-12`` up; bin 1 holds ``(0, top * 2**-12)`` and bin 0 ``x <= 0``."""
+    """Bins on the float32 bit pattern (piecewise-linear in log2) over ``[low, top]``, the
+    stored values' range, as fine as ``size`` allows; bin 0 holds queries ``x < low``."""
 
-    OCTAVES = 12
-
-    def __init__(self, top: float, size: int):
-        low = np.float32(top * 2.0**-self.OCTAVES)
-        self._base = int(low.view(np.int32))
+    def __init__(self, low: float, top: float, size: int):
+        self._base = int(np.float32(low).view(np.int32))
         span = int(np.float32(top).view(np.int32)) - self._base
-        per_octave = max(1, (size - 2) // (self.OCTAVES + 1))
-        self._shift = max(0, 23 - int(math.log2(per_octave)))
-        self.size = (span >> self._shift) + 3
-        edges = (self._base + (np.arange(self.size - 2, dtype=np.int64) << self._shift)).astype(np.int32)
-        lows = np.concatenate([[0.0, 0.0], edges.view(np.float32).astype(np.float64)])
+        self._shift = max(0, math.ceil(math.log2(max(span, 1) / max(size - 2, 1))))
+        self._offset = self._base - (1 << self._shift)  # folds the "+ 1" of bin 0 in
+        self.size = (span >> self._shift) + 2
+        edges = (self._base + (np.arange(self.size - 1, dtype=np.int64) << self._shift)).astype(np.int32)
+        lows = np.concatenate([[0.0], edges.view(np.float32).astype(np.float64)])
         highs = np.concatenate([lows[1:], [top]])
-        self.widths = np.clip(highs, 0, top) - np.clip(lows, 0, top)
-        self.widths /= top
+        self.widths = (np.clip(highs, 0, top) - np.clip(lows, 0, top)) / top
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
-        bits = x.view(np.int32)
-        b = (bits - self._base) >> self._shift
-        b += 2
-        np.minimum(np.maximum(b, 1, out=b), self.size - 1, out=b)
-        b *= bits > 0
-        return b.astype(np.int64)
+        b = x.view(np.int32).astype(np.int64)  # int64: negative x must not wrap around
+        b -= self._offset
+        b >>= self._shift
+        return np.minimum(np.maximum(b, 0, out=b), self.size - 1, out=b)
 
 
 class ValueIndex:
@@ -154,12 +150,12 @@ class ValueIndex:
         # Enough bins to separate distinct values, few enough to stay in a core's cache
         # (a table lookup per query is the whole cost), as far as max_table_size allows.
         budget = max(64, min(1 << math.ceil(math.log2(8 * busiest)), max_table_size // max(self.num_tasks, 1)))
-        top = float(self._dvalue.max()) if dtask.size else 1.0
+        low, top = (float(self._dvalue.min()), float(self._dvalue.max())) if dtask.size else (1.0, 1.0)
         # Two bin maps: linear suits values spread evenly, logarithmic (float32 bits) suits
         # sparse-reward values gamma**k, which crowd towards 0. Keep the one whose crowded
         # bins cover less of the query range.
         best = None
-        for bin_map in (_LinearBins(top, budget), _LogBins(top, budget)):
+        for bin_map in (_LinearBins(top, budget), _LogBins(low, top, budget)):
             code = dtask * bin_map.size + bin_map(self._dvalue)
             first = np.searchsorted(code, np.arange(self.num_tasks * bin_map.size + 1, dtype=np.int64))
             occupancy = first[1:] - first[:-1]
@@ -169,15 +165,19 @@ class ValueIndex:
                 best = (share, bin_map, first, occupancy)
         self.crowded_share, self._bin_map, first, occupancy = best
         # A bin with one distinct value answers "first >= x" with one comparison; an empty
-        # bin needs none (+inf); a crowded one (NaN) falls back to a binary search. Each
-        # bin is one int64 (first distinct index, float32 bits of the single value): one
-        # cache line per query.
-        single = np.full(occupancy.size, np.inf, dtype=np.float32)
+        # bin needs none (+inf). Each bin is one int64 (first distinct index, float32 bits of
+        # the single value): one cache line per query. A crowded bin stores -occupancy
+        # instead, a NaN pattern: its queries compare against up to _SCAN distinct values,
+        # and binary-search where even that is not enough.
+        high = np.full(occupancy.size, np.inf, dtype=np.float32).view(np.int32)
         one = occupancy == 1
-        single[one] = self._dvalue[first[:-1][one]]
-        single[occupancy > 1] = np.nan
-        self._crowded = bool((occupancy > 1).any())
-        self._bins_table = (first[:-1].astype(np.int64) & 0xFFFFFFFF) | (single.view(np.int32).astype(np.int64) << 32)
+        high[one] = self._dvalue[first[:-1][one]].view(np.int32)
+        crowded = occupancy > 1
+        high[crowded] = -occupancy[crowded]
+        self._crowded = bool(crowded.any())
+        self._scan = np.arange(min(int(occupancy.max(initial=0)), _SCAN))
+        self._dvalue_padded = np.concatenate([self._dvalue, np.full(_SCAN, np.inf, dtype=np.float32)])
+        self._bins_table = (first[:-1].astype(np.int64) & 0xFFFFFFFF) | (high.astype(np.int64) << 32)
 
     def first_at_least(self, task: np.ndarray, x: np.ndarray) -> np.ndarray:
         """Sorted position of the first frame of ``task`` with ``value >= x``.
@@ -193,10 +193,24 @@ class ValueIndex:
         if self._crowded:
             crowded = np.isnan(single)
             if crowded.any():
-                bits = np.broadcast_to(x, code.shape)[crowded].view(np.int32).astype(np.int64)
-                query = (np.broadcast_to(task, code.shape)[crowded] << 32) | np.maximum(bits, 0)
-                distinct[crowded] = np.searchsorted(self._dkeys, query)
+                distinct[crowded] = self._crowded_lookup(
+                    np.broadcast_to(task, code.shape)[crowded],
+                    np.broadcast_to(x, code.shape)[crowded],
+                    pair[..., 0::2][crowded].astype(np.int64),
+                    -pair[..., 1::2][crowded].astype(np.int64),
+                )
         return self._dstart.take(distinct)
+
+    def _crowded_lookup(self, task: np.ndarray, x: np.ndarray, first: np.ndarray, occupancy: np.ndarray) -> np.ndarray:
+        """First distinct index >= x for queries in bins holding several distinct values."""
+        scan = first[:, None] + self._scan
+        below = (self._dvalue_padded.take(scan) < x[:, None]) & (self._scan < occupancy[:, None])
+        distinct = first + below.sum(1)
+        deep = occupancy > self._scan.size
+        if deep.any():
+            bits = x[deep].view(np.int32).astype(np.int64)
+            distinct[deep] = np.searchsorted(self._dkeys, (task[deep] << 32) | np.maximum(bits, 0))
+        return distinct
 
     @classmethod
     def from_tensordict(

@@ -94,6 +94,7 @@ class _TripletIndex:
         self.identity_tasks = bool(np.array_equal(self.tasks, np.arange(self.tasks.size)))
         self.negative_row = np.array([[False], [False], [True]])
         self.ends = self.values._offsets[1:]  # ends[t]: one past task t's last position
+        self.last_pick = self.task_ranges - 1
 
 
 class ValueTripletSampler(IndexedSampler):
@@ -104,9 +105,9 @@ class ValueTripletSampler(IndexedSampler):
     added per triplet: ``"g"`` (float32, the drawn value) and ``"sampled_task"`` (the tasks
     ``i, j, k`` along the last dimension).
 
-    The constraints are tested with ``g - v_thresh`` and ``g + v_thresh`` rounded to float32,
-    the precision of the stored values: anchor and positive have
-    ``float32(g - v_thresh) <= v <= float32(g + v_thresh)``, the negative lies outside.
+    ``g`` is float32, the precision of the stored values, and the window edges
+    ``lo = g - v_thresh`` and ``hi = g + v_thresh`` are computed in float32: anchor and
+    positive have ``lo <= v <= hi``, the negative ``v < lo`` or ``v > hi``, bit for bit.
 
     Empty buckets: when, for the drawn tasks, some bucket is empty, ``g`` is redrawn (tasks
     kept). Redrawing until success makes ``g`` uniform over the *feasible set* of the task
@@ -306,7 +307,7 @@ class ValueTripletSampler(IndexedSampler):
     # buffer's torch generator.
     def _draw_tasks(self, ix: _TripletIndex, u: np.ndarray) -> np.ndarray:
         """Tasks ``[3, b]`` (anchor, positive, negative) from uniforms ``[3, b]``."""
-        picks = np.minimum((u * ix.task_ranges).astype(np.int64), ix.task_ranges - 1)
+        picks = np.minimum((u * ix.task_ranges).astype(np.int64), ix.last_pick)
         num = ix.tasks.size
         for row, choice in ((1, self.positive_task), (2, self.negative_task)):
             if choice == "same":
@@ -344,11 +345,14 @@ class ValueTripletSampler(IndexedSampler):
         if ix.feasible is None:
             return (1.0 - u).astype(np.float32)
         n = ix.num_tasks
-        return ix.feasible.sample((tasks[0] * n + tasks[1]) * n + tasks[2], u).astype(np.float32)
+        g = ix.feasible.sample((tasks[0] * n + tasks[1]) * n + tasks[2], u).astype(np.float32)
+        return np.maximum(g, np.finfo(np.float32).tiny)  # a set reaching 0 must still give g > 0
 
     def _draw(self, ix: _TripletIndex, batch_size: int, generator) -> tuple[torch.Tensor, dict]:
         u = torch.rand(7, batch_size, dtype=torch.float64, generator=generator).numpy()
-        g = (1.0 - u[0]).astype(np.float32)  # U(0, 1]: float32, the precision of the values
+        # U(0, 1] in float32, the values' precision; 1 - u is taken in float64 so that it
+        # never rounds to 0
+        g = (1.0 - u[0]).astype(np.float32)
         tasks = self._draw_tasks(ix, u[1:4])
         index, found = self._triplets(ix, g, tasks, u[4:])
         if not found.all():
