@@ -213,7 +213,7 @@ def test_g_is_uniform_over_the_feasible_set_when_buckets_can_be_empty():
     vmin, vmax = float(values[values > 0].min()), float(values.max())
     feasible = [[vmin - 0.05, vmax - 0.05], [vmin + 0.05, vmax + 0.05]]
     storage = TensorStorage(td)
-    s = seeded(ValueTripletSampler(0.05), 5)
+    s = seeded(ValueTripletSampler(0.05, draw_ahead=1), 5)  # redraws counted per served batch
     index, info = draw(s, storage, batches=3)
     check_value_triplets(index, info, values, td["task"].numpy(), 0.05)
     n = info["g"].size

@@ -47,7 +47,8 @@ class IndexedSampler(Sampler):
             the moment the generator is consumed changes. Served batches are discarded when
             the storage is written, the batch size changes, or the generator's state is not
             the one the sampler left (it was reseeded or drawn from elsewhere), so reseeding
-            still reproduces. Pays off with a dedicated generator (the buffer's).
+            still reproduces. Used only with a generator of the sampler's own (the buffer's
+            ``generator=``); with the global one every call draws one batch.
     """
 
     requires_shared_state = False
@@ -60,6 +61,7 @@ class IndexedSampler(Sampler):
         self._pool: dict[str, Any] | None = None
         self._lock = threading.Lock()
         self._pool_lock = threading.Lock()
+        # batches and samples served; redraws happen when samples are drawn, possibly ahead
         self.stats: dict[str, int] = {"batches": 0, "samples": 0, "redraws": 0}
 
     # -- for subclasses ---------------------------------------------------------------
@@ -78,7 +80,9 @@ class IndexedSampler(Sampler):
         if batch_size <= 0:
             raise ValueError(f"batch_size must be positive, got {batch_size}.")
         index = self.index_for(storage)
-        if self.draw_ahead == 1:
+        if self.draw_ahead == 1 or self._rng is None:
+            # without a generator of its own the global one is shared with everything else,
+            # so drawn-ahead batches would be discarded at every call
             out, info = self._draw(index, batch_size, self._rng)
         else:
             with self._pool_lock:  # prefetching threads must not serve one batch twice

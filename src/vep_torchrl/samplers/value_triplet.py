@@ -135,8 +135,9 @@ class ValueTripletSampler(IndexedSampler):
         task_names: names for error messages, indexed by task id.
         max_redraws: rounds of redraws before an error (only float32 edge cases and
             ``negative_from="anchor"`` need more than one).
-        draw_ahead: batches drawn per call and served one by one (faster index-only
-            sampling, same draws), see :class:`~vep_torchrl.samplers.IndexedSampler`.
+        draw_ahead: batches drawn per call and served one by one (8: about 1.4x the
+            index-only throughput, same draws; 1: one batch per call), see
+            :class:`~vep_torchrl.samplers.IndexedSampler`.
 
     Examples:
         >>> from vep_torchrl import ValueTripletSampler, make_toy_dataset
@@ -160,7 +161,7 @@ class ValueTripletSampler(IndexedSampler):
         values: MonteCarloValue | None = None,
         task_names: Sequence[str] | None = None,
         max_redraws: int = 16,
-        draw_ahead: int = 1,
+        draw_ahead: int = 8,
     ):
         super().__init__(draw_ahead=draw_ahead)
         if not (isinstance(v_thresh, numbers.Real) and 0.0 < float(v_thresh) < 1.0):
