@@ -6,7 +6,7 @@ and "episode" (whole-episode discounted returns normalised per task: millions of
 values). Three samplers draw the same triplets (paper Algorithm 1) in this process, with
 their calls interleaved so machine noise hits all alike:
 
-- ours: ``ValueTripletSampler.sample``, by default and with ``draw_ahead=8``;
+- ours: ``ValueTripletSampler.sample``, with ``draw_ahead=8`` (the default) and ``1``;
 - bisect: a per-sample Python sampler of the kind the authors wrote (sorted value lists
   per task, ``bisect`` and ``random`` for every triplet);
 - searchsorted: a plain vectorised torch version (``torch.searchsorted`` over all frames).
@@ -134,9 +134,9 @@ def interleaved_rates(samplers: dict, batch_size: int, calls: int, rounds: int) 
 def index_only(args, layout: str) -> dict:
     value, task = make_values(args.frames, args.tasks, layout, args.seed)
     storage = TensorStorage(TensorDict({"mc_value": value, "task": task}, [value.numel()]))
-    ours = ValueTripletSampler(v_thresh=args.v_thresh)
+    ours = ValueTripletSampler(v_thresh=args.v_thresh, draw_ahead=1)
     ours._rng = torch.Generator().manual_seed(args.seed)
-    ahead = ValueTripletSampler(v_thresh=args.v_thresh, draw_ahead=8)
+    ahead = ValueTripletSampler(v_thresh=args.v_thresh, draw_ahead=8)  # the default
     ahead._rng = torch.Generator().manual_seed(args.seed)
     t0 = time.perf_counter()
     ix = ours.index_for(storage)
@@ -145,7 +145,7 @@ def index_only(args, layout: str) -> dict:
     plain = SearchsortedSampler(value, task, args.v_thresh, args.seed)
     rates = interleaved_rates(
         {
-            "ours": (lambda b: ours.sample(storage, b), 1.0),
+            "ours_draw_ahead_1": (lambda b: ours.sample(storage, b), 1.0),
             "ours_draw_ahead_8": (lambda b: ahead.sample(storage, b), 1.0),
             "bisect": (bis.sample, 0.05),  # ~20x slower: fewer calls for a similar wall time
             "searchsorted": (plain.sample, 0.3),
@@ -160,10 +160,10 @@ def index_only(args, layout: str) -> dict:
         "distinct_values": int(ix.values.num_distinct.sum()),
         "index_build_s": build_s,
         "triplets_per_s": rates,
-        "ratio_vs_bisect": rates["ours"] / rates["bisect"],
-        "ratio_vs_bisect_draw_ahead_8": rates["ours_draw_ahead_8"] / rates["bisect"],
-        "ratio_vs_searchsorted": rates["ours"] / rates["searchsorted"],
-        "redraw_share": ours.stats["redraws"] / max(ours.stats["samples"], 1),
+        "ratio_vs_bisect": rates["ours_draw_ahead_8"] / rates["bisect"],
+        "ratio_vs_bisect_draw_ahead_1": rates["ours_draw_ahead_1"] / rates["bisect"],
+        "ratio_vs_searchsorted": rates["ours_draw_ahead_8"] / rates["searchsorted"],
+        "redraw_share": ours.stats["redraws"] / max(ours.stats["samples"], 1),  # draw_ahead=1: per served triplet
     }
 
 
@@ -180,7 +180,7 @@ def full_sample(args) -> dict:
         ds.add_values(gamma=0.95, reset_on_reward=True)
         out = {"frames": n, "frame_shape": [1, 84, 84], "batch_size": args.batch_size}
         for prefetch in (None, 4):
-            sampler = ValueTripletSampler(v_thresh=args.v_thresh)
+            sampler = ValueTripletSampler(v_thresh=args.v_thresh, draw_ahead=1)  # its share per batch
             rb = ds.as_replay_buffer(sampler, batch_size=args.batch_size, generator=torch.Generator().manual_seed(0), prefetch=prefetch)
             rb.sample()  # builds the index, warms the page cache
             for _ in range(5):
@@ -224,16 +224,18 @@ def main() -> None:
         "full_sample": full_sample(args),
     }
     print(f"\nindex-only, B={args.batch_size}, {args.tasks} tasks x {args.frames:,} frames, v_thresh={args.v_thresh}")
+    print("M/s = million triplets per second; ours = draw_ahead 8 (the default), ahead1 = draw_ahead 1")
     print(
-        f"{'layout':8} {'distinct':>10} {'ours M/s':>9} {'ahead8 M/s':>11} {'bisect M/s':>11} {'ss M/s':>8} "
-        f"{'x bisect':>9} {'ahead8 x':>9} {'x ss':>6} {'redraws':>8}"
+        f"{'layout':8} {'distinct':>10} {'ours M/s':>9} {'ahead1 M/s':>11} {'bisect M/s':>11} {'ss M/s':>8} "
+        f"{'x bisect':>9} {'ahead1 x':>9} {'x ss':>6} {'redraws':>8}"
     )
     for r in results["index_only"]:
         rate = r["triplets_per_s"]
         print(
-            f"{r['layout']:8} {r['distinct_values']:>10,} {rate['ours'] / 1e6:9.2f} {rate['ours_draw_ahead_8'] / 1e6:11.2f} "
-            f"{rate['bisect'] / 1e6:11.3f} {rate['searchsorted'] / 1e6:8.2f} {r['ratio_vs_bisect']:9.1f} "
-            f"{r['ratio_vs_bisect_draw_ahead_8']:9.1f} {r['ratio_vs_searchsorted']:6.1f} {r['redraw_share']:8.2%}"
+            f"{r['layout']:8} {r['distinct_values']:>10,} {rate['ours_draw_ahead_8'] / 1e6:9.2f} "
+            f"{rate['ours_draw_ahead_1'] / 1e6:11.2f} {rate['bisect'] / 1e6:11.3f} {rate['searchsorted'] / 1e6:8.2f} "
+            f"{r['ratio_vs_bisect']:9.1f} {r['ratio_vs_bisect_draw_ahead_1']:9.1f} {r['ratio_vs_searchsorted']:6.1f} "
+            f"{r['redraw_share']:8.2%}"
         )
     full = results["full_sample"]
     print(f"\nrb.sample() from memmap, {full['frames']:,} frames of 1x84x84, B={args.batch_size} triplets")
