@@ -31,6 +31,7 @@ lint: $(BIN)/.installed
 
 bench: $(BIN)/.installed
 	$(BIN)/python benchmarks/bench_values.py
+	$(BIN)/python benchmarks/bench_sampler.py --json benchmarks/results_bench_sampler.json
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache
