@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -118,6 +119,22 @@ def _cmd_import(args) -> int:
     return 0
 
 
+def _cmd_pretrain(args) -> int:
+    from .pretrain import METHODS, PretrainConfig, Pretrainer
+
+    if args.list:
+        for name, method in sorted(METHODS.items()):
+            print(f"{name:<14} {method.description}")
+            print(f"{'':<14} sampler {method.sampler.__name__}({method.sampler_kwargs}), loss {method.loss.__name__}({method.loss_kwargs})")
+        return 0
+    config = PretrainConfig.load(args.config, args.overrides)
+    summary = Pretrainer(config, resume=args.resume).run()
+    if os.environ.get("RANK", "0") == "0":
+        final = summary["final"].get("loss", float("nan"))
+        print(f"{summary['steps']} steps, final loss {final:.4f}; encoder in {summary['encoder']}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="vep", description="Value Explicit Pretraining for TorchRL.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -158,6 +175,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pixels-key", help="torchrl: the image key (default pixels or observation)")
     p.add_argument("--keep-padding", action="store_true", help="keep Dopamine's black padding frames")
     p.set_defaults(func=_cmd_import)
+
+    p = sub.add_parser(
+        "pretrain",
+        help="pretrain an encoder (vep, vep_temporal, tcn, vip, som, vr)",
+        description="Pretrain an encoder. Settings come from --config (YAML) and key=value overrides, "
+        "e.g. `vep pretrain dataset=data/toy method=vep steps=500 sampler.v_thresh=0.05`. "
+        "Runs unchanged under torchrun.",
+    )
+    p.add_argument("overrides", nargs="*", help="key=value settings (dotted keys reach sections)")
+    p.add_argument("--config", help="a YAML file of settings (overrides win)")
+    p.add_argument("--resume", action="store_true", help="continue the run in run_dir from its newest checkpoint")
+    p.add_argument("--list", action="store_true", help="list the methods and their defaults")
+    p.set_defaults(func=_cmd_pretrain)
     return parser
 
 
@@ -165,7 +195,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (FileNotFoundError, FileExistsError, ValueError, KeyError) as e:
+    except (FileNotFoundError, FileExistsError, ValueError, KeyError, TypeError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
 

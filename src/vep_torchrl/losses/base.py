@@ -1,0 +1,44 @@
+"""The common base of the pretraining losses: TorchRL ``LossModule`` s over sampled frames."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.objectives import LossModule
+
+from ..data.schema import PIXELS
+from ..models.encoders import ImageEncoder
+
+__all__ = ["EmbeddingLoss"]
+
+
+class EmbeddingLoss(LossModule):
+    """Embeds a sampled batch with one encoder call; subclasses turn embeddings into losses.
+
+    The batch comes from a sampler: ``[B, K]`` frames (``K = 3`` for triplets, 4 for VIP)
+    or ``[B, S, 3]``. ``forward`` returns a TensorDict whose ``loss_*`` entries sum to the
+    objective, plus detached diagnostics.
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        pixels: NestedKey = PIXELS
+
+    def __init__(self, encoder: ImageEncoder):
+        super().__init__()
+        self.encoder = encoder
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    def embed(self, batch: TensorDictBase, tuple_size: int | None = None) -> torch.Tensor:
+        """``[*batch, D]`` embeddings; checks that the last batch dimension is ``tuple_size``."""
+        if tuple_size is not None and (batch.batch_dims < 2 or batch.batch_size[-1] != tuple_size):
+            raise ValueError(
+                f"{type(self).__name__} needs batches of {tuple_size}-tuples ([B, {tuple_size}] from its "
+                f"sampler), got batch size {tuple(batch.batch_size)}."
+            )
+        return self.encoder(batch.get(self.tensor_keys.pixels))

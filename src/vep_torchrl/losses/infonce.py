@@ -1,0 +1,42 @@
+"""InfoNCE, paper Eq. 2 (Oord et al. 2018), with cosine similarity and in-batch negatives."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict, TensorDictBase
+
+from .base import EmbeddingLoss
+
+__all__ = ["InfoNCELoss"]
+
+
+class InfoNCELoss(EmbeddingLoss):
+    """``-log( S(a_i, p_i) / sum_c S(a_i, c) )`` with ``S = exp(cos / temperature)`` (Eq. 2).
+
+    The candidates ``c`` of anchor ``i`` are its positive, its own negative and, with
+    ``in_batch=True`` (default), every other triplet's positive and negative: many
+    negatives per anchor, the point of InfoNCE over Eq. 1. Returns ``loss_infonce`` and the
+    share of anchors whose positive is their most similar candidate.
+    """
+
+    def __init__(self, encoder, *, temperature: float = 0.1, in_batch: bool = True):
+        super().__init__(encoder)
+        if temperature <= 0:
+            raise ValueError(f"temperature must be > 0, got {temperature}.")
+        self.temperature = float(temperature)
+        self.in_batch = bool(in_batch)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        z = F.normalize(self.embed(tensordict, 3), dim=-1)
+        anchor, positive, negative = (t.reshape(-1, z.shape[-1]) for t in z.unbind(-2))
+        if self.in_batch:
+            candidates = torch.cat([positive, negative])  # [2B, D]: positive i sits at column i
+            logits = anchor @ candidates.T / self.temperature
+            target = torch.arange(anchor.shape[0], device=z.device)
+        else:
+            logits = torch.stack([(anchor * positive).sum(-1), (anchor * negative).sum(-1)], -1) / self.temperature
+            target = torch.zeros(anchor.shape[0], dtype=torch.long, device=z.device)
+        loss = F.cross_entropy(logits, target)
+        accuracy = (logits.argmax(-1) == target).float().mean()
+        return TensorDict({"loss_infonce": loss, "accuracy": accuracy.detach()}, batch_size=[])

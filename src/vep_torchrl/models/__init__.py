@@ -1,0 +1,16 @@
+"""Encoders and their checkpoints."""
+
+from .checkpoint import load_encoder, read_checkpoint_config, save_encoder
+from .encoders import ENCODERS, ConvEncoder, DMCVBEncoder, ImageEncoder, TEncoder, register_encoder
+
+__all__ = [
+    "ENCODERS",
+    "ConvEncoder",
+    "DMCVBEncoder",
+    "ImageEncoder",
+    "TEncoder",
+    "load_encoder",
+    "read_checkpoint_config",
+    "register_encoder",
+    "save_encoder",
+]

@@ -1,0 +1,116 @@
+"""Encoder checkpoints: ``encoder.safetensors`` + ``config.json`` in one folder (DESIGN.md section 6).
+
+Loading rebuilds the encoder from its registered class name and keyword arguments and
+reads the weights with safetensors: no pickle, so a checkpoint can never run code.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from ..data.schema import package_versions
+from .encoders import ENCODERS, ImageEncoder
+
+__all__ = ["CHECKPOINT_FORMAT", "load_encoder", "read_checkpoint_config", "save_encoder"]
+
+CHECKPOINT_FORMAT = 1
+WEIGHTS_FILE = "encoder.safetensors"
+CONFIG_FILE = "config.json"
+
+
+def save_encoder(encoder: ImageEncoder, path: str | os.PathLike, **extra: Any) -> Path:
+    """Write ``encoder`` to the folder ``path`` (replaced atomically).
+
+    ``extra`` entries (method, training config, dataset fingerprint, step, ...) are
+    recorded in ``config.json`` beside the class, its arguments, the input shape and the
+    package versions.
+    """
+    if type(encoder).__name__ not in ENCODERS:
+        raise TypeError(
+            f"{type(encoder).__name__} is not a registered encoder: decorate it with "
+            "vep_torchrl.models.register_encoder so that checkpoints can rebuild it."
+        )
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    config = {
+        "format_version": CHECKPOINT_FORMAT,
+        "class": type(encoder).__name__,
+        "kwargs": encoder.config(),
+        "input_shape": list(encoder.input_shape),
+        "embed_dim": encoder.embed_dim,
+        "versions": package_versions(),
+        **extra,
+    }
+    tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}."))
+    try:
+        state = {k: v.detach().cpu().contiguous() for k, v in encoder.state_dict().items()}
+        save_file(state, str(tmp / WEIGHTS_FILE))
+        (tmp / CONFIG_FILE).write_text(json.dumps(config, indent=2, default=str))
+        if path.exists():
+            old = path.with_name(f".{path.name}.old")
+            shutil.rmtree(old, ignore_errors=True)
+            path.rename(old)
+            tmp.rename(path)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            tmp.rename(path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return path
+
+
+def read_checkpoint_config(path: str | os.PathLike) -> dict[str, Any]:
+    """The ``config.json`` of a checkpoint folder, with clear errors for broken ones."""
+    path = Path(path)
+    file = path / CONFIG_FILE
+    if not file.is_file() or not (path / WEIGHTS_FILE).is_file():
+        raise FileNotFoundError(
+            f"{path} is not an encoder checkpoint: it needs {CONFIG_FILE} and {WEIGHTS_FILE} "
+            "(written by save_encoder or vep pretrain)."
+        )
+    try:
+        config = json.loads(file.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{file} is corrupted ({err}); re-export the checkpoint.") from err
+    for key in ("class", "kwargs"):
+        if key not in config:
+            raise ValueError(f"{file} has no {key!r} entry; it was not written by save_encoder.")
+    return config
+
+
+def load_encoder(
+    path: str | os.PathLike, *, expected_class: str | type | None = None, map_location: str = "cpu"
+) -> ImageEncoder:
+    """Rebuild the encoder saved in ``path`` (weights loaded strictly, eval mode not set)."""
+    config = read_checkpoint_config(path)
+    name = config["class"]
+    if expected_class is not None:
+        expected = expected_class if isinstance(expected_class, str) else expected_class.__name__
+        if name != expected:
+            raise ValueError(f"{path} holds a {name}, not a {expected}.")
+    if name not in ENCODERS:
+        raise ValueError(
+            f"{path} holds a {name}, which is not a registered encoder (known: {sorted(ENCODERS)}); "
+            "import the module that registers it first."
+        )
+    encoder = ENCODERS[name](**config["kwargs"])
+    try:
+        state = load_file(str(Path(path) / WEIGHTS_FILE), device=map_location)
+    except (SafetensorError, OSError) as err:
+        raise ValueError(f"{Path(path) / WEIGHTS_FILE} is corrupted ({err}); re-export the checkpoint.") from err
+    missing, unexpected = encoder.load_state_dict(state, strict=False)
+    if missing or unexpected:
+        raise ValueError(
+            f"{path}: the weights do not fit a {name}({config['kwargs']}): missing {missing[:5]}, "
+            f"unexpected {unexpected[:5]}."
+        )
+    return encoder.to(map_location)

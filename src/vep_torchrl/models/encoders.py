@@ -1,0 +1,149 @@
+"""Image encoders: uint8 frames in, embeddings out (DESIGN.md section 6).
+
+Every encoder scales pixels inside ``forward``, in one place, so that pretraining and RL
+can never disagree about it (the authors' RL model forgot the 1/255 their pretraining
+used). Inputs are ``[..., C, H, W]`` uint8 with any leading batch dimensions.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import nn
+
+__all__ = ["ENCODERS", "ConvEncoder", "DMCVBEncoder", "ImageEncoder", "TEncoder", "register_encoder"]
+
+
+class ImageEncoder(nn.Module):
+    """Base class: checks and scales uint8 images, flattens leading dimensions.
+
+    Subclasses build ``self.net`` (a module mapping ``[N, C, H, W]`` float images in
+    ``[0, 1]`` to ``[N, embed_dim]``) and list their constructor arguments in
+    :meth:`config`, which checkpoints record.
+    """
+
+    net: nn.Module
+
+    def __init__(self, in_channels: int, image_size: int, embed_dim: int):
+        super().__init__()
+        if in_channels < 1 or image_size < 1 or embed_dim < 1:
+            raise ValueError(
+                f"in_channels, image_size and embed_dim must be positive, got {in_channels}, {image_size}, {embed_dim}."
+            )
+        self.in_channels = int(in_channels)
+        self.image_size = int(image_size)
+        self.embed_dim = int(embed_dim)
+
+    @property
+    def input_shape(self) -> tuple[int, int, int]:
+        return (self.in_channels, self.image_size, self.image_size)
+
+    def config(self) -> dict[str, Any]:
+        return {"in_channels": self.in_channels, "image_size": self.image_size, "embed_dim": self.embed_dim}
+
+    def _flat_size(self, features: nn.Module) -> int:
+        with torch.no_grad():
+            return int(features(torch.zeros(1, *self.input_shape)).numel())
+
+    def forward(self, pixels: torch.Tensor) -> torch.Tensor:
+        if pixels.dtype != torch.uint8:
+            raise TypeError(
+                f"{type(self).__name__} takes uint8 images (it scales them itself), got {pixels.dtype}; "
+                "pass the frames as stored, not divided by 255."
+            )
+        if pixels.dim() < 3 or tuple(pixels.shape[-3:]) != self.input_shape:
+            raise ValueError(
+                f"{type(self).__name__} expects images of shape [..., {self.in_channels}, {self.image_size}, "
+                f"{self.image_size}] (C, H, W), got {tuple(pixels.shape)}. Build it with "
+                "in_channels/image_size matching the dataset's frame_shape."
+            )
+        lead = pixels.shape[:-3]
+        x = pixels.reshape(-1, *self.input_shape).float().div_(255.0)
+        return self.net(x).reshape(*lead, self.embed_dim)
+
+
+class ConvEncoder(ImageEncoder):
+    """The Nature-CNN (Mnih et al. 2015) widths for 84x84 frames (Atari, navigation).
+
+    Conv 8x8/4 (32), conv 4x4/2 (64), conv 3x3/1 (64), each with ReLU, then a linear layer
+    to ``embed_dim`` (64 by default, DESIGN.md section 6). Any channel count.
+    """
+
+    def __init__(self, in_channels: int = 1, image_size: int = 84, embed_dim: int = 64):
+        super().__init__(in_channels, image_size, embed_dim)
+        features = nn.Sequential(
+            nn.Conv2d(in_channels, 32, 8, stride=4),
+            nn.ReLU(),
+            nn.Conv2d(32, 64, 4, stride=2),
+            nn.ReLU(),
+            nn.Conv2d(64, 64, 3, stride=1),
+            nn.ReLU(),
+            nn.Flatten(),
+        )
+        self.net = nn.Sequential(features, nn.Linear(self._flat_size(features), embed_dim))
+
+
+class DMCVBEncoder(ImageEncoder):
+    """A conv encoder for 64x64 multi-camera frames (the ant maze: 3 cameras x RGB = 9 channels).
+
+    Four 4x4 stride-2 convolutions (32, 64, 128, 256 channels) with ReLU, then a linear
+    layer to ``embed_dim`` (the paper's ant-maze policy takes a 64-d embedding).
+    """
+
+    def __init__(self, in_channels: int = 9, image_size: int = 64, embed_dim: int = 64):
+        super().__init__(in_channels, image_size, embed_dim)
+        layers: list[nn.Module] = []
+        width = in_channels
+        for out in (32, 64, 128, 256):
+            layers += [nn.Conv2d(width, out, 4, stride=2), nn.ReLU()]
+            width = out
+        features = nn.Sequential(*layers, nn.Flatten())
+        self.net = nn.Sequential(features, nn.Linear(self._flat_size(features), embed_dim))
+
+
+class TEncoder(ImageEncoder):
+    """The VEP authors' 512-d encoder layout (``prtr4gym:models/atari_vae.py``, ``TEncoder``).
+
+    ZeroPad(2,2,2,2), conv 8x8/4 (32), ReLU, ZeroPad(1,2,1,2), conv 4x4/2 (64), ReLU,
+    conv 11x11 (1024), ReLU, conv 1x1 (``embed_dim``, 512 there), flattened. For 84x84
+    frames the last feature map is 1x1.
+    """
+
+    def __init__(self, in_channels: int = 1, image_size: int = 84, embed_dim: int = 512):
+        super().__init__(in_channels, image_size, embed_dim)
+        features = nn.Sequential(
+            nn.ZeroPad2d((2, 2, 2, 2)),
+            nn.Conv2d(in_channels, 32, 8, stride=4),
+            nn.ReLU(),
+            nn.ZeroPad2d((1, 2, 1, 2)),
+            nn.Conv2d(32, 64, 4, stride=2),
+            nn.ReLU(),
+            nn.Conv2d(64, 1024, 11),
+            nn.ReLU(),
+            nn.Conv2d(1024, embed_dim, 1),
+            nn.Flatten(),
+        )
+        flat = self._flat_size(features)
+        if flat != embed_dim:
+            raise ValueError(
+                f"TEncoder's layout ends in a 1x1 map for 84x84 frames; image_size={image_size} gives "
+                f"{flat // embed_dim} positions. Use image_size=84 or ConvEncoder."
+            )
+        self.net = features
+
+
+#: encoder classes by name, for checkpoints (loading never unpickles code)
+ENCODERS: dict[str, type[ImageEncoder]] = {}
+
+
+def register_encoder(cls: type[ImageEncoder]) -> type[ImageEncoder]:
+    """Make an :class:`ImageEncoder` subclass loadable from checkpoints (usable as a decorator)."""
+    if not (isinstance(cls, type) and issubclass(cls, ImageEncoder)):
+        raise TypeError(f"register_encoder takes an ImageEncoder subclass, got {cls!r}.")
+    ENCODERS[cls.__name__] = cls
+    return cls
+
+
+for _cls in (ConvEncoder, DMCVBEncoder, TEncoder):
+    register_encoder(_cls)

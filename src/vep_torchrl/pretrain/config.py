@@ -1,0 +1,89 @@
+"""The pretraining configuration: a YAML file plus ``key=value`` overrides, every field explicit."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+__all__ = ["PretrainConfig"]
+
+
+@dataclass
+class PretrainConfig:
+    """Everything a pretraining run depends on; saved beside its outputs.
+
+    ``sampler`` and ``loss`` override the method's defaults (``vep_torchrl.pretrain.METHODS``);
+    ``encoder`` names a registered encoder class and its arguments (``in_channels`` and
+    ``image_size`` come from the dataset).
+    """
+
+    dataset: str = ""
+    method: str = "vep"
+    run_dir: str = "runs/pretrain"
+    steps: int = 1000
+    batch_size: int = 32
+    seed: int = 0
+    encoder: dict[str, Any] = field(default_factory=lambda: {"class": "ConvEncoder", "embed_dim": 64})
+    sampler: dict[str, Any] = field(default_factory=dict)
+    loss: dict[str, Any] = field(default_factory=dict)
+    # the authors' optimiser (REFERENCE.md section 1)
+    optimizer: dict[str, Any] = field(default_factory=lambda: {"name": "adam", "lr": 1e-4, "betas": [0.5, 0.999], "weight_decay": 0.0})
+    checkpoint_every: int = 500
+    keep_checkpoints: int = 2
+    log_every: int = 10
+    logger: str = "csv"
+    prefetch: int = 0
+    threads: int | None = None
+
+    @classmethod
+    def load(cls, path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> PretrainConfig:
+        """From a YAML file (optional) and ``key=value`` overrides (``sampler.v_thresh=0.05``)."""
+        data: dict[str, Any] = {}
+        if path is not None:
+            text = Path(path).read_text()
+            loaded = yaml.safe_load(text) or {}
+            if not isinstance(loaded, dict):
+                raise ValueError(f"{path} must hold a mapping of config keys, got {type(loaded).__name__}.")
+            data.update(loaded)
+        for item in overrides:
+            key, sep, raw = item.partition("=")
+            if not sep or not key:
+                raise ValueError(f"override {item!r} is not of the form key=value (e.g. steps=200, sampler.v_thresh=0.05).")
+            target = data
+            *parents, leaf = key.split(".")
+            for part in parents:
+                target = target.setdefault(part, {})
+                if not isinstance(target, dict):
+                    raise ValueError(f"override {item!r}: {part!r} is not a section.")
+            target[leaf] = yaml.safe_load(raw)
+        return cls.from_dict(data)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> PretrainConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"unknown config key(s) {unknown}; known keys: {sorted(known)}.")
+        config = cls(**data)
+        config.validate()
+        return config
+
+    def validate(self) -> None:
+        for name in ("steps", "batch_size", "checkpoint_every", "log_every", "keep_checkpoints"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}.")
+        if not isinstance(self.prefetch, int) or self.prefetch < 0:
+            raise ValueError(f"prefetch must be an integer >= 0, got {self.prefetch!r}.")
+        if self.logger not in ("csv", "tensorboard", "none"):
+            raise ValueError(f"logger must be 'csv', 'tensorboard' or 'none', got {self.logger!r}.")
+        for name in ("encoder", "sampler", "loss", "optimizer"):
+            if not isinstance(getattr(self, name), dict):
+                raise ValueError(f"{name} must be a mapping, got {getattr(self, name)!r}.")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)

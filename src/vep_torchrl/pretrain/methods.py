@@ -1,0 +1,91 @@
+"""Pretraining methods: a sampler, a loss and their defaults, registered by name.
+
+``vep`` (paper Sec. IV), ``vep_temporal`` (the authors' code), ``tcn``, ``vip``, ``som`` and
+``vr`` (value regression). Add one with :func:`register_method`; every default can be
+overridden from a config (``sampler:`` and ``loss:`` sections) and is recorded in the
+checkpoint.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from torchrl.data import RandomSampler
+from torchrl.data.replay_buffers import Sampler
+from torchrl.objectives import LossModule
+
+from ..losses import ContrastiveLoss, TripletLoss, ValueRegressionLoss, VIPLoss
+from ..models.encoders import ImageEncoder
+from ..samplers import (
+    OccupancySampler,
+    TemporalValueSampler,
+    TimeContrastiveSampler,
+    ValueTripletSampler,
+    VIPSampler,
+)
+
+__all__ = ["METHODS", "Method", "get_method", "register_method"]
+
+
+@dataclass(frozen=True)
+class Method:
+    """How to pretrain: ``sampler(**sampler_kwargs)`` feeds ``loss(encoder, **loss_kwargs)``.
+
+    Attributes:
+        name: the registry key (``method:`` in configs, ``--method`` on the command line).
+        sampler: a callable building the replay-buffer sampler from keyword arguments.
+        loss: a callable ``(encoder, **kwargs) -> LossModule``.
+        sampler_kwargs, loss_kwargs: the defaults.
+        needs_values: whether the dataset must hold Monte Carlo values.
+        description: one line for ``vep pretrain --list``.
+    """
+
+    name: str
+    sampler: Callable[..., Sampler]
+    loss: Callable[..., LossModule]
+    sampler_kwargs: dict[str, Any] = field(default_factory=dict)
+    loss_kwargs: dict[str, Any] = field(default_factory=dict)
+    needs_values: bool = False
+    description: str = ""
+
+    def make_sampler(self, **overrides: Any) -> Sampler:
+        return self.sampler(**{**self.sampler_kwargs, **overrides})
+
+    def make_loss(self, encoder: ImageEncoder, **overrides: Any) -> LossModule:
+        return self.loss(encoder, **{**self.loss_kwargs, **overrides})
+
+
+METHODS: dict[str, Method] = {}
+
+
+def register_method(method: Method, *, replace: bool = False) -> Method:
+    """Add ``method`` to the registry (``replace=True`` to redefine an existing name)."""
+    if method.name in METHODS and not replace:
+        raise ValueError(f"a method named {method.name!r} exists already; pass replace=True to redefine it.")
+    METHODS[method.name] = method
+    return method
+
+
+def get_method(name: str) -> Method:
+    if name not in METHODS:
+        raise KeyError(f"unknown method {name!r}; known: {', '.join(sorted(METHODS))} (add one with register_method).")
+    return METHODS[name]
+
+
+for _method in (
+    # v_thresh 0.1: the authors' Oct 2023 runs, inside the paper's ablation range 0.03-0.15
+    Method("vep", ValueTripletSampler, TripletLoss, {"v_thresh": 0.1}, {"margin": 1.0}, True,
+           "value-matched triplets across tasks + triplet loss (paper Sec. IV, Eq. 1)"),
+    Method("vep_temporal", TemporalValueSampler, ContrastiveLoss, {"v_thresh": 0.1, "max_len": 1}, {}, True,
+           "the authors' code: temporal value-matched tuples + margin pair loss"),
+    Method("tcn", TimeContrastiveSampler, TripletLoss, {"d_thresh": 2}, {"margin": 1.0}, False,
+           "time-contrastive triplets (positive within d_thresh steps) + triplet loss"),
+    Method("vip", VIPSampler, VIPLoss, {}, {}, False, "VIP's (start, goal, t, t+1) tuples + VIP objective"),
+    Method("som", OccupancySampler, TripletLoss, {"gamma": 0.9}, {"margin": 1.0}, False,
+           "state-occupancy triplets (truncated geometric positive) + triplet loss"),
+    Method("vr", RandomSampler, ValueRegressionLoss, {}, {}, True,
+           "value regression: encoder + linear head on mc_value (head dropped)"),
+):
+    register_method(_method)

@@ -1,0 +1,260 @@
+"""The pretraining engine: sample, encode, loss, update, log, checkpoint, resume, DDP.
+
+Checkpoints are folders ``RUN/checkpoints/step_XXXXXXXX/`` holding the encoder
+(``encoder.safetensors`` + ``config.json``, loadable with :func:`load_encoder`) and, per
+rank, ``trainer_rankN.pt``: the loss module (encoder and any head), optimiser, sampler and
+random-number states, saved with ``torch.save`` and read back with ``weights_only=True``
+(tensors and plain containers only, never code). A ``COMPLETE`` marker is written last, so
+a run killed mid-checkpoint resumes from the previous one.
+
+Under ``torchrun`` (``WORLD_SIZE > 1``) the loss module is wrapped in
+``DistributedDataParallel`` (gloo on CPU) and each rank draws its own samples from a
+generator seeded with ``(seed, rank)``; rank 0 writes the encoder, logs and progress.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.distributed as dist
+from tqdm import tqdm
+
+from ..data.dataset import OfflineDataset
+from ..data.schema import package_versions, write_json_atomic
+from ..models.checkpoint import save_encoder
+from ..models.encoders import ENCODERS, ImageEncoder
+from .config import PretrainConfig
+from .methods import get_method
+
+__all__ = ["Pretrainer"]
+
+_COMPLETE = "COMPLETE"
+
+
+def _rank_world() -> tuple[int, int]:
+    return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
+
+
+class Pretrainer:
+    """Pretrain an encoder with one of the registered methods.
+
+    Args:
+        config: the run's :class:`PretrainConfig`.
+        resume: continue from the newest complete checkpoint in ``config.run_dir`` (the
+            run then ends with the same weights as an uninterrupted one, on CPU with the
+            same seed and ``prefetch=0``).
+    """
+
+    def __init__(self, config: PretrainConfig, *, resume: bool = False):
+        self.config = config
+        self.rank, self.world = _rank_world()
+        if self.world > 1 and not dist.is_initialized():
+            dist.init_process_group("gloo")
+        if config.threads:
+            torch.set_num_threads(int(config.threads))
+        self.run_dir = Path(config.run_dir)
+        self.method = get_method(config.method)
+        self.dataset = self._load_dataset()
+        torch.manual_seed(config.seed)  # the same initial weights on every rank
+        self.encoder = self._build_encoder()
+        self.loss_module = self.method.make_loss(self.encoder, **config.loss)
+        self.model = self.loss_module
+        if self.world > 1:
+            self.model = torch.nn.parallel.DistributedDataParallel(self.loss_module)
+        self.optimizer = self._build_optimizer()
+        self.generator = torch.Generator().manual_seed(config.seed * 1_000_003 + self.rank)
+        self.sampler = self.method.make_sampler(**config.sampler)
+        self.buffer = self.dataset.as_replay_buffer(
+            self.sampler, batch_size=config.batch_size, generator=self.generator, prefetch=config.prefetch or None
+        )
+        self.step = 0
+        if resume:
+            self._resume()
+        elif self.rank == 0 and (self.run_dir / "checkpoints").exists():
+            raise FileExistsError(
+                f"{self.run_dir} already holds checkpoints: pass --resume to continue that run, "
+                "or choose another run_dir."
+            )
+
+    # -- construction -----------------------------------------------------------------
+    def _load_dataset(self) -> OfflineDataset:
+        if not self.config.dataset:
+            raise ValueError("no dataset given: set dataset=PATH (an OfflineDataset folder).")
+        dataset = OfflineDataset.load(self.config.dataset)
+        if self.method.needs_values and not dataset.has_values:
+            raise ValueError(
+                f"method {self.method.name!r} needs Monte Carlo values, and {self.config.dataset} has none: "
+                f"run `vep values {self.config.dataset} --gamma 0.95 --reset-on-reward` "
+                "(or OfflineDataset.add_values(gamma=0.95, reset_on_reward=True))."
+            )
+        return dataset
+
+    def _build_encoder(self) -> ImageEncoder:
+        spec = dict(self.config.encoder)
+        name = spec.pop("class", "ConvEncoder")
+        if name not in ENCODERS:
+            raise ValueError(f"unknown encoder class {name!r}; known: {sorted(ENCODERS)}.")
+        shape = self.dataset.frame_shape
+        if len(shape) != 3 or shape[1] != shape[2]:
+            raise ValueError(f"encoders take square [C, H, W] frames; {self.config.dataset} has frames of shape {shape}.")
+        spec.setdefault("in_channels", shape[0])
+        spec.setdefault("image_size", shape[1])
+        if (spec["in_channels"], spec["image_size"]) != (shape[0], shape[1]):
+            raise ValueError(
+                f"encoder {name} is configured for {spec['in_channels']}x{spec['image_size']}x{spec['image_size']} "
+                f"frames but the dataset's are {shape}: drop in_channels/image_size from the encoder config."
+            )
+        return ENCODERS[name](**spec)
+
+    def _build_optimizer(self) -> torch.optim.Optimizer:
+        spec = dict(self.config.optimizer)
+        name = str(spec.pop("name", "adam")).lower()
+        classes = {"adam": torch.optim.Adam, "adamw": torch.optim.AdamW}
+        if name not in classes:
+            raise ValueError(f"optimizer name must be one of {sorted(classes)}, got {name!r}.")
+        if "betas" in spec:
+            spec["betas"] = tuple(spec["betas"])
+        return classes[name](self.loss_module.parameters(), **spec)
+
+    # -- state ------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "step": self.step,
+            "model": self.loss_module.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "sampler": self.sampler.state_dict(),
+            "generator": self.generator.get_state(),
+            "torch_rng": torch.get_rng_state(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.loss_module.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.sampler.load_state_dict(state["sampler"])
+        self.generator.set_state(state["generator"])
+        torch.set_rng_state(state["torch_rng"])
+        self.step = int(state["step"])
+
+    def checkpoints(self) -> list[Path]:
+        """Complete checkpoints of this run, oldest first."""
+        root = self.run_dir / "checkpoints"
+        if not root.exists():
+            return []
+        return sorted(p for p in root.glob("step_*") if (p / _COMPLETE).exists())
+
+    def _resume(self) -> None:
+        found = self.checkpoints()
+        if not found:
+            raise FileNotFoundError(f"--resume: {self.run_dir / 'checkpoints'} holds no complete checkpoint.")
+        latest = found[-1]
+        file = latest / f"trainer_rank{self.rank}.pt"
+        if not file.exists():
+            raise FileNotFoundError(f"{latest} has no state for rank {self.rank}: resume with the same number of processes.")
+        saved = json.loads((latest / "config.json").read_text()).get("training", {})
+        for key in ("method", "seed", "batch_size", "encoder", "sampler", "loss", "optimizer"):
+            if key in saved and saved[key] != json.loads(json.dumps(getattr(self.config, key))):
+                raise ValueError(f"--resume: {key} was {saved[key]!r} in {latest}, now {getattr(self.config, key)!r}.")
+        self.load_state_dict(torch.load(file, weights_only=True))
+
+    def _barrier(self) -> None:
+        if self.world > 1:
+            dist.barrier()
+
+    def save_checkpoint(self) -> Path:
+        path = self.run_dir / "checkpoints" / f"step_{self.step:08d}"
+        if self.rank == 0:
+            save_encoder(self.encoder, path, **self._provenance())
+        self._barrier()
+        tmp = path / f".trainer_rank{self.rank}.pt.tmp"
+        torch.save(self.state_dict(), tmp)
+        tmp.rename(path / f"trainer_rank{self.rank}.pt")
+        self._barrier()
+        if self.rank == 0:
+            (path / _COMPLETE).write_text(str(self.step))
+            for old in self.checkpoints()[: -self.config.keep_checkpoints]:
+                shutil.rmtree(old, ignore_errors=True)
+        return path
+
+    def _provenance(self) -> dict[str, Any]:
+        return {
+            "method": self.method.name,
+            "step": self.step,
+            "training": self.config.to_dict(),
+            "sampler": {"class": type(self.sampler).__name__, "config": getattr(self.sampler, "config", dict)()},
+            "loss": type(self.loss_module).__name__,
+            "dataset": {
+                "path": str(self.config.dataset),
+                "frames": len(self.dataset),
+                "tasks": self.dataset.task_names,
+                "values": self.dataset.value_config,
+            },
+            "world_size": self.world,
+        }
+
+    # -- training ---------------------------------------------------------------------
+    def _logger(self):
+        if self.rank != 0 or self.config.logger == "none":
+            return None
+        from torchrl.record.loggers import CSVLogger
+
+        if self.config.logger == "tensorboard":
+            from torchrl.record.loggers import TensorboardLogger
+
+            return TensorboardLogger(exp_name="logs", log_dir=str(self.run_dir))
+        return CSVLogger(exp_name="logs", log_dir=str(self.run_dir))
+
+    def train_step(self, batch) -> dict[str, float]:
+        out = self.model(batch)
+        losses = [v for k, v in out.items() if k.startswith("loss_")]
+        total = torch.stack(losses).sum()
+        if not torch.isfinite(total):
+            raise FloatingPointError(f"the loss is {float(total)} at step {self.step}; lower the learning rate.")
+        self.optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        self.optimizer.step()
+        self.step += 1
+        return {"loss": float(total.detach()), **{k: float(v.detach()) for k, v in out.items()}}
+
+    def run(self) -> dict[str, Any]:
+        """Train to ``config.steps``; returns the summary also written to ``RUN/summary.json``."""
+        cfg = self.config
+        if self.rank == 0:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            write_json_atomic(self.run_dir / "config.json", {"config": cfg.to_dict(), "versions": package_versions()})
+        logger = self._logger()
+        bar = tqdm(total=cfg.steps, initial=self.step, desc=f"pretrain {self.method.name}", disable=self.rank != 0)
+        start, t0, metrics = self.step, time.perf_counter(), {}
+        self.loss_module.train()
+        while self.step < cfg.steps:
+            metrics = self.train_step(self.buffer.sample())
+            bar.update(1)
+            if self.step % cfg.log_every == 0 or self.step == cfg.steps:
+                rate = (self.step - start) * cfg.batch_size * self.world / max(time.perf_counter() - t0, 1e-9)
+                bar.set_postfix(loss=f"{metrics['loss']:.4f}", samples_per_s=f"{rate:.0f}")
+                if logger is not None:
+                    for key, value in metrics.items():
+                        logger.log_scalar(key, value, step=self.step)
+                    logger.log_scalar("samples_per_s", rate, step=self.step)
+            if self.step % cfg.checkpoint_every == 0 or self.step == cfg.steps:
+                self.save_checkpoint()
+        bar.close()
+        elapsed = time.perf_counter() - t0
+        summary = {
+            "steps": self.step,
+            "final": metrics,
+            "seconds": elapsed,
+            "steps_per_s": (self.step - start) / elapsed if elapsed > 0 else math.nan,
+            "encoder": str(self.run_dir / "encoder"),
+        }
+        if self.rank == 0:
+            save_encoder(self.encoder, self.run_dir / "encoder", **self._provenance())
+            write_json_atomic(self.run_dir / "summary.json", summary)
+        self._barrier()
+        return summary
