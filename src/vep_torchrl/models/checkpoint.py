@@ -107,7 +107,10 @@ def load_encoder(
         state = load_file(str(Path(path) / WEIGHTS_FILE), device=map_location)
     except (SafetensorError, OSError) as err:
         raise ValueError(f"{Path(path) / WEIGHTS_FILE} is corrupted ({err}); re-export the checkpoint.") from err
-    missing, unexpected = encoder.load_state_dict(state, strict=False)
+    try:
+        missing, unexpected = encoder.load_state_dict(state, strict=False)
+    except RuntimeError as err:  # shape mismatches
+        raise ValueError(f"{path}: the weights do not fit a {name}({config['kwargs']}): {err}") from err
     if missing or unexpected:
         raise ValueError(
             f"{path}: the weights do not fit a {name}({config['kwargs']}): missing {missing[:5]}, "

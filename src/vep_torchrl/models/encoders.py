@@ -43,8 +43,14 @@ class ImageEncoder(nn.Module):
         return {"in_channels": self.in_channels, "image_size": self.image_size, "embed_dim": self.embed_dim}
 
     def _flat_size(self, features: nn.Module) -> int:
-        with torch.no_grad():
-            return int(features(torch.zeros(1, *self.input_shape)).numel())
+        try:
+            with torch.no_grad():
+                return int(features(torch.zeros(1, *self.input_shape)).numel())
+        except RuntimeError as err:
+            raise ValueError(
+                f"{type(self).__name__}'s layers do not fit {self.image_size}x{self.image_size} frames ({err}); "
+                "use larger frames or another encoder."
+            ) from err
 
     def forward(self, pixels: torch.Tensor) -> torch.Tensor:
         if pixels.dtype != torch.uint8:
@@ -124,11 +130,10 @@ class TEncoder(ImageEncoder):
             nn.Conv2d(1024, embed_dim, 1),
             nn.Flatten(),
         )
-        flat = self._flat_size(features)
-        if flat != embed_dim:
+        if image_size != 84:
             raise ValueError(
-                f"TEncoder's layout ends in a 1x1 map for 84x84 frames; image_size={image_size} gives "
-                f"{flat // embed_dim} positions. Use image_size=84 or ConvEncoder."
+                f"TEncoder's layout ends in a 1x1 map for 84x84 frames only, got image_size={image_size}. "
+                "Use image_size=84 or ConvEncoder."
             )
         self.net = features
 
