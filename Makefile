@@ -22,6 +22,8 @@ demo: $(BIN)/.installed
 	$(BIN)/vep toy $(DEMO_DIR)/toy --tasks 2 --episodes 40 --seed 0
 	$(BIN)/vep values $(DEMO_DIR)/toy --gamma 0.95
 	$(BIN)/vep inspect $(DEMO_DIR)/toy --json $(DEMO_DIR)/toy_summary.json
+	$(BIN)/vep pretrain dataset=$(DEMO_DIR)/toy method=vep steps=200 batch_size=32 \
+		optimizer.lr=0.001 checkpoint_every=100 run_dir=$(DEMO_DIR)/pretrain_vep
 
 test: $(BIN)/.installed
 	$(BIN)/python -m pytest -q
@@ -32,6 +34,7 @@ lint: $(BIN)/.installed
 bench: $(BIN)/.installed
 	$(BIN)/python benchmarks/bench_values.py
 	$(BIN)/python benchmarks/bench_sampler.py --json benchmarks/results_bench_sampler.json
+	$(BIN)/python benchmarks/bench_pretrain.py --json benchmarks/results_bench_pretrain.json
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache
