@@ -166,8 +166,9 @@ def main() -> None:
     print(f"  {'frames':>10} {'peak private':>13} {'peak RSS':>9} {'file pages mapped':>18}")
     for n, mem in results["peak_rss_mib"].items():
         print(f"  {int(n):>10,} {mem['peak_private']:13.1f} {mem['peak_rss']:9.1f} {mem['mapped_file_pages']:18.1f}")
-    print("  (RSS counts the dataset pages the sampled frames touched, with the kernel's read-ahead:")
-    print("   reclaimable page cache that grows with the steps taken, not with the dataset size)")
+    print("  (RSS also counts the dataset's page-cache pages mapped by the frames read: here the kernel")
+    print("   maps ~1 MiB around each randomly read 7 KB frame, so it grows with the steps taken until")
+    print("   the whole file is mapped; those pages are shared and reclaimable, not the run's memory)")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=2, default=str)

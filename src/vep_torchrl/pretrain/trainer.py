@@ -77,7 +77,7 @@ class Pretrainer:
         self.step = 0
         if resume:
             self._resume()
-        elif self.rank == 0 and (self.run_dir / "checkpoints").exists():
+        elif (self.run_dir / "checkpoints").exists():
             raise FileExistsError(
                 f"{self.run_dir} already holds checkpoints: pass --resume to continue that run, "
                 "or choose another run_dir."
