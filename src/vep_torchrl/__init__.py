@@ -18,6 +18,9 @@ from .data import (
     normalize_per_task,
 )
 from .data.episode_index import EpisodeIndex
+from .losses import ContrastiveLoss, InfoNCELoss, TripletLoss, ValueRegressionLoss, VIPLoss
+from .models import ConvEncoder, DMCVBEncoder, TEncoder, load_encoder, register_encoder, save_encoder
+from .pretrain import Method, PretrainConfig, Pretrainer, register_method
 from .samplers import (
     EpisodeSampler,
     IndexedSampler,
@@ -34,26 +37,41 @@ except PackageNotFoundError:  # running from a source tree that is not installed
     __version__ = "0+unknown"
 
 __all__ = [
+    "ContrastiveLoss",
+    "ConvEncoder",
+    "DMCVBEncoder",
     "DatasetMetadata",
     "DatasetProblem",
     "EpisodeIndex",
     "EpisodeSampler",
     "IndexedSampler",
+    "InfoNCELoss",
+    "Method",
     "MonteCarloValue",
     "OccupancySampler",
     "OfflineDataset",
     "OfflineDatasetWriter",
+    "PretrainConfig",
+    "Pretrainer",
+    "TEncoder",
     "TaskInfo",
     "TemporalValueSampler",
     "TimeContrastiveSampler",
+    "TripletLoss",
+    "VIPLoss",
     "VIPSampler",
     "ValueIndex",
+    "ValueRegressionLoss",
     "ValueTripletSampler",
     "__version__",
     "import_d4rl_atari",
     "import_dqn_replay",
     "import_torchrl_dataset",
+    "load_encoder",
     "make_toy_dataset",
     "monte_carlo_values",
     "normalize_per_task",
+    "register_encoder",
+    "register_method",
+    "save_encoder",
 ]

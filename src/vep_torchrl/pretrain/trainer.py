@@ -205,6 +205,10 @@ class Pretrainer:
         from torchrl.record.loggers import CSVLogger
 
         if self.config.logger == "tensorboard":
+            import importlib.util
+
+            if importlib.util.find_spec("tensorboard") is None:
+                raise ValueError("logger=tensorboard needs the tensorboard package: pip install tensorboard, or use logger=csv.")
             from torchrl.record.loggers import TensorboardLogger
 
             return TensorboardLogger(exp_name="logs", log_dir=str(self.run_dir))
