@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -10,6 +12,31 @@ from typing import Any
 import yaml
 
 __all__ = ["PretrainConfig"]
+
+
+class _Loader(yaml.SafeLoader):
+    """YAML with 1.2 floats: PyYAML follows YAML 1.1, which reads ``1e-3`` as a string."""
+
+
+_Loader.yaml_implicit_resolvers = {k: list(v) for k, v in yaml.SafeLoader.yaml_implicit_resolvers.items()}
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"),
+    list("-+0123456789"),
+)
+
+
+def _parse(text: str) -> Any:
+    return yaml.load(text, Loader=_Loader)  # a SafeLoader subclass: no arbitrary objects
+
+
+def _merge(into: dict[str, Any], update: dict[str, Any]) -> None:
+    """Deep-merge ``update`` into ``into``: a section given in part keeps its other defaults."""
+    for key, value in update.items():
+        if isinstance(value, dict) and isinstance(into.get(key), dict):
+            _merge(into[key], value)
+        else:
+            into[key] = value
 
 
 @dataclass
@@ -41,14 +68,20 @@ class PretrainConfig:
 
     @classmethod
     def load(cls, path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> PretrainConfig:
-        """From a YAML file (optional) and ``key=value`` overrides (``sampler.v_thresh=0.05``)."""
-        data: dict[str, Any] = {}
+        """From a YAML file (optional) and ``key=value`` overrides (``sampler.v_thresh=0.05``).
+
+        Both merge into the defaults section by section: ``optimizer.lr=3e-4`` keeps the
+        default optimiser's other settings.
+        """
+        data = copy.deepcopy(cls().to_dict())
         if path is not None:
-            text = Path(path).read_text()
-            loaded = yaml.safe_load(text) or {}
+            loaded = _parse(Path(path).read_text()) or {}
             if not isinstance(loaded, dict):
                 raise ValueError(f"{path} must hold a mapping of config keys, got {type(loaded).__name__}.")
-            data.update(loaded)
+            unknown = sorted(set(loaded) - set(data))
+            if unknown:
+                raise ValueError(f"{path}: unknown config key(s) {unknown}; known keys: {sorted(data)}.")
+            _merge(data, loaded)
         for item in overrides:
             key, sep, raw = item.partition("=")
             if not sep or not key:
@@ -59,7 +92,7 @@ class PretrainConfig:
                 target = target.setdefault(part, {})
                 if not isinstance(target, dict):
                     raise ValueError(f"override {item!r}: {part!r} is not a section.")
-            target[leaf] = yaml.safe_load(raw)
+            target[leaf] = _parse(raw)
         return cls.from_dict(data)
 
     @classmethod

@@ -229,6 +229,9 @@ class Pretrainer:
     def run(self) -> dict[str, Any]:
         """Train to ``config.steps``; returns the summary also written to ``RUN/summary.json``."""
         cfg = self.config
+        finished = self.run_dir / "summary.json"
+        if self.step >= cfg.steps and finished.exists():  # resuming a run that had ended
+            return json.loads(finished.read_text())
         if self.rank == 0:
             self.run_dir.mkdir(parents=True, exist_ok=True)
             write_json_atomic(self.run_dir / "config.json", {"config": cfg.to_dict(), "versions": package_versions()})
