@@ -19,8 +19,6 @@ same number of full steps. Datasets are written once to ``--data-dir`` (kept for
 from __future__ import annotations
 
 import argparse
-import json
-import multiprocessing as mp
 import platform
 import time
 from pathlib import Path
@@ -28,6 +26,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
+from _common import in_fresh_process, proc_status_mib, write_results
 from vep_torchrl import OfflineDataset, OfflineDatasetWriter
 from vep_torchrl.data.schema import package_versions
 from vep_torchrl.models import ConvEncoder
@@ -100,18 +99,6 @@ def throughput(ds: OfflineDataset, args) -> dict:
     }
 
 
-def _status_mib() -> dict[str, float]:
-    """This process's memory from /proc (VmHWM: peak RSS; RssAnon / RssFile: private memory
-    and mapped file pages now). ru_maxrss would carry the parent's peak over exec."""
-    out = {}
-    with open("/proc/self/status") as f:
-        for line in f:
-            key = line.split(":")[0]
-            if key in ("VmHWM", "RssAnon", "RssFile"):
-                out[key] = int(line.split()[1]) / 1024
-    return out
-
-
 def _peak_child(path: str, batch_size: int, steps: int, seed: int, queue) -> None:
     torch.set_num_threads(1)
     ds = OfflineDataset.load(path)
@@ -119,19 +106,13 @@ def _peak_child(path: str, batch_size: int, steps: int, seed: int, queue) -> Non
     peak_anon = 0.0
     for _ in range(steps):
         step(loss, optimizer, rb.sample())
-        peak_anon = max(peak_anon, _status_mib()["RssAnon"])
-    status = _status_mib()
+        peak_anon = max(peak_anon, proc_status_mib("RssAnon")["RssAnon"])
+    status = proc_status_mib("VmHWM", "RssAnon", "RssFile")
     queue.put({"peak_rss": status["VmHWM"], "peak_private": peak_anon, "mapped_file_pages": status["RssFile"]})
 
 
 def peak_rss_mib(path: Path, args) -> dict[str, float]:
-    ctx = mp.get_context("spawn")
-    queue = ctx.Queue()
-    proc = ctx.Process(target=_peak_child, args=(str(path), args.batch_size, args.rss_steps, args.seed, queue))
-    proc.start()
-    value = queue.get()
-    proc.join()
-    return value
+    return in_fresh_process(_peak_child, str(path), args.batch_size, args.rss_steps, args.seed)
 
 
 def main() -> None:
@@ -169,10 +150,7 @@ def main() -> None:
     print("  (RSS also counts the dataset's page-cache pages mapped by the frames read: here the kernel")
     print("   maps ~1 MiB around each randomly read 7 KB frame, so it grows with the steps taken until")
     print("   the whole file is mapped; those pages are shared and reclaimable, not the run's memory)")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(results, f, indent=2, default=str)
-        print(f"\nwritten to {args.json}")
+    write_results(args.json, results)
 
 
 if __name__ == "__main__":

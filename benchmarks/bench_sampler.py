@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import bisect
-import json
 import platform
 import random
 import tempfile
@@ -35,6 +34,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import TensorStorage
 
+from _common import write_results
 from vep_torchrl import OfflineDataset, ValueTripletSampler, monte_carlo_values, normalize_per_task
 from vep_torchrl.data.schema import package_versions
 
@@ -242,10 +242,7 @@ def main() -> None:
     for key in ("prefetch_None", "prefetch_4"):
         r = full[key]
         print(f"  {key:14} {r['batches_per_s']:8.1f} batches/s  {r['triplets_per_s'] / 1e3:8.1f}k triplets/s  sampler {r['sampler_share']:.1%} of the time")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(results, f, indent=2, default=str)
-        print(f"\nwritten to {args.json}")
+    write_results(args.json, results)
 
 
 if __name__ == "__main__":

@@ -15,14 +15,13 @@ is what that mode computes.
 from __future__ import annotations
 
 import argparse
-import json
-import multiprocessing as mp
 import platform
 import time
 
 import torch
 from torchrl.objectives.value.functional import reward2go
 
+from _common import in_fresh_process, proc_status_mib, write_results
 from vep_torchrl import monte_carlo_values
 from vep_torchrl.data.schema import package_versions
 
@@ -54,12 +53,7 @@ def run(name: str, reward: torch.Tensor, done: torch.Tensor, reset: bool, gamma:
 
 
 def _high_water_mib() -> float:
-    # VmHWM belongs to this process image; ru_maxrss would carry the parent's peak over exec.
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1]) / 1024
-    raise RuntimeError("no VmHWM in /proc/self/status")
+    return proc_status_mib("VmHWM")["VmHWM"]
 
 
 def _peak_child(name, frames, seed, layout, reset, gamma, queue):
@@ -73,13 +67,7 @@ def _peak_child(name, frames, seed, layout, reset, gamma, queue):
 
 
 def peak_extra_mib(name, frames, seed, layout, reset, gamma) -> float:
-    ctx = mp.get_context("spawn")
-    queue = ctx.Queue()
-    p = ctx.Process(target=_peak_child, args=(name, frames, seed, layout, reset, gamma, queue))
-    p.start()
-    out = queue.get()
-    p.join()
-    return out
+    return in_fresh_process(_peak_child, name, frames, seed, layout, reset, gamma)
 
 
 def main() -> None:
@@ -133,12 +121,8 @@ def main() -> None:
         if not args.no_memory:
             line += f" {r['ours_peak_extra_mib']:>9.0f} {r['reward2go_peak_extra_mib']:>9.0f}"
         print(line)
-    if args.json:
-        result = {"benchmark": "bench_values", "config": vars(args), "rows": rows,
-                  "versions": package_versions(), "machine": platform.platform()}
-        with open(args.json, "w") as f:
-            json.dump(result, f, indent=2)
-        print(f"\nwritten to {args.json}")
+    write_results(args.json, {"benchmark": "bench_values", "config": vars(args), "rows": rows,
+                              "versions": package_versions(), "machine": platform.platform()})
 
 
 if __name__ == "__main__":
