@@ -22,6 +22,7 @@ from torchrl.data import (
     TensorStorage,
 )
 
+from sampler_draws import BIG, draw, seeded
 from vep_torchrl import (
     MonteCarloValue,
     OccupancySampler,
@@ -34,7 +35,6 @@ from vep_torchrl import (
 )
 
 F32 = np.float32
-BIG = 50_000  # one batch; statistical tests draw several
 
 
 # -- helpers ------------------------------------------------------------------------------
@@ -68,18 +68,6 @@ def dense_random_td(seed=0, n=3000, tasks=3):
     task = rng.integers(0, tasks, n)
     episode = np.cumsum(rng.random(n) < 0.05)
     return make_td(values, task, episode)
-
-
-def seeded(sampler, seed=0):
-    sampler._rng = torch.Generator().manual_seed(seed)
-    return sampler
-
-
-def draw(sampler, storage, batches=2, batch_size=BIG):
-    parts = [sampler.sample(storage, batch_size) for _ in range(batches)]
-    index = torch.cat([p[0] for p in parts]).numpy()
-    info = {k: torch.cat([p[1][k] for p in parts]).numpy() for k in parts[0][1]}
-    return index, info
 
 
 def assert_chi2(counts, probs, min_expected=5.0):

@@ -15,6 +15,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer, TensorStorage
 
+from sampler_draws import BIG, draw, seeded
 from vep_torchrl import (
     OccupancySampler,
     TemporalValueSampler,
@@ -25,7 +26,6 @@ from vep_torchrl import (
 from vep_torchrl.samplers import truncated_geometric
 
 F32 = np.float32
-BIG = 50_000
 
 
 # -- helpers ------------------------------------------------------------------------------
@@ -50,18 +50,6 @@ def episodes_td(lengths, tasks=None, values=None, episode_key="episode"):
 
 def starts_of(lengths):
     return np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(int)
-
-
-def seeded(sampler, seed=0):
-    sampler._rng = torch.Generator().manual_seed(seed)
-    return sampler
-
-
-def draw(sampler, storage, batches=4, batch_size=BIG):
-    parts = [sampler.sample(storage, batch_size) for _ in range(batches)]
-    index = torch.cat([p[0] for p in parts]).numpy()
-    info = {k: torch.cat([p[1][k] for p in parts]).numpy() for k in parts[0][1]}
-    return index, info
 
 
 def chi2_against(observed_tuples, probs, min_expected=5.0):
