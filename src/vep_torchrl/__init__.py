@@ -30,6 +30,7 @@ from .samplers import (
     ValueTripletSampler,
     VIPSampler,
 )
+from .transforms import FrozenEncoder, encoder_transforms
 
 try:
     __version__ = version("vep-torchrl")
@@ -44,6 +45,7 @@ __all__ = [
     "DatasetProblem",
     "EpisodeIndex",
     "EpisodeSampler",
+    "FrozenEncoder",
     "IndexedSampler",
     "InfoNCELoss",
     "Method",
@@ -64,6 +66,7 @@ __all__ = [
     "ValueRegressionLoss",
     "ValueTripletSampler",
     "__version__",
+    "encoder_transforms",
     "import_d4rl_atari",
     "import_dqn_replay",
     "import_torchrl_dataset",

@@ -1,0 +1,131 @@
+"""A pretrained encoder, frozen, as a TorchRL transform (DESIGN.md section 7).
+
+``TransformedEnv(env, Compose(FrozenEncoder(path), CatFrames(N=4, dim=-1, ...)))`` turns
+pixels into ``"embedding"`` at every reset and step and stacks the last four into
+``"embedding_stack"``, the policy's input (paper Sec. IV-C). The same transform applies to
+replay-buffer samples (``rb.append_transform``).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.data import Composite, Unbounded
+from torchrl.envs.transforms import CatFrames, Compose, Transform
+
+from ..data.schema import PIXELS
+from ..models.checkpoint import load_encoder
+
+__all__ = ["FrozenEncoder", "encoder_transforms"]
+
+
+class FrozenEncoder(Transform):
+    """Embed image observations with a frozen encoder.
+
+    Args:
+        encoder: a module mapping uint8 ``[..., C, H, W]`` frames to ``[..., D]``, or the
+            path of a checkpoint written by ``save_encoder`` / ``vep pretrain``.
+        in_keys: the image entries (``["pixels"]``).
+        out_keys: where the embeddings go (``["embedding"]``).
+        del_keys: drop the images once embedded (from the data and the observation spec),
+            so rollouts and buffers carry embeddings only.
+        device: where the encoder runs; embeddings come back on the observations' device.
+
+    The encoder is put in eval mode with gradients off, and stays so when the env or the
+    transform is switched to training mode. Works on any batch shape: a single env, the
+    outer env of a ``SerialEnv`` / ``ParallelEnv``, and replay-buffer samples.
+    """
+
+    def __init__(
+        self,
+        encoder: nn.Module | str | os.PathLike,
+        in_keys: Sequence[NestedKey] = (PIXELS,),
+        out_keys: Sequence[NestedKey] = ("embedding",),
+        *,
+        del_keys: bool = False,
+        device: torch.device | str | None = None,
+    ):
+        if len(in_keys) != len(out_keys):
+            raise ValueError(f"in_keys {list(in_keys)} and out_keys {list(out_keys)} must pair up one to one.")
+        if isinstance(encoder, (str, os.PathLike)):
+            encoder = load_encoder(encoder)
+        if not isinstance(encoder, nn.Module):
+            raise TypeError(f"encoder must be an nn.Module or a checkpoint path, got {type(encoder).__name__}.")
+        super().__init__(in_keys=list(in_keys), out_keys=list(out_keys))
+        self.encoder = encoder.to(device) if device is not None else encoder
+        self.encoder.eval().requires_grad_(False)
+        self.del_keys = bool(del_keys)
+        self._device = None if device is None else torch.device(device)
+
+    def train(self, mode: bool = True) -> FrozenEncoder:
+        super().train(mode)
+        self.encoder.eval()  # frozen: never in training mode
+        return self
+
+    @property
+    def embed_dim(self) -> int | None:
+        return getattr(self.encoder, "embed_dim", None)
+
+    def _apply_transform(self, pixels: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            target = self._device if self._device is not None else pixels.device
+            return self.encoder(pixels.to(target)).to(pixels.device)
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        out = super()._call(next_tensordict)
+        return out.exclude(*self.in_keys) if self.del_keys else out
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        out = super().forward(tensordict)
+        return out.exclude(*self.in_keys) if self.del_keys else out
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return self._call(tensordict_reset)
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        for in_key, out_key in zip(self.in_keys, self.out_keys, strict=True):
+            if in_key not in observation_spec.keys(include_nested=True):
+                raise KeyError(f"FrozenEncoder reads {in_key!r}, which the env does not observe; its observations: {list(observation_spec.keys(True, True))}.")
+            spec = observation_spec[in_key]
+            expected = getattr(self.encoder, "input_shape", None)
+            if expected is not None and tuple(spec.shape[-3:]) != tuple(expected):
+                raise ValueError(
+                    f"the encoder takes frames of shape {tuple(expected)} but the env's {in_key!r} are "
+                    f"{tuple(spec.shape[-3:])}: build the env with matching frames (grayscale, size) "
+                    "or pretrain an encoder on them."
+                )
+            dim = self.embed_dim
+            if dim is None:
+                dim = int(self._apply_transform(spec.zero()).shape[-1])
+            observation_spec[out_key] = Unbounded(shape=(*spec.shape[:-3], dim), dtype=torch.float32, device=spec.device)
+            if self.del_keys:
+                del observation_spec[in_key]
+        return observation_spec
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(encoder={type(self.encoder).__name__}, in_keys={self.in_keys}, "
+            f"out_keys={self.out_keys}, del_keys={self.del_keys})"
+        )
+
+
+def encoder_transforms(
+    encoder: nn.Module | str | os.PathLike,
+    *,
+    num_frames: int = 4,
+    in_key: NestedKey = PIXELS,
+    out_key: NestedKey = "embedding_stack",
+    del_keys: bool = True,
+    device: torch.device | str | None = None,
+) -> Compose:
+    """``FrozenEncoder`` then ``CatFrames(N=num_frames, dim=-1)`` into ``out_key``: the paper's
+    policy input (the last four embeddings, concatenated)."""
+    return Compose(
+        FrozenEncoder(encoder, [in_key], ["embedding"], del_keys=del_keys, device=device),
+        CatFrames(N=num_frames, dim=-1, in_keys=["embedding"], out_keys=[out_key]),
+    )
