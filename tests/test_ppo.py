@@ -22,3 +22,36 @@ def test_ppo_with_a_frozen_encoder_learns_to_climb():
     assert sum(last) / len(last) >= 0.9
     assert all(torch.equal(a, b) for a, b in zip(before, encoder.parameters(), strict=True))  # stayed frozen
     assert out["frames"] == 12_288
+
+
+def test_vep_train_writes_config_metrics_and_curve(tmp_path, capsys):
+    import json
+
+    from vep_torchrl.cli import main
+    from vep_torchrl.models import save_encoder
+
+    torch.manual_seed(0)
+    checkpoint = save_encoder(ConvEncoder(1, 36, 16), tmp_path / "enc")
+    run = tmp_path / "run"
+    code = main(["train", "env=toy:2", f"encoder={checkpoint}", f"run_dir={run}", "ppo.total_frames=1024",
+                 "ppo.frames_per_batch=256", "eval_episodes=2"])
+    assert code == 0
+    metrics = json.loads((run / "metrics.json").read_text())
+    assert metrics["frames"] == 1024 and [c["frames"] for c in metrics["curve"]] == [256, 512, 768, 1024]
+    assert metrics["evaluation"]["episodes"] == 2 and len(metrics["evaluation"]["returns"]) == 2
+    assert all(r in (0.0, 1.0) for _, r in metrics["episode_returns"])  # the toy reward: 1 at the goal
+    config = json.loads((run / "config.json").read_text())
+    assert config["config"]["ppo"]["total_frames"] == 1024 and config["config"]["ppo"]["lr"] == PPOConfig().lr
+    assert "torch" in config["versions"]
+    assert (run / "curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "evaluation over 2 episodes" in capsys.readouterr().out
+
+
+def test_vep_train_errors(tmp_path, capsys):
+    from vep_torchrl.cli import main
+
+    assert main(["train", "env=atari:Pong", f"run_dir={tmp_path / 'r'}"]) == 2
+    assert "unknown env 'atari:Pong'; available: toy:<task>" in capsys.readouterr().err
+    assert main(["train", "ppo.learning_rate=0.1"]) == 2
+    assert "unknown ppo setting(s) ['learning_rate']" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()

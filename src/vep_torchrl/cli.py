@@ -135,6 +135,15 @@ def _cmd_pretrain(args) -> int:
     return 0
 
 
+def _cmd_train(args) -> int:
+    from .rl import TrainConfig, run_training
+
+    metrics = run_training(TrainConfig.load(args.config, args.overrides))
+    ev = metrics["evaluation"]
+    print(f"{metrics['frames']} frames; evaluation over {ev['episodes']} episodes: mean return {ev['mean_return']:.3f}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="vep", description="Value Explicit Pretraining for TorchRL.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -188,6 +197,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue the run in run_dir from its newest checkpoint")
     p.add_argument("--list", action="store_true", help="list the methods and their defaults")
     p.set_defaults(func=_cmd_pretrain)
+
+    p = sub.add_parser(
+        "train",
+        help="train PPO on a frozen encoder (toy tasks for now)",
+        description="Train PPO on top of a frozen encoder, e.g. `vep train env=toy:1 "
+        "encoder=runs/demo/pretrain_vep/encoder ppo.total_frames=12288`.",
+    )
+    p.add_argument("overrides", nargs="*", help="key=value settings (ppo.* reach PPOConfig)")
+    p.add_argument("--config", help="a YAML file of settings (overrides win)")
+    p.set_defaults(func=_cmd_train)
     return parser
 
 
