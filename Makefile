@@ -24,6 +24,8 @@ demo: $(BIN)/.installed
 	$(BIN)/vep inspect $(DEMO_DIR)/toy --json $(DEMO_DIR)/toy_summary.json
 	$(BIN)/vep pretrain dataset=$(DEMO_DIR)/toy method=vep steps=200 batch_size=32 \
 		optimizer.lr=0.001 checkpoint_every=100 run_dir=$(DEMO_DIR)/pretrain_vep
+	$(BIN)/vep train env=toy:2 encoder=$(DEMO_DIR)/pretrain_vep/encoder ppo.total_frames=4096 \
+		eval_episodes=5 run_dir=$(DEMO_DIR)/ppo_toy
 
 test: $(BIN)/.installed
 	$(BIN)/python -m pytest -q
