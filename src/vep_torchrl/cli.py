@@ -144,6 +144,14 @@ def _cmd_train(args) -> int:
     return 0
 
 
+def _config_command(sub, name: str, help: str, description: str) -> argparse.ArgumentParser:
+    """A subcommand configured by a YAML file (--config) and key=value overrides."""
+    p = sub.add_parser(name, help=help, description=f"{description} Settings come from --config and key=value overrides.")
+    p.add_argument("overrides", nargs="*", help="key=value settings (dotted keys reach sections)")
+    p.add_argument("--config", help="a YAML file of settings (overrides win)")
+    return p
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="vep", description="Value Explicit Pretraining for TorchRL.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -185,27 +193,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--keep-padding", action="store_true", help="keep Dopamine's black padding frames")
     p.set_defaults(func=_cmd_import)
 
-    p = sub.add_parser(
+    p = _config_command(
+        sub,
         "pretrain",
-        help="pretrain an encoder (vep, vep_temporal, tcn, vip, som, vr)",
-        description="Pretrain an encoder. Settings come from --config (YAML) and key=value overrides, "
-        "e.g. `vep pretrain dataset=data/toy method=vep steps=500 sampler.v_thresh=0.05`. "
-        "Runs unchanged under torchrun.",
+        "pretrain an encoder (vep, vep_temporal, tcn, vip, som, vr)",
+        "Pretrain an encoder, e.g. `vep pretrain dataset=data/toy method=vep steps=500 "
+        "sampler.v_thresh=0.05`. Runs unchanged under torchrun.",
     )
-    p.add_argument("overrides", nargs="*", help="key=value settings (dotted keys reach sections)")
-    p.add_argument("--config", help="a YAML file of settings (overrides win)")
     p.add_argument("--resume", action="store_true", help="continue the run in run_dir from its newest checkpoint")
     p.add_argument("--list", action="store_true", help="list the methods and their defaults")
     p.set_defaults(func=_cmd_pretrain)
 
-    p = sub.add_parser(
+    p = _config_command(
+        sub,
         "train",
-        help="train PPO on a frozen encoder (toy tasks for now)",
-        description="Train PPO on top of a frozen encoder, e.g. `vep train env=toy:1 "
-        "encoder=runs/demo/pretrain_vep/encoder ppo.total_frames=12288`.",
+        "train PPO on a frozen encoder (toy tasks for now)",
+        "Train PPO on top of a frozen encoder, e.g. `vep train env=toy:1 "
+        "encoder=runs/demo/pretrain_vep/encoder ppo.total_frames=12288` (ppo.* reach PPOConfig).",
     )
-    p.add_argument("overrides", nargs="*", help="key=value settings (ppo.* reach PPOConfig)")
-    p.add_argument("--config", help="a YAML file of settings (overrides win)")
     p.set_defaults(func=_cmd_train)
     return parser
 
