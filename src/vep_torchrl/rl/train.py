@@ -53,10 +53,10 @@ class TrainConfig(YamlConfig):
             raise ValueError(f"eval_episodes must be an integer >= 0, got {self.eval_episodes!r}.")
 
 
-def _encoder(config: TrainConfig, size: int | None):
-    if config.encoder == "random":
+def _encoder(config: TrainConfig):
+    if config.encoder == "random":  # 84x84 grayscale, as the paper's Atari and navigation frames
         torch.manual_seed(config.seed)
-        return ConvEncoder(1, size or 84, 64)
+        return ConvEncoder(1, 84, 64)
     return load_encoder(config.encoder)
 
 
@@ -99,7 +99,7 @@ def _plot(curve: list[dict], path: Path, title: str) -> None:
 def run_training(config: TrainConfig) -> dict[str, Any]:
     """Train, evaluate and write the run directory; returns what ``metrics.json`` holds."""
     run_dir = Path(config.run_dir)
-    encoder = _encoder(config, None)
+    encoder = _encoder(config)
     make_env = _env_factory(config, encoder)
     ppo = PPOConfig(**{**config.ppo, "seed": config.seed})
     run_dir.mkdir(parents=True, exist_ok=True)
