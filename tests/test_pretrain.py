@@ -227,8 +227,8 @@ def test_list_shows_every_method_with_its_defaults(capsys):
     [
         ("method=nope", "unknown method 'nope'; known: " + ", ".join(sorted(METHODS))),
         ("encoder.class=Nope", f"unknown encoder class 'Nope'; known: {sorted(ENCODERS)}."),
-        ("encoder.image_size=84", f"encoder ConvEncoder is configured for 1x84x84 frames but the dataset's are (1, {SIZE}, {SIZE})"),
-        ("encoder.in_channels=3", f"encoder ConvEncoder is configured for 3x{SIZE}x{SIZE} frames but the dataset's are (1, {SIZE}, {SIZE})"),
+        ("encoder.image_size=84", f"encoder ConvEncoder is configured for 1x84x84 frames but the dataset has (1, {SIZE}, {SIZE})"),
+        ("encoder.in_channels=3", f"encoder ConvEncoder is configured for 3x{SIZE}x{SIZE} frames but the dataset has (1, {SIZE}, {SIZE})"),
         ("optimizer.name=sgd", "optimizer name must be one of ['adam', 'adamw'], got 'sgd'."),
         ("sampler.nope=1", "unexpected keyword argument 'nope'"),
         ("steps=0", "steps must be a positive integer, got 0."),

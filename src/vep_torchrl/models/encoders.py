@@ -7,12 +7,13 @@ used). Inputs are ``[..., C, H, W]`` uint8 with any leading batch dimensions.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import torch
 from torch import nn
 
-__all__ = ["ENCODERS", "ConvEncoder", "DMCVBEncoder", "ImageEncoder", "TEncoder", "register_encoder"]
+__all__ = ["ENCODERS", "ConvEncoder", "DMCVBEncoder", "ImageEncoder", "TEncoder", "build_encoder", "register_encoder"]
 
 
 class ImageEncoder(nn.Module):
@@ -152,3 +153,23 @@ def register_encoder(cls: type[ImageEncoder]) -> type[ImageEncoder]:
 
 for _cls in (ConvEncoder, DMCVBEncoder, TEncoder):
     register_encoder(_cls)
+
+
+def build_encoder(spec: dict[str, Any], frame_shape: Sequence[int], *, source: str = "the data") -> ImageEncoder:
+    """A fresh encoder from ``{"class": name, **arguments}`` for frames of ``frame_shape``
+    (``[C, H, W]``, square); ``in_channels`` and ``image_size`` default to the frames'."""
+    spec = dict(spec)
+    name = spec.pop("class", "ConvEncoder")
+    if name not in ENCODERS:
+        raise ValueError(f"unknown encoder class {name!r}; known: {sorted(ENCODERS)}.")
+    shape = tuple(int(s) for s in frame_shape)
+    if len(shape) != 3 or shape[1] != shape[2]:
+        raise ValueError(f"encoders take square [C, H, W] frames; {source} has frames of shape {shape}.")
+    spec.setdefault("in_channels", shape[0])
+    spec.setdefault("image_size", shape[1])
+    if (spec["in_channels"], spec["image_size"]) != (shape[0], shape[1]):
+        raise ValueError(
+            f"encoder {name} is configured for {spec['in_channels']}x{spec['image_size']}x{spec['image_size']} "
+            f"frames but {source} has {shape}: drop in_channels/image_size from the encoder config."
+        )
+    return ENCODERS[name](**spec)

@@ -1,11 +1,10 @@
 """The pretraining engine: sample, encode, loss, update, log, checkpoint, resume, DDP.
 
-Checkpoints are folders ``RUN/checkpoints/step_XXXXXXXX/`` holding the encoder
-(``encoder.safetensors`` + ``config.json``, loadable with :func:`load_encoder`) and, per
-rank, ``trainer_rankN.pt``: the loss module (encoder and any head), optimiser, sampler and
-random-number states, saved with ``torch.save`` and read back with ``weights_only=True``
-(tensors and plain containers only, never code). A ``COMPLETE`` marker is written last, so
-a run killed mid-checkpoint resumes from the previous one.
+Checkpoints are folders ``RUN/checkpoints/step_XXXXXXXX/`` (:mod:`vep_torchrl.runs`)
+holding the encoder (``encoder.safetensors`` + ``config.json``, loadable with
+:func:`load_encoder`) and, per rank, ``trainer_rankN.pt``: the loss module (encoder and any
+head), optimiser, sampler and random-number states. A ``COMPLETE`` marker is written last,
+so a run killed mid-checkpoint resumes from the previous one.
 
 Under ``torchrun`` (``WORLD_SIZE > 1``) the loss module is wrapped in
 ``DistributedDataParallel`` (gloo on CPU) and each rank draws its own samples from a
@@ -17,7 +16,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import shutil
 import time
 from pathlib import Path
 from typing import Any
@@ -29,14 +27,12 @@ from tqdm import tqdm
 from ..data.dataset import OfflineDataset
 from ..data.schema import package_versions, write_json_atomic
 from ..models.checkpoint import save_encoder
-from ..models.encoders import ENCODERS, ImageEncoder
+from ..models.encoders import ImageEncoder, build_encoder
+from ..runs import checkpoint_dir, complete_checkpoints, finish_checkpoint, load_state, save_state
 from .config import PretrainConfig
 from .methods import get_method
 
 __all__ = ["Pretrainer"]
-
-_COMPLETE = "COMPLETE"
-
 
 def _rank_world() -> tuple[int, int]:
     return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
@@ -97,21 +93,7 @@ class Pretrainer:
         return dataset
 
     def _build_encoder(self) -> ImageEncoder:
-        spec = dict(self.config.encoder)
-        name = spec.pop("class", "ConvEncoder")
-        if name not in ENCODERS:
-            raise ValueError(f"unknown encoder class {name!r}; known: {sorted(ENCODERS)}.")
-        shape = self.dataset.frame_shape
-        if len(shape) != 3 or shape[1] != shape[2]:
-            raise ValueError(f"encoders take square [C, H, W] frames; {self.config.dataset} has frames of shape {shape}.")
-        spec.setdefault("in_channels", shape[0])
-        spec.setdefault("image_size", shape[1])
-        if (spec["in_channels"], spec["image_size"]) != (shape[0], shape[1]):
-            raise ValueError(
-                f"encoder {name} is configured for {spec['in_channels']}x{spec['image_size']}x{spec['image_size']} "
-                f"frames but the dataset's are {shape}: drop in_channels/image_size from the encoder config."
-            )
-        return ENCODERS[name](**spec)
+        return build_encoder(self.config.encoder, self.dataset.frame_shape, source="the dataset")
 
     def _build_optimizer(self) -> torch.optim.Optimizer:
         spec = dict(self.config.optimizer)
@@ -144,10 +126,7 @@ class Pretrainer:
 
     def checkpoints(self) -> list[Path]:
         """Complete checkpoints of this run, oldest first."""
-        root = self.run_dir / "checkpoints"
-        if not root.exists():
-            return []
-        return sorted(p for p in root.glob("step_*") if (p / _COMPLETE).exists())
+        return complete_checkpoints(self.run_dir)
 
     def _resume(self) -> None:
         found = self.checkpoints()
@@ -161,25 +140,21 @@ class Pretrainer:
         for key in ("method", "seed", "batch_size", "encoder", "sampler", "loss", "optimizer"):
             if key in saved and saved[key] != json.loads(json.dumps(getattr(self.config, key))):
                 raise ValueError(f"--resume: {key} was {saved[key]!r} in {latest}, now {getattr(self.config, key)!r}.")
-        self.load_state_dict(torch.load(file, weights_only=True))
+        self.load_state_dict(load_state(file))
 
     def _barrier(self) -> None:
         if self.world > 1:
             dist.barrier()
 
     def save_checkpoint(self) -> Path:
-        path = self.run_dir / "checkpoints" / f"step_{self.step:08d}"
+        path = checkpoint_dir(self.run_dir, self.step)
         if self.rank == 0:
             save_encoder(self.encoder, path, **self._provenance())
         self._barrier()
-        tmp = path / f".trainer_rank{self.rank}.pt.tmp"
-        torch.save(self.state_dict(), tmp)
-        tmp.rename(path / f"trainer_rank{self.rank}.pt")
+        save_state(self.state_dict(), path / f"trainer_rank{self.rank}.pt")
         self._barrier()
         if self.rank == 0:
-            (path / _COMPLETE).write_text(str(self.step))
-            for old in self.checkpoints()[: -self.config.keep_checkpoints]:
-                shutil.rmtree(old, ignore_errors=True)
+            finish_checkpoint(path, self.step, self.config.keep_checkpoints)
         return path
 
     def _provenance(self) -> dict[str, Any]:
