@@ -138,9 +138,13 @@ def _cmd_pretrain(args) -> int:
 def _cmd_train(args) -> int:
     from .rl import TrainConfig, run_training
 
-    metrics = run_training(TrainConfig.load(args.config, args.overrides))
+    config = TrainConfig.load(args.config, args.overrides)
+    metrics = run_training(config, resume=args.resume)
     ev = metrics["evaluation"]
-    print(f"{metrics['frames']} frames; evaluation over {ev['episodes']} episodes: mean return {ev['mean_return']:.3f}")
+    line = f"{metrics['frames']} frames in {metrics['seconds']:.0f} s"
+    if ev is not None:
+        line += f"; evaluation over {ev['episodes']} episodes: mean return {ev['mean_return']:.3f}"
+    print(f"{line}; outputs in {config.run_dir}")
     return 0
 
 
@@ -207,10 +211,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = _config_command(
         sub,
         "train",
-        "train PPO on a frozen encoder (toy tasks for now)",
-        "Train PPO on top of a frozen encoder, e.g. `vep train env=toy:1 "
-        "encoder=runs/demo/pretrain_vep/encoder ppo.total_frames=12288` (ppo.* reach PPOConfig).",
+        "train PPO through a frozen (pretrained or random) or end-to-end encoder",
+        "Train PPO on an Atari shooter or a toy task, e.g. `vep train env=atari:Phoenix "
+        "encoder=runs/vep_si/encoder ppo.total_frames=200000` (encoder: a checkpoint folder, "
+        "random or e2e; ppo.* reach PPOConfig; env_kwargs.* reach the env).",
     )
+    p.add_argument("--resume", action="store_true", help="continue the run in run_dir from its newest checkpoint")
     p.set_defaults(func=_cmd_train)
     return parser
 

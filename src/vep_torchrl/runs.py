@@ -15,7 +15,7 @@ from typing import Any
 
 import torch
 
-__all__ = ["checkpoint_dir", "complete_checkpoints", "finish_checkpoint", "load_state", "save_state"]
+__all__ = ["checkpoint_dir", "complete_checkpoints", "finish_checkpoint", "load_state", "make_logger", "save_state"]
 
 COMPLETE = "COMPLETE"
 
@@ -49,3 +49,22 @@ def finish_checkpoint(path: Path, step: int, keep: int) -> None:
     (path / COMPLETE).write_text(str(int(step)))
     for old in complete_checkpoints(path.parent.parent)[:-keep]:
         shutil.rmtree(old, ignore_errors=True)
+
+
+def make_logger(kind: str, run_dir: str | os.PathLike):
+    """A TorchRL logger writing under ``RUN/logs``: ``"csv"``, ``"tensorboard"`` or ``"none"``."""
+    if kind == "none":
+        return None
+    if kind not in ("csv", "tensorboard"):
+        raise ValueError(f"logger must be 'csv', 'tensorboard' or 'none', got {kind!r}.")
+    from torchrl.record.loggers import CSVLogger
+
+    if kind == "tensorboard":
+        import importlib.util
+
+        if importlib.util.find_spec("tensorboard") is None:
+            raise ValueError("logger=tensorboard needs the tensorboard package: pip install tensorboard, or use logger=csv.")
+        from torchrl.record.loggers import TensorboardLogger
+
+        return TensorboardLogger(exp_name="logs", log_dir=str(run_dir))
+    return CSVLogger(exp_name="logs", log_dir=str(run_dir))

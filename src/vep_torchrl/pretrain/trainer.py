@@ -28,7 +28,14 @@ from ..data.dataset import OfflineDataset
 from ..data.schema import package_versions, write_json_atomic
 from ..models.checkpoint import save_encoder
 from ..models.encoders import ImageEncoder, build_encoder
-from ..runs import checkpoint_dir, complete_checkpoints, finish_checkpoint, load_state, save_state
+from ..runs import (
+    checkpoint_dir,
+    complete_checkpoints,
+    finish_checkpoint,
+    load_state,
+    make_logger,
+    save_state,
+)
 from .config import PretrainConfig
 from .methods import get_method
 
@@ -175,19 +182,7 @@ class Pretrainer:
 
     # -- training ---------------------------------------------------------------------
     def _logger(self):
-        if self.rank != 0 or self.config.logger == "none":
-            return None
-        from torchrl.record.loggers import CSVLogger
-
-        if self.config.logger == "tensorboard":
-            import importlib.util
-
-            if importlib.util.find_spec("tensorboard") is None:
-                raise ValueError("logger=tensorboard needs the tensorboard package: pip install tensorboard, or use logger=csv.")
-            from torchrl.record.loggers import TensorboardLogger
-
-            return TensorboardLogger(exp_name="logs", log_dir=str(self.run_dir))
-        return CSVLogger(exp_name="logs", log_dir=str(self.run_dir))
+        return make_logger(self.config.logger, self.run_dir) if self.rank == 0 else None
 
     def train_step(self, batch) -> dict[str, float]:
         out = self.model(batch)

@@ -1,49 +1,108 @@
-"""PPO on top of a frozen encoder, from TorchRL parts (DESIGN.md section 7).
+"""PPO on top of an encoder, from TorchRL parts (DESIGN.md section 7, paper Sec. IV-C).
 
-The env pipeline embeds frames with :class:`FrozenEncoder` and stacks the last four into
-``"embedding_stack"``; rollouts therefore carry embeddings, not pixels, and the PPO epochs
-only train the small policy and value heads. ``Collector`` gathers rollouts, ``GAE``
-computes advantages, ``ClipPPOLoss`` trains the heads.
+With a frozen encoder (the paper's setting) the env pipeline embeds every frame with
+:class:`FrozenEncoder` and stacks the last four embeddings into ``"embedding_stack"``:
+rollouts carry embeddings, not pixels, and the PPO epochs only train the small policy and
+value heads. With a trainable encoder (the end-to-end baseline) the pipeline stacks the
+last four *frames* into ``"pixels_stack"`` and the actor and critic share the encoder,
+which embeds each frame and concatenates the four embeddings: the same function of the
+same frames, with gradients. ``Collector`` (or ``MultiSyncCollector`` with worker
+processes) gathers rollouts, ``GAE`` computes advantages, ``ClipPPOLoss`` trains.
 """
 
 from __future__ import annotations
 
+import functools
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import torch
-from tensordict.nn import TensorDictModule
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
-from torchrl.collectors import Collector
-from torchrl.envs import EnvBase, RewardSum, SerialEnv, TransformedEnv
+from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.envs import (
+    CatFrames,
+    Compose,
+    EnvBase,
+    ExcludeTransform,
+    ExplorationType,
+    RewardSum,
+    SerialEnv,
+    TransformedEnv,
+)
+from torchrl.envs.utils import set_exploration_type
 from torchrl.modules import ProbabilisticActor, ValueOperator
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
+from torchrl.weight_update import SharedMemWeightSyncScheme
 
+from ..data.schema import PIXELS
 from ..transforms import encoder_transforms
+from ..transforms.frozen_encoder import check_frame_shape
 
-__all__ = ["PPOConfig", "train_ppo"]
+__all__ = ["PPO", "FrameStackEncoder", "PPOConfig", "make_pipeline", "serial_envs", "train_ppo"]
+
+EnvFactory = Callable[[int], EnvBase]  # num_envs -> a batch of that many envs
 
 
 @dataclass
 class PPOConfig:
-    """PPO hyperparameters (the authors' RLlib values, REFERENCE.md section 1, scaled to a CPU)."""
+    """PPO hyperparameters: the authors' RLlib values (REFERENCE.md section 1: clip 0.1,
+    entropy 0.01, value clip 10, lr 1e-4, 10 epochs, gamma 0.95), with the batch (20000 ->
+    4096 frames), minibatch (2000 -> 512) and run length (25M -> 1M frames) scaled to a CPU.
+    Frames are agent steps (each one ``frame_skip`` emulator frames)."""
 
-    num_envs: int = 4
-    frames_per_batch: int = 512
-    total_frames: int = 20_000
-    epochs: int = 4
-    minibatch: int = 128
-    lr: float = 1e-3
+    num_envs: int = 8
+    frames_per_batch: int = 4096
+    total_frames: int = 1_000_000
+    epochs: int = 10
+    minibatch: int = 512
+    lr: float = 1e-4
     gamma: float = 0.95
     lmbda: float = 0.95
     clip_epsilon: float = 0.1
     entropy_coeff: float = 0.01
     critic_coeff: float = 0.5
+    clip_value: float | None = 10.0
     max_grad_norm: float = 0.5
     hidden: int = 0  # 0: one linear layer per head (Atari, navigation); > 0: a 2-layer MLP
+    num_frames: int = 4  # embeddings (or frames) stacked into the policy input
+    collector_workers: int = 0  # 0: collect in this process; k > 0: MultiSyncCollector, k processes
     seed: int = 0
+
+    def validate(self) -> None:
+        for name in ("num_envs", "frames_per_batch", "total_frames", "epochs", "minibatch", "num_frames"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise ValueError(f"ppo.{name} must be an integer >= 1, got {getattr(self, name)!r}.")
+        if self.frames_per_batch % self.num_envs:
+            raise ValueError(
+                f"ppo.frames_per_batch ({self.frames_per_batch}) must be a multiple of ppo.num_envs ({self.num_envs})."
+            )
+        workers = self.collector_workers
+        if not isinstance(workers, int) or workers < 0 or (workers and self.num_envs % workers):
+            raise ValueError(f"ppo.collector_workers must be 0 or divide ppo.num_envs ({self.num_envs}), got {workers!r}.")
+
+
+class FrameStackEncoder(nn.Module):
+    """Embed each of ``num_frames`` stacked frames (``[..., F*C, H, W]``) and concatenate the
+    embeddings (``[..., F*D]``, oldest first: the layout ``CatFrames`` gives embeddings)."""
+
+    def __init__(self, encoder: nn.Module, num_frames: int):
+        super().__init__()
+        self.encoder, self.num_frames = encoder, int(num_frames)
+
+    def forward(self, stack: torch.Tensor) -> torch.Tensor:
+        *lead, fc, h, w = stack.shape
+        frames = stack.reshape(*lead, self.num_frames, fc // self.num_frames, h, w)
+        return self.encoder(frames).flatten(-2)
+
+
+def serial_envs(make_one: Callable[[], EnvBase], num_envs: int) -> EnvBase:
+    """A batch of ``num_envs`` single envs in this process (for envs that do not batch
+    themselves); use as ``functools.partial(serial_envs, make_one)``."""
+    return SerialEnv(num_envs, make_one)
 
 
 def _head(in_dim: int, out_dim: int, hidden: int) -> nn.Module:
@@ -52,62 +111,242 @@ def _head(in_dim: int, out_dim: int, hidden: int) -> nn.Module:
     return nn.Sequential(nn.Linear(in_dim, hidden), nn.Tanh(), nn.Linear(hidden, hidden), nn.Tanh(), nn.Linear(hidden, out_dim))
 
 
+def make_pipeline(make_env: EnvFactory, num_envs: int, encoder: nn.Module, trainable: bool, num_frames: int) -> TransformedEnv:
+    """``make_env(num_envs)`` seen through the encoder: ``"embedding_stack"`` when frozen,
+    ``"pixels_stack"`` when trainable; always an ``"episode_return"`` (the env's own, for
+    envs that report unclipped returns, else a ``RewardSum`` of the training reward)."""
+    env = make_env(num_envs)
+    if trainable:
+        check_frame_shape(encoder, env.observation_spec[PIXELS].shape, PIXELS)
+        transform = Compose(
+            CatFrames(N=num_frames, dim=-3, in_keys=[PIXELS], out_keys=["pixels_stack"]),
+            ExcludeTransform(PIXELS),
+        )
+    else:
+        transform = encoder_transforms(encoder, num_frames=num_frames)
+    env = TransformedEnv(env, transform)
+    if "episode_return" not in env.observation_spec.keys():
+        env.append_transform(RewardSum(in_keys=env.reward_keys, out_keys=["episode_return"]))
+    return env
+
+
+class PPO:
+    """A PPO learner over ``make_env`` envs seen through ``encoder``.
+
+    Args:
+        make_env: ``num_envs -> EnvBase`` with batch size ``[num_envs]`` (picklable when
+            ``collector_workers > 0``).
+        encoder: an image encoder (uint8 ``[..., C, H, W]`` -> ``[..., D]``).
+        config: :class:`PPOConfig`.
+        trainable_encoder: train the encoder with the heads (end to end) instead of
+            freezing it.
+        name: the env's name in error messages.
+    """
+
+    def __init__(self, make_env: EnvFactory, encoder: nn.Module, config: PPOConfig, *, trainable_encoder: bool = False, name: str = "env"):
+        config.validate()
+        self.config, self.name, self.trainable = config, name, bool(trainable_encoder)
+        self.encoder = encoder
+        torch.manual_seed(config.seed)
+        self._pipeline = functools.partial(make_pipeline, make_env, encoder=encoder, trainable=self.trainable, num_frames=config.num_frames)
+        probe = self._pipeline(1)
+        action_spec = probe.full_action_spec["action"]
+        n_actions = int(action_spec.space.n)
+        common: list[TensorDictModule] = []
+        if self.trainable:
+            encoder.train().requires_grad_(True)
+            stack = FrameStackEncoder(encoder, config.num_frames)
+            with torch.no_grad():
+                in_dim = int(stack(probe.observation_spec["pixels_stack"].zero()).shape[-1])
+            common = [TensorDictModule(stack, ["pixels_stack"], ["embedding_stack"])]
+        else:
+            in_dim = int(probe.observation_spec["embedding_stack"].shape[-1])
+        probe.close(raise_if_closed=False)
+        self.policy_head = _head(in_dim, n_actions, config.hidden)
+        self.value_head = _head(in_dim, 1, config.hidden)
+        self.actor = ProbabilisticActor(
+            TensorDictSequential(*common, TensorDictModule(self.policy_head, ["embedding_stack"], ["logits"])),
+            in_keys=["logits"],
+            spec=action_spec.clone(),
+            distribution_class=torch.distributions.Categorical,
+            return_log_prob=True,
+        )
+        self.critic = TensorDictSequential(*common, ValueOperator(self.value_head, in_keys=["embedding_stack"]))
+        self.advantage = GAE(gamma=config.gamma, lmbda=config.lmbda, value_network=self.critic, average_gae=True)
+        self.loss = ClipPPOLoss(
+            self.actor,
+            self.critic,
+            clip_epsilon=config.clip_epsilon,
+            entropy_coeff=config.entropy_coeff,
+            critic_coeff=config.critic_coeff,
+            clip_value=config.clip_value,
+        )
+        self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=config.lr)
+        self.frames = 0
+        self.updates = 0
+        self.episode_returns: list[tuple[int, float]] = []  # (frames when it ended, return)
+
+    # -- state --------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        state = {
+            "policy_head": self.policy_head.state_dict(),
+            "value_head": self.value_head.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "frames": self.frames,
+            "updates": self.updates,
+            "episode_returns": torch.tensor(self.episode_returns, dtype=torch.float64).reshape(-1, 2),
+        }
+        if self.trainable:
+            state["encoder"] = self.encoder.state_dict()
+        return state
+
+    def load_state_dict(self, state: dict) -> None:
+        self.policy_head.load_state_dict(state["policy_head"])
+        self.value_head.load_state_dict(state["value_head"])
+        if self.trainable:
+            self.encoder.load_state_dict(state["encoder"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.frames, self.updates = int(state["frames"]), int(state["updates"])
+        self.episode_returns = [(int(f), float(r)) for f, r in state["episode_returns"].tolist()]
+
+    # -- collection and updates -----------------------------------------------------------
+    def env(self, num_envs: int | None = None) -> TransformedEnv:
+        """A fresh pipeline of ``num_envs`` envs (default ``config.num_envs``)."""
+        return self._pipeline(num_envs or self.config.num_envs)
+
+    def _collector(self, frames: int):
+        cfg = self.config
+        common = dict(frames_per_batch=cfg.frames_per_batch, total_frames=frames, auto_register_policy_transforms=False)
+        if cfg.collector_workers == 0:
+            env = self.env()
+            env.set_seed(cfg.seed + self.frames)
+            return Collector(env, self.actor, **common)
+        per_worker = functools.partial(self._pipeline, cfg.num_envs // cfg.collector_workers)
+        collector = MultiSyncCollector(
+            [per_worker] * cfg.collector_workers,
+            self.actor,
+            cat_results="stack",
+            # workers act with the weights of the last update_policy_weights_(), never with a
+            # mix of two optimiser steps
+            weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
+            **common,
+        )
+        collector.set_seed(cfg.seed + self.frames)
+        return collector
+
+    def batches(self, frames: int) -> Iterator[TensorDictBase]:
+        """Rollout batches ``[num_envs, frames_per_batch / num_envs]`` until ``frames`` more
+        frames have been collected; the policy the collector runs follows every update.
+        A failure in an env is re-raised naming the env and the frame count."""
+        collector = self._collector(frames)
+        try:
+            it = iter(collector)
+            while True:
+                try:
+                    data = next(it)
+                except StopIteration:
+                    return
+                except Exception as err:
+                    raise RuntimeError(
+                        f"collecting rollouts from {self.name} ({self.config.num_envs} envs, "
+                        f"{self.config.collector_workers or 'no'} worker processes) failed after "
+                        f"{self.frames} frames: {type(err).__name__}: {err}"
+                    ) from err
+                self.frames += data.numel()
+                yield data
+                collector.update_policy_weights_()
+        finally:
+            _shutdown(collector)
+
+    def update(self, data: TensorDictBase) -> dict[str, float]:
+        """GAE, then ``epochs`` passes of shuffled minibatches of ClipPPOLoss."""
+        cfg = self.config
+        with torch.no_grad():
+            self.advantage(data)
+        flat = data.reshape(-1)
+        sums: dict[str, float] = {}
+        for _ in range(cfg.epochs):
+            order = torch.randperm(flat.numel())
+            for start in range(0, flat.numel(), cfg.minibatch):
+                out = self.loss(flat[order[start : start + cfg.minibatch]])
+                total = out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]
+                if not torch.isfinite(total):
+                    raise FloatingPointError(f"the PPO loss is {float(total)} after {self.frames} frames; lower ppo.lr.")
+                self.optimizer.zero_grad(set_to_none=True)
+                total.backward()
+                nn.utils.clip_grad_norm_(self.loss.parameters(), cfg.max_grad_norm)
+                self.optimizer.step()
+                self.updates += 1
+                for key in ("loss_objective", "loss_critic", "loss_entropy", "entropy", "clip_fraction", "kl_approx"):
+                    if key in out.keys():
+                        sums[key] = sums.get(key, 0.0) + float(out[key].detach())
+        steps = cfg.epochs * math.ceil(flat.numel() / cfg.minibatch)
+        return {key: value / steps for key, value in sums.items()}
+
+    def train(self, frames: int, *, on_batch: Callable[[dict], None] | None = None) -> None:
+        """Collect and learn from ``frames`` more frames. After each update ``on_batch``
+        gets ``{"frames", "mean_return"`` (last 20 episodes) and the mean losses ``}``."""
+        for data in self.batches(frames):
+            done = data["next", "done"].squeeze(-1)
+            self.episode_returns += [(self.frames, r) for r in data["next", "episode_return"][done].reshape(-1).tolist()]
+            losses = self.update(data)
+            if on_batch is not None:
+                recent = [r for _, r in self.episode_returns[-20:]]
+                on_batch({"frames": self.frames, "mean_return": sum(recent) / len(recent) if recent else math.nan, **losses})
+
+    @torch.no_grad()
+    def evaluate(self, episodes: int, *, deterministic: bool = True, max_steps: int = 27_000, seed: int | None = None) -> dict:
+        """One episode in each of ``episodes`` envs run side by side; the mean of their
+        ``"episode_return"`` (unclipped game scores for Atari). Episodes still running after
+        ``max_steps`` count with their return so far and are reported as ``unfinished``."""
+        env = self.env(episodes)
+        env.set_seed(self.config.seed + 1 if seed is None else seed)  # not the training envs' seeds
+        returns = torch.zeros(episodes)
+        finished = torch.zeros(episodes, dtype=torch.bool)
+        mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
+        try:
+            td = env.reset()
+            with set_exploration_type(mode):
+                for _ in range(max_steps):
+                    td, nxt = env.step_and_maybe_reset(self.actor(td))
+                    current = td["next", "episode_return"].reshape(episodes)
+                    done = td["next", "done"].reshape(episodes) & ~finished
+                    returns[done] = current[done]
+                    finished |= done
+                    if bool(finished.all()):
+                        break
+                    td = nxt
+                returns[~finished] = current[~finished]
+        finally:
+            env.close(raise_if_closed=False)
+        return {
+            "episodes": episodes,
+            "mean_return": float(returns.mean()) if episodes else math.nan,
+            "returns": returns.tolist(),
+            "unfinished": int((~finished).sum()),
+            "deterministic": deterministic,
+        }
+
+
+def _shutdown(collector) -> None:
+    collector.shutdown()  # closes the envs too
+    # REFERENCE.md section 7: MultiSyncCollector hangs at exit until its schemes are shut down
+    for scheme in (getattr(collector, "_weight_sync_schemes", None) or {}).values():
+        shutdown = getattr(scheme, "shutdown", None)
+        if shutdown is not None:
+            shutdown()
+
+
 def train_ppo(
-    make_env: Callable[[], EnvBase],
-    encoder,
+    make_env: EnvFactory,
+    encoder: nn.Module,
     config: PPOConfig,
     *,
+    trainable_encoder: bool = False,
     on_batch: Callable[[dict], None] | None = None,
-) -> dict:
-    """Train a PPO policy on ``make_env`` environments seen through the frozen ``encoder``.
-
-    Returns ``{"frames", "episode_returns": [(frames, return), ...], "policy", "value"}``.
-    """
-    torch.manual_seed(config.seed)
-    env = TransformedEnv(SerialEnv(config.num_envs, make_env), encoder_transforms(encoder))
-    env.append_transform(RewardSum())
-    env.set_seed(config.seed)
-    n_actions = int(env.action_spec.space.n)
-    in_dim = int(env.observation_spec["embedding_stack"].shape[-1])
-    actor = ProbabilisticActor(
-        TensorDictModule(_head(in_dim, n_actions, config.hidden), in_keys=["embedding_stack"], out_keys=["logits"]),
-        in_keys=["logits"],
-        spec=env.action_spec,
-        distribution_class=torch.distributions.Categorical,
-        return_log_prob=True,
-    )
-    value = ValueOperator(_head(in_dim, 1, config.hidden), in_keys=["embedding_stack"])
-    advantage = GAE(gamma=config.gamma, lmbda=config.lmbda, value_network=value, average_gae=True)
-    loss = ClipPPOLoss(actor, value, clip_epsilon=config.clip_epsilon, entropy_coeff=config.entropy_coeff, critic_coeff=config.critic_coeff)
-    optimizer = torch.optim.Adam(loss.parameters(), lr=config.lr)
-    collector = Collector(
-        env, actor, frames_per_batch=config.frames_per_batch, total_frames=config.total_frames,
-        auto_register_policy_transforms=False,  # a feed-forward policy: no InitTracker needed
-    )
-    returns: list[tuple[int, float]] = []
-    frames = 0
-    try:
-        for data in collector:
-            frames += data.numel()
-            done = data["next", "done"].squeeze(-1)
-            for r in data["next", "episode_reward"][done].reshape(-1).tolist():
-                returns.append((frames, r))
-            with torch.no_grad():
-                advantage(data)
-            flat = data.reshape(-1)
-            for _ in range(config.epochs):
-                order = torch.randperm(flat.numel())
-                for start in range(0, flat.numel(), config.minibatch):
-                    out = loss(flat[order[start : start + config.minibatch]])
-                    total = out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]
-                    optimizer.zero_grad()
-                    total.backward()
-                    nn.utils.clip_grad_norm_(loss.parameters(), config.max_grad_norm)
-                    optimizer.step()
-            collector.update_policy_weights_()
-            if on_batch is not None:
-                recent = [r for _, r in returns[-20:]]
-                on_batch({"frames": frames, "mean_return": sum(recent) / len(recent) if recent else math.nan})
-    finally:
-        collector.shutdown()  # closes the env too
-    return {"frames": frames, "episode_returns": returns, "policy": actor, "value": value}
+) -> PPO:
+    """Train PPO for ``config.total_frames`` frames and return the learner (its
+    ``episode_returns`` hold ``(frames, return)`` for every finished episode)."""
+    ppo = PPO(make_env, encoder, config, trainable_encoder=trainable_encoder)
+    ppo.train(config.total_frames, on_batch=on_batch)
+    return ppo

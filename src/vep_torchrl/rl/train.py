@@ -1,9 +1,16 @@
-"""``vep train``: PPO with a frozen encoder on one env, writing a run directory.
+"""``vep train``: PPO on one env through a pretrained (frozen), random (frozen) or
+end-to-end (trainable) encoder, writing a run directory.
 
-    RUN/config.json    the full config and package versions
-    RUN/metrics.json   the learning curve (frames, mean return of the last 20 episodes),
-                       every episode return, and the final evaluation
-    RUN/curve.png      the learning curve
+    RUN/config.json        the full config, the env's resolved arguments and package versions
+    RUN/metrics.json       the learning curve (frames, mean return of the last 20 episodes,
+                           losses, frames/s), every evaluation, every episode return
+    RUN/curve.png          the learning curve, with the evaluations
+    RUN/logs/              CSV (or TensorBoard) scalars
+    RUN/checkpoints/       step_XXXXXXXX/state.pt: heads, optimiser, (e2e) encoder, counters
+
+``--resume`` continues from the newest checkpoint: the learner, its optimiser, the curve
+and the frame count are restored exactly; the envs start new episodes (emulator states are
+not saved), so a resumed run is a faithful continuation, not a bitwise replay.
 """
 
 from __future__ import annotations
@@ -11,118 +18,265 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
-from torchrl.envs import ExplorationType, TransformedEnv, set_exploration_type
 from tqdm import tqdm
 
 from ..config import YamlConfig
-from ..data.schema import package_versions, write_json_atomic
-from ..envs import ToyClimbEnv
-from ..models import ConvEncoder, load_encoder
-from ..transforms import encoder_transforms
-from .ppo import PPOConfig, train_ppo
+from ..data.schema import PIXELS, package_versions, write_json_atomic
+from ..envs import SHOOTER_GAMES, AtariShooterEnv, ToyClimbEnv, shooter_game
+from ..models import build_encoder, load_encoder
+from ..runs import (
+    checkpoint_dir,
+    complete_checkpoints,
+    finish_checkpoint,
+    load_state,
+    make_logger,
+    save_state,
+)
+from .ppo import PPO, PPOConfig, serial_envs
 
-__all__ = ["TrainConfig", "run_training"]
+__all__ = ["ENV_FAMILIES", "TrainConfig", "run_training"]
 
-ENVS = ("toy:<task>",)  # the Atari shooter suite joins next
+#: env families: the defaults a run's ``env_kwargs`` and ``ppo`` settings start from (over
+#: :class:`PPOConfig`'s). Atari collects with two worker processes, which overlap env
+#: stepping with the encoder (benchmarks/bench_ppo.py: ~1.3x the in-process Collector on 2
+#: cores); the toy task learns in seconds with a larger learning rate and smaller batches.
+ENV_FAMILIES: dict[str, dict[str, dict[str, Any]]] = {
+    "atari": {"env_kwargs": {"reward_clipping": True}, "ppo": {"collector_workers": 2}},  # returns stay unclipped
+    "toy": {
+        "env_kwargs": {"track": 8, "max_steps": 12},
+        "ppo": {"num_envs": 4, "frames_per_batch": 512, "total_frames": 12_288, "epochs": 4, "minibatch": 128, "lr": 1e-3, "clip_value": None},
+    },
+}
+_ENV_HELP = f"atari:<Game> (Game one of {', '.join(SHOOTER_GAMES)}) or toy:<task> (e.g. toy:1)"
 
 
 @dataclass
 class TrainConfig(YamlConfig):
-    """A PPO run: ``env``, ``encoder`` (a checkpoint folder, or ``random`` for a frozen random
-    ConvEncoder), PPO hyperparameters (``ppo.*``, see :class:`PPOConfig`) and evaluation."""
+    """A PPO run.
 
-    env: str = "toy:1"
+    ``env`` is ``atari:<Game>`` or ``toy:<task>``. ``env_kwargs`` and ``ppo`` override the
+    family's defaults (:data:`ENV_FAMILIES`), which override :class:`PPOConfig`'s; for the
+    env's arguments see :class:`AtariShooterEnv`. ``encoder`` is a checkpoint folder
+    (frozen), ``random`` (frozen at a random initialisation) or ``e2e`` (trained with the
+    policy); the last two build ``encoder_arch``. ``eval_every`` and ``checkpoint_every``
+    count frames (0: at the end only). Evaluation samples actions, as in training, unless
+    ``eval_deterministic`` (greedy policies can stall in Atari games).
+    """
+
+    env: str = "atari:Phoenix"
     encoder: str = "random"
+    encoder_arch: dict[str, Any] = field(default_factory=lambda: {"class": "ConvEncoder", "embed_dim": 64})
     run_dir: str = "runs/train"
     seed: int = 0
-    ppo: dict[str, Any] = field(default_factory=lambda: dataclasses.asdict(PPOConfig()))
-    env_kwargs: dict[str, Any] = field(default_factory=lambda: {"track": 8, "max_steps": 12})
-    eval_episodes: int = 10
+    ppo: dict[str, Any] = field(default_factory=dict)
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    eval_every: int = 0
+    eval_episodes: int = 8
+    eval_deterministic: bool = False
+    eval_max_steps: int = 27_000
+    checkpoint_every: int = 0
+    keep_checkpoints: int = 2
+    logger: str = "csv"
+    threads: int | None = None
 
     def validate(self) -> None:
         known = {f.name for f in dataclasses.fields(PPOConfig)}
         unknown = sorted(set(self.ppo) - known)
         if unknown:
             raise ValueError(f"unknown ppo setting(s) {unknown}; known: {sorted(known)}.")
-        if not isinstance(self.eval_episodes, int) or self.eval_episodes < 0:
-            raise ValueError(f"eval_episodes must be an integer >= 0, got {self.eval_episodes!r}.")
+        for name in ("eval_every", "eval_episodes", "checkpoint_every"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 0:
+                raise ValueError(f"{name} must be an integer >= 0, got {getattr(self, name)!r}.")
+        for name in ("eval_max_steps", "keep_checkpoints"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {getattr(self, name)!r}.")
+        if self.logger not in ("csv", "tensorboard", "none"):
+            raise ValueError(f"logger must be 'csv', 'tensorboard' or 'none', got {self.logger!r}.")
+        family, arg = self.env_family()
+        if family == "atari":
+            shooter_game(arg)  # raises with the suite's games
+        elif family == "toy" and not arg.isdigit():
+            raise ValueError(f"toy envs are toy:<task number>, got {self.env!r}.")
+        extra = sorted(set(self.env_kwargs) - _env_arguments(family))
+        if extra:
+            raise ValueError(f"unknown env_kwargs {extra} for {family} envs; known: {sorted(_env_arguments(family))}.")
+        self.ppo_config().validate()
+
+    def env_family(self) -> tuple[str, str]:
+        family, _, arg = self.env.partition(":")
+        if family not in ENV_FAMILIES or not arg:
+            raise ValueError(f"unknown env {self.env!r}; available: {_ENV_HELP}.")
+        return family, arg
+
+    def ppo_config(self) -> PPOConfig:
+        family, _ = self.env_family()
+        return PPOConfig(**{**ENV_FAMILIES[family]["ppo"], **self.ppo, "seed": self.seed})
+
+    def env_config(self) -> dict[str, Any]:
+        family, _ = self.env_family()
+        return {**ENV_FAMILIES[family]["env_kwargs"], **self.env_kwargs}
 
 
-def _encoder(config: TrainConfig):
-    if config.encoder == "random":  # 84x84 grayscale, as the paper's Atari and navigation frames
+def _env_arguments(family: str) -> set[str]:
+    import inspect
+
+    cls = AtariShooterEnv if family == "atari" else ToyClimbEnv
+    skip = {"self", "game", "task", "num_envs", "device"}
+    return {p for p in inspect.signature(cls.__init__).parameters if p not in skip}
+
+
+def _env_factory(config: TrainConfig, encoder) -> tuple[Any, dict[str, Any]]:
+    """``num_envs -> env`` and the env's resolved keyword arguments."""
+    family, arg = config.env_family()
+    kwargs = config.env_config()
+    if family == "atari":
+        return functools.partial(AtariShooterEnv, shooter_game(arg).name, **kwargs), kwargs
+    if encoder is not None:  # toy frames are drawn at any size: match the checkpoint's
+        kwargs.setdefault("size", encoder.image_size)
+    return functools.partial(serial_envs, functools.partial(ToyClimbEnv, int(arg), **kwargs)), kwargs
+
+
+def _build(config: TrainConfig) -> tuple[PPO, dict[str, Any]]:
+    pretrained = config.encoder not in ("random", "e2e")
+    encoder = load_encoder(config.encoder) if pretrained else None
+    make_env, env_kwargs = _env_factory(config, encoder)
+    if encoder is None:
+        probe = make_env(1)
+        frame_shape = probe.observation_spec[PIXELS].shape[-3:]
+        probe.close(raise_if_closed=False)
         torch.manual_seed(config.seed)
-        return ConvEncoder(1, 84, 64)
-    return load_encoder(config.encoder)
+        encoder = build_encoder(config.encoder_arch, frame_shape, source=config.env)
+    ppo = PPO(make_env, encoder, config.ppo_config(), trainable_encoder=config.encoder == "e2e", name=config.env)
+    return ppo, env_kwargs
 
 
-def _env_factory(config: TrainConfig, encoder):
-    name, _, arg = config.env.partition(":")
-    if name != "toy" or not arg.isdigit():
-        raise ValueError(f"unknown env {config.env!r}; available: {', '.join(ENVS)} (e.g. toy:1).")
-    size = getattr(encoder, "image_size", 84)
-    return functools.partial(ToyClimbEnv, int(arg), size=size, **config.env_kwargs)
-
-
-def evaluate(make_env, encoder, policy, episodes: int) -> dict[str, float]:
-    """Mean return of ``episodes`` greedy episodes (the policy's most likely action)."""
-    env = TransformedEnv(make_env(), encoder_transforms(encoder))
-    returns = []
-    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
-        for _ in range(episodes):
-            td = env.rollout(10_000, policy)
-            returns.append(float(td["next", "reward"].sum()))
-    env.close()
-    return {"episodes": episodes, "mean_return": sum(returns) / max(len(returns), 1), "returns": returns}
-
-
-def _plot(curve: list[dict], path: Path, title: str) -> None:
+def _plot(metrics: dict, path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(5, 3.2))
-    ax.plot([c["frames"] for c in curve], [c["mean_return"] for c in curve])
-    ax.set_xlabel("env frames")
-    ax.set_ylabel("mean return (last 20 episodes)")
-    ax.set_title(title)
+    fig, ax = plt.subplots(figsize=(5.5, 3.4))
+    curve = metrics["curve"]
+    ax.plot([c["frames"] for c in curve], [c["mean_return"] for c in curve], label="training (last 20 episodes)")
+    evals = metrics["evaluations"]
+    if evals:
+        ax.plot([e["frames"] for e in evals], [e["mean_return"] for e in evals], "o-", label=f"evaluation ({evals[-1]['episodes']} episodes)")
+    ax.set_xlabel("env frames (agent steps)")
+    ax.set_ylabel("episode return")
+    ax.set_title(f"PPO on {metrics['env']}, encoder {Path(metrics['encoder']).name}")
+    ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
 
-def run_training(config: TrainConfig) -> dict[str, Any]:
+def run_training(config: TrainConfig, *, resume: bool = False) -> dict[str, Any]:
     """Train, evaluate and write the run directory; returns what ``metrics.json`` holds."""
+    if config.threads:
+        torch.set_num_threads(config.threads)
     run_dir = Path(config.run_dir)
-    encoder = _encoder(config)
-    make_env = _env_factory(config, encoder)
-    ppo = PPOConfig(**{**config.ppo, "seed": config.seed})
+    ppo, env_kwargs = _build(config)
+    total = ppo.config.total_frames
+    history: dict[str, Any] = {"curve": [], "evaluations": [], "seconds": 0.0}
+    if resume:
+        history = _resume(config, ppo)
+        if ppo.frames >= total and (run_dir / "metrics.json").exists():
+            return _read_json(run_dir / "metrics.json")
     run_dir.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(run_dir / "config.json", {"config": config.to_dict(), "versions": package_versions()})
-    curve: list[dict] = []
-    bar = tqdm(total=ppo.total_frames, desc=f"ppo {config.env}", unit="frame")
+    write_json_atomic(
+        run_dir / "config.json",
+        {
+            "config": config.to_dict(),
+            "resolved": {"env_kwargs": env_kwargs, "ppo": dataclasses.asdict(ppo.config)},
+            "versions": package_versions(),
+        },
+    )
+    logger = make_logger(config.logger, run_dir)
+    bar = tqdm(total=total, initial=ppo.frames, desc=f"ppo {config.env}", unit="frame")
+    clock = {"t0": time.perf_counter(), "frames0": ppo.frames, "seconds0": history["seconds"]}
+    last = {"eval": ppo.frames, "checkpoint": ppo.frames}
+
+    def evaluate() -> dict:
+        result = {"frames": ppo.frames, **ppo.evaluate(config.eval_episodes, deterministic=config.eval_deterministic, max_steps=config.eval_max_steps)}
+        history["evaluations"].append(result)
+        if logger is not None:
+            logger.log_scalar("eval/mean_return", result["mean_return"], step=ppo.frames)
+        return result
+
+    def checkpoint() -> None:
+        history["seconds"] = clock["seconds0"] + time.perf_counter() - clock["t0"]
+        path = checkpoint_dir(run_dir, ppo.frames)
+        state = {"ppo": ppo.state_dict(), "history": history, "config": config.to_dict(), "torch_rng": torch.get_rng_state()}
+        save_state(state, path / "state.pt")
+        finish_checkpoint(path, ppo.frames, config.keep_checkpoints)
 
     def on_batch(metrics: dict) -> None:
-        curve.append(metrics)
-        bar.update(metrics["frames"] - bar.n)
+        elapsed = time.perf_counter() - clock["t0"]
+        metrics["frames_per_s"] = (ppo.frames - clock["frames0"]) / max(elapsed, 1e-9)
+        history["curve"].append(metrics)
+        bar.update(ppo.frames - bar.n)
         if not math.isnan(metrics["mean_return"]):
-            bar.set_postfix(mean_return=f"{metrics['mean_return']:.3f}")
+            bar.set_postfix(mean_return=f"{metrics['mean_return']:.3g}", fps=f"{metrics['frames_per_s']:.0f}")
+        if logger is not None:
+            for key, value in metrics.items():
+                if key != "frames" and not math.isnan(value):
+                    logger.log_scalar(f"train/{key}", value, step=ppo.frames)
+        if config.eval_every and ppo.frames - last["eval"] >= config.eval_every and ppo.frames < total:
+            last["eval"] = ppo.frames
+            evaluate()
+        if config.checkpoint_every and ppo.frames - last["checkpoint"] >= config.checkpoint_every and ppo.frames < total:
+            last["checkpoint"] = ppo.frames
+            checkpoint()
 
-    out = train_ppo(make_env, encoder, ppo, on_batch=on_batch)
+    if ppo.frames < total:
+        ppo.train(total - ppo.frames, on_batch=on_batch)
     bar.close()
+    if config.eval_episodes and (not history["evaluations"] or history["evaluations"][-1]["frames"] != ppo.frames):
+        evaluate()
+    checkpoint()
     metrics = {
         "env": config.env,
         "encoder": config.encoder,
-        "frames": out["frames"],
-        "curve": curve,
-        "episode_returns": out["episode_returns"],
-        "evaluation": evaluate(make_env, encoder, out["policy"], config.eval_episodes),
+        "frames": ppo.frames,
+        "seconds": history["seconds"],
+        "curve": history["curve"],
+        "evaluations": history["evaluations"],
+        "evaluation": history["evaluations"][-1] if history["evaluations"] else None,
+        "episode_returns": ppo.episode_returns,
     }
     write_json_atomic(run_dir / "metrics.json", metrics)
-    _plot(curve, run_dir / "curve.png", f"PPO on {config.env}, encoder {Path(config.encoder).name}")
+    _plot(metrics, run_dir / "curve.png")
     return metrics
+
+
+def _read_json(path: Path) -> dict:
+    import json
+
+    return json.loads(path.read_text())
+
+
+def _resume(config: TrainConfig, ppo: PPO) -> dict[str, Any]:
+    found = complete_checkpoints(config.run_dir)
+    if not found:
+        raise FileNotFoundError(f"--resume: {Path(config.run_dir) / 'checkpoints'} holds no complete checkpoint.")
+    state = load_state(found[-1] / "state.pt")
+    saved = TrainConfig.from_dict(state["config"])
+    for key in ("env", "encoder", "encoder_arch", "seed"):
+        if getattr(saved, key) != getattr(config, key):
+            raise ValueError(f"--resume: {key} was {getattr(saved, key)!r} in {found[-1]}, now {getattr(config, key)!r}.")
+    if saved.env_config() != config.env_config():
+        raise ValueError(f"--resume: env_kwargs were {saved.env_config()} in {found[-1]}, now {config.env_config()}.")
+    before, now = dataclasses.asdict(saved.ppo_config()), dataclasses.asdict(config.ppo_config())
+    changed = sorted(k for k in now if k != "total_frames" and before[k] != now[k])
+    if changed:
+        raise ValueError(f"--resume: ppo settings {changed} differ from {found[-1]}; only ppo.total_frames may change.")
+    ppo.load_state_dict(state["ppo"])
+    torch.set_rng_state(state["torch_rng"])
+    return state["history"]

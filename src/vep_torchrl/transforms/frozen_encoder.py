@@ -21,7 +21,7 @@ from torchrl.envs.transforms import CatFrames, Compose, Transform
 from ..data.schema import PIXELS
 from ..models.checkpoint import load_encoder
 
-__all__ = ["FrozenEncoder", "encoder_transforms"]
+__all__ = ["FrozenEncoder", "check_frame_shape", "encoder_transforms"]
 
 
 class FrozenEncoder(Transform):
@@ -92,13 +92,7 @@ class FrozenEncoder(Transform):
             if in_key not in observation_spec.keys(include_nested=True):
                 raise KeyError(f"FrozenEncoder reads {in_key!r}, which the env does not observe; its observations: {list(observation_spec.keys(True, True))}.")
             spec = observation_spec[in_key]
-            expected = getattr(self.encoder, "input_shape", None)
-            if expected is not None and tuple(spec.shape[-3:]) != tuple(expected):
-                raise ValueError(
-                    f"the encoder takes frames of shape {tuple(expected)} but the env's {in_key!r} are "
-                    f"{tuple(spec.shape[-3:])}: build the env with matching frames (grayscale, size) "
-                    "or pretrain an encoder on them."
-                )
+            check_frame_shape(self.encoder, spec.shape, in_key)
             dim = self.embed_dim
             if dim is None:
                 dim = int(self._apply_transform(spec.zero()).shape[-1])
@@ -111,6 +105,17 @@ class FrozenEncoder(Transform):
         return (
             f"{type(self).__name__}(encoder={type(self.encoder).__name__}, in_keys={self.in_keys}, "
             f"out_keys={self.out_keys}, del_keys={self.del_keys})"
+        )
+
+
+def check_frame_shape(encoder: nn.Module, shape: Sequence[int], key: NestedKey = PIXELS) -> None:
+    """Raise if ``encoder`` (with an ``input_shape``) cannot take frames of ``shape[-3:]``."""
+    expected = getattr(encoder, "input_shape", None)
+    if expected is not None and tuple(shape[-3:]) != tuple(expected):
+        raise ValueError(
+            f"the encoder takes frames of shape {tuple(expected)} but the env's {key!r} are "
+            f"{tuple(shape[-3:])}: build the env with matching frames (grayscale, size) "
+            "or pretrain an encoder on them."
         )
 
 
