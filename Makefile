@@ -37,6 +37,7 @@ bench: $(BIN)/.installed
 	$(BIN)/python benchmarks/bench_values.py
 	$(BIN)/python benchmarks/bench_sampler.py --json benchmarks/results_bench_sampler.json
 	$(BIN)/python benchmarks/bench_pretrain.py --json benchmarks/results_bench_pretrain.json
+	$(BIN)/python benchmarks/bench_ppo.py --json benchmarks/results_bench_ppo.json
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache
