@@ -119,6 +119,26 @@ def _cmd_import(args) -> int:
     return 0
 
 
+def _cmd_collect(args) -> int:
+    from .collect import collect_atari
+    from .config import _parse
+    from .data import OfflineDataset
+
+    policy = _parse(args.policy)
+    if not isinstance(policy, dict):
+        raise ValueError(f"--policy must be a mapping such as '{{kind: sticky, repeat: 0.8}}', got {args.policy!r}.")
+    collect_atari(args.path, args.games, args.frames, policy=policy, num_envs=args.envs, sticky_actions=args.sticky_actions,
+                  chunk_frames=args.chunk_frames, seed=args.seed, resume=args.resume)
+    ds = OfflineDataset.load(args.path)
+    ds.add_values(gamma=args.gamma, reset_on_reward=True)  # the authors' Atari values (REFERENCE.md section 1)
+    summary = ds.summary(bins=10)
+    _print_summary(summary, ds.value_config, sys.stdout)
+    out = Path(args.path) / "collect_summary.json"
+    out.write_text(json.dumps({"summary": summary, "values": ds.value_config, "policy": policy}, indent=2))
+    print(f"wrote {args.path}; summary in {out}")
+    return 0
+
+
 def _cmd_pretrain(args) -> int:
     from .pretrain import METHODS, PretrainConfig, Pretrainer
 
@@ -196,6 +216,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pixels-key", help="torchrl: the image key (default pixels or observation)")
     p.add_argument("--keep-padding", action="store_true", help="keep Dopamine's black padding frames")
     p.set_defaults(func=_cmd_import)
+
+    p = sub.add_parser("collect", help="collect unlabeled data from behaviour policies in Atari shooters")
+    p.add_argument("path", help="the new dataset folder")
+    p.add_argument("--games", nargs="+", default=["SpaceInvaders", "DemonAttack"], help="suite games, one task each")
+    p.add_argument("--frames", type=int, default=20_000, help="frames per game (whole episodes)")
+    p.add_argument("--policy", default="{kind: random}",
+                   help="behaviour policy as YAML: {kind: random}, {kind: sticky, repeat: 0.8}, "
+                        "{kind: mixture, components: [...], weights: [...]}")
+    p.add_argument("--envs", type=int, default=8)
+    p.add_argument("--sticky-actions", type=float, default=0.0, help="ALE's repeat-action probability")
+    p.add_argument("--chunk-frames", type=int, default=20_000, help="frames per atomically committed chunk")
+    p.add_argument("--gamma", type=float, default=0.95, help="for the Monte Carlo values added at the end")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--resume", action="store_true", help="continue an interrupted collection in PATH")
+    p.set_defaults(func=_cmd_collect)
 
     p = _config_command(
         sub,

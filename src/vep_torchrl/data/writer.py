@@ -249,6 +249,15 @@ class OfflineDatasetWriter:
     def num_episodes(self) -> int:
         return self._next_episode
 
+    def committed_frames_per_task(self) -> list[int]:
+        """Frames of each task in the committed chunks (what a resumed writer starts from)."""
+        counts = torch.zeros(len(self.tasks), dtype=torch.int64)
+        for chunk in self._finished_chunks():
+            counts += torch.bincount(TensorDict.load_memmap(chunk)[TASK], minlength=len(self.tasks))
+        for td in self._memory_chunks:
+            counts += torch.bincount(td[TASK], minlength=len(self.tasks))
+        return counts.tolist()
+
     # -- appending ------------------------------------------------------------------
     def _task_id(self, task: int | str | Any) -> int | torch.Tensor:
         """A task id (from an id or a name), or an ``[N]`` tensor of ids, range-checked."""

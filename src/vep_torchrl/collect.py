@@ -1,0 +1,181 @@
+"""``vep collect``: suboptimal, unlabeled data from behaviour policies in Atari shooters.
+
+Each game is a task. ``num_envs`` copies of it step together (``AtariShooterEnv``); every
+finished episode is written whole (pixels, unclipped rewards, terminated / truncated; no
+actions) through :class:`OfflineDatasetWriter`, whose chunks are committed atomically, so
+an interrupted run keeps every finished chunk and ``resume=True`` tops each game up to its
+frame budget. Episodes still running when a game's budget is reached are dropped: a
+dataset holds whole episodes only.
+
+Behaviour policies act on the six shared actions:
+
+- ``{"kind": "random"}``: uniform;
+- ``{"kind": "sticky", "repeat": 0.8}``: repeat the previous action with that
+  probability, else draw uniformly (longer moves, as a human-like random player);
+- ``{"kind": "mixture", "components": [spec, ...], "weights": [w, ...]}``: each episode
+  is played by one component, drawn with those weights.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .data.schema import TaskInfo
+from .data.writer import OfflineDatasetWriter
+from .envs import SHOOTER_ACTIONS, AtariShooterEnv, shooter_game
+
+__all__ = ["BehaviourPolicy", "collect_atari", "make_policy"]
+
+
+class BehaviourPolicy:
+    """Actions for ``num_envs`` envs from a seeded numpy generator; ``begin(mask)`` marks
+    the envs whose episodes start now."""
+
+    def __init__(self, num_envs: int, rng: np.random.Generator):
+        self.num_envs, self.rng = num_envs, rng
+
+    def begin(self, mask: np.ndarray) -> None:
+        """Called with the envs starting an episode (all of them first)."""
+
+    def act(self) -> np.ndarray:
+        raise NotImplementedError
+
+
+class _Random(BehaviourPolicy):
+    def act(self) -> np.ndarray:
+        return self.rng.integers(0, len(SHOOTER_ACTIONS), self.num_envs)
+
+
+class _Sticky(BehaviourPolicy):
+    def __init__(self, num_envs: int, rng: np.random.Generator, repeat: float):
+        super().__init__(num_envs, rng)
+        if not 0.0 <= repeat < 1.0:
+            raise ValueError(f"a sticky policy's repeat is a probability in [0, 1), got {repeat}.")
+        self.repeat = repeat
+        self.last = self.rng.integers(0, len(SHOOTER_ACTIONS), num_envs)
+
+    def begin(self, mask: np.ndarray) -> None:
+        self.last[mask] = self.rng.integers(0, len(SHOOTER_ACTIONS), int(mask.sum()))
+
+    def act(self) -> np.ndarray:
+        fresh = self.rng.integers(0, len(SHOOTER_ACTIONS), self.num_envs)
+        keep = self.rng.random(self.num_envs) < self.repeat
+        self.last = np.where(keep, self.last, fresh)
+        return self.last.copy()
+
+
+class _Mixture(BehaviourPolicy):
+    def __init__(self, num_envs: int, rng: np.random.Generator, components: list[BehaviourPolicy], weights: Sequence[float]):
+        super().__init__(num_envs, rng)
+        w = np.asarray(weights, dtype=np.float64)
+        if len(w) != len(components) or not len(w) or (w < 0).any() or w.sum() <= 0:
+            raise ValueError(f"a mixture needs one non-negative weight per component (not all 0), got {list(weights)}.")
+        self.components, self.p = components, w / w.sum()
+        self.which = np.zeros(num_envs, dtype=np.int64)
+
+    def begin(self, mask: np.ndarray) -> None:
+        self.which[mask] = self.rng.choice(len(self.components), size=int(mask.sum()), p=self.p)
+        for c in self.components:
+            c.begin(mask)
+
+    def act(self) -> np.ndarray:
+        actions = np.stack([c.act() for c in self.components])
+        return actions[self.which, np.arange(self.num_envs)]
+
+
+def make_policy(spec: dict[str, Any], num_envs: int, rng: np.random.Generator) -> BehaviourPolicy:
+    """A behaviour policy from its spec (see the module docstring)."""
+    spec = dict(spec)
+    kind = spec.pop("kind", None)
+    if kind == "random" and not spec:
+        return _Random(num_envs, rng)
+    if kind == "sticky" and set(spec) <= {"repeat"}:
+        return _Sticky(num_envs, rng, float(spec.get("repeat", 0.8)))
+    if kind == "mixture" and set(spec) == {"components", "weights"}:
+        return _Mixture(num_envs, rng, [make_policy(c, num_envs, rng) for c in spec["components"]], spec["weights"])
+    raise ValueError(
+        f"bad behaviour policy {dict(kind=kind, **spec)!r}: use {{kind: random}}, {{kind: sticky, repeat: 0.8}} "
+        "or {kind: mixture, components: [...], weights: [...]}."
+    )
+
+
+@dataclass
+class _Episodes:
+    """Per-env buffers of the episode being played."""
+
+    pixels: list[list[torch.Tensor]]
+    rewards: list[list[float]]
+
+
+def collect_atari(
+    path: str,
+    games: Sequence[str],
+    frames_per_game: int,
+    *,
+    policy: dict[str, Any] | None = None,
+    num_envs: int = 8,
+    sticky_actions: float = 0.0,
+    max_episode_frames: int = 108_000,
+    chunk_frames: int = 50_000,
+    seed: int = 0,
+    resume: bool = False,
+) -> OfflineDatasetWriter:
+    """Collect ``frames_per_game`` frames (whole episodes) of each game into ``path`` and
+    close the dataset; returns the closed writer (``OfflineDataset.load(path)`` reads it)."""
+    if frames_per_game < 1 or num_envs < 1:
+        raise ValueError(f"frames_per_game and num_envs must be >= 1, got {frames_per_game}, {num_envs}.")
+    policy = policy or {"kind": "random"}
+    names = [shooter_game(g).name for g in games]
+    tasks = [
+        TaskInfo(name=n, env=f"AtariShooterEnv({n!r}, sticky_actions={sticky_actions})", behaviour_policy=repr(policy), seed=seed)
+        for n in names
+    ]
+    make_policy(policy, 1, np.random.default_rng(0))  # a bad spec fails before anything is written
+    writer = OfflineDatasetWriter(
+        path, tasks, chunk_frames=chunk_frames, resume=resume,
+        extra_metadata={"collector": "vep collect", "policy": policy, "frames_per_game": frames_per_game, "num_envs": num_envs},
+    )
+    done_frames = writer.committed_frames_per_task()
+    bar = tqdm(total=frames_per_game * len(names), initial=sum(min(d, frames_per_game) for d in done_frames), desc="collect", unit="frame")
+    for task, name in enumerate(names):
+        written = done_frames[task]
+        if written >= frames_per_game:
+            continue
+        # a resumed game continues from other seeds than the ones its finished chunks used
+        rng = np.random.default_rng([seed, task, written])
+        env = AtariShooterEnv(name, num_envs, sticky_actions=sticky_actions, max_episode_frames=max_episode_frames)
+        env.set_seed(int(rng.integers(2**31)))
+        actor = make_policy(policy, num_envs, rng)
+        buffers = _Episodes([[] for _ in range(num_envs)], [[] for _ in range(num_envs)])
+        td = env.reset()
+        actor.begin(np.ones(num_envs, dtype=bool))
+        while written < frames_per_game:
+            td["action"] = torch.from_numpy(actor.act())
+            td, following = env.step_and_maybe_reset(td)
+            reward = td["next", "raw_reward"].reshape(num_envs).tolist()
+            for i in range(num_envs):
+                buffers.pixels[i].append(td["pixels"][i])
+                buffers.rewards[i].append(reward[i])
+            ended = td["next", "done"].reshape(num_envs).numpy()
+            terminated = td["next", "terminated"].reshape(num_envs).numpy()
+            for i in np.flatnonzero(ended):
+                if written < frames_per_game:
+                    n = len(buffers.rewards[i])
+                    writer.add_episode(torch.stack(buffers.pixels[i]), torch.tensor(buffers.rewards[i]), task=task, terminated=bool(terminated[i]))
+                    written += n
+                    bar.update(n)
+                buffers.pixels[i], buffers.rewards[i] = [], []
+            if ended.any():
+                actor.begin(ended)
+            td = following
+        env.close()
+    bar.close()
+    writer.close()
+    return writer
+

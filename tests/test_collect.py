@@ -1,0 +1,83 @@
+"""``vep collect``: behaviour policies, valid datasets of whole episodes, interruption and resume."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from vep_torchrl.cli import main
+from vep_torchrl.collect import collect_atari, make_policy
+from vep_torchrl.data import OfflineDataset, OfflineDatasetWriter
+from vep_torchrl.envs import atari
+
+
+def test_sticky_repeats_and_mixture_weights_over_many_draws():
+    sticky = make_policy({"kind": "sticky", "repeat": 0.8}, 1000, np.random.default_rng(0))
+    draws = np.stack([sticky.act() for _ in range(51)])
+    same = float(np.mean(draws[1:] == draws[:-1]))
+    assert abs(same - (0.8 + 0.2 / 6)) < 0.01  # a fresh draw repeats by chance 1 time in 6
+    mix = make_policy({"kind": "mixture", "components": [{"kind": "random"}, {"kind": "sticky"}], "weights": [1, 3]},
+                      4000, np.random.default_rng(1))
+    mix.begin(np.ones(4000, dtype=bool))
+    assert abs(mix.which.mean() - 0.75) < 0.03
+    actions = mix.act()
+    assert actions.min() >= 0 and actions.max() <= 5
+
+
+@pytest.mark.parametrize("spec", [{"kind": "greedy"}, {"kind": "random", "eps": 0.1}, {"kind": "mixture", "components": [{"kind": "random"}], "weights": [-1]}])
+def test_bad_policies_fail_before_anything_is_written(tmp_path, spec):
+    with pytest.raises(ValueError, match=r"bad behaviour policy|one non-negative weight"):
+        collect_atari(str(tmp_path / "d"), ["SpaceInvaders"], 100, policy=spec)
+    assert not (tmp_path / "d").exists()
+
+
+@pytest.mark.parametrize("policy", [{"kind": "random"}, {"kind": "sticky", "repeat": 0.9}])
+def test_each_policy_writes_a_valid_dataset_of_whole_episodes(tmp_path, policy):
+    collect_atari(str(tmp_path / "d"), ["SpaceInvaders"], 300, policy=policy, num_envs=2, seed=3)
+    ds = OfflineDataset.load(tmp_path / "d")
+    assert ds.validate() == []
+    assert ds.task_names == ["SpaceInvaders"] and len(ds) >= 300
+    td = ds.data
+    assert "action" not in td.keys() and td["pixels"].shape[1:] == (1, 84, 84)
+    assert bool(td["next", "done"][-1]) and td["next", "reward"].max() > 1  # unclipped scores
+
+
+def test_an_interrupted_collection_keeps_its_chunks_and_resume_finishes_it(tmp_path, monkeypatch):
+    path = str(tmp_path / "d")
+    original = atari.AtariShooterEnv.__init__
+
+    def crash_on_phoenix(self, game, *args, **kwargs):
+        if game == "Phoenix":
+            raise OSError("killed")
+        original(self, game, *args, **kwargs)
+
+    monkeypatch.setattr(atari.AtariShooterEnv, "__init__", crash_on_phoenix)
+    with pytest.raises(OSError, match="killed"):
+        collect_atari(path, ["SpaceInvaders", "Phoenix"], 300, num_envs=2, chunk_frames=50)
+    with pytest.raises(ValueError, match="is an unfinished dataset"):
+        OfflineDataset.load(path)  # not finished: not loadable, but its chunks are on disk
+    monkeypatch.setattr(atari.AtariShooterEnv, "__init__", original)
+    with pytest.raises(FileExistsError, match="resume=True"):
+        collect_atari(path, ["SpaceInvaders", "Phoenix"], 300, num_envs=2, chunk_frames=50)
+    kept = sorted((tmp_path / "d" / "chunks").glob("chunk_*"))
+    assert kept
+    committed = OfflineDatasetWriter(path, ["SpaceInvaders", "Phoenix"], resume=True).committed_frames_per_task()
+    assert committed[0] >= 300 and committed[1] == 0
+    collect_atari(path, ["SpaceInvaders", "Phoenix"], 300, num_envs=2, chunk_frames=50, resume=True)
+    ds = OfflineDataset.load(path)
+    assert ds.validate() == []
+    counts = torch.bincount(ds.data["task"], minlength=2).tolist()
+    assert counts[0] == committed[0] and counts[1] >= 300  # the first game was not collected again
+    episodes = ds.data["episode"]
+    assert torch.equal(episodes.unique(), torch.arange(int(episodes.max()) + 1))  # ids stay unique across the resume
+
+
+def test_vep_collect_prints_and_writes_the_summary(tmp_path, capsys):
+    assert main(["collect", str(tmp_path / "d"), "--games", "DemonAttack", "--frames", "200", "--envs", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "value histogram of DemonAttack" in out
+    summary = json.loads((tmp_path / "d" / "collect_summary.json").read_text())
+    assert summary["policy"] == {"kind": "random"} and summary["values"]["gamma"] == 0.95
+    assert main(["collect", str(tmp_path / "e"), "--games", "Pong"]) == 2
+    assert "'Pong' is not in the Atari shooter suite" in capsys.readouterr().err
