@@ -1,5 +1,6 @@
 """``vep collect``: behaviour policies, valid datasets of whole episodes, interruption and resume."""
 
+import functools
 import json
 
 import numpy as np
@@ -14,14 +15,14 @@ from vep_torchrl.envs import atari
 
 def test_sticky_repeats_and_mixture_weights_over_many_draws():
     sticky = make_policy({"kind": "sticky", "repeat": 0.8}, 1000, np.random.default_rng(0))
-    draws = np.stack([sticky.act() for _ in range(51)])
+    draws = np.stack([sticky.act(None) for _ in range(51)])
     same = float(np.mean(draws[1:] == draws[:-1]))
     assert abs(same - (0.8 + 0.2 / 6)) < 0.01  # a fresh draw repeats by chance 1 time in 6
     mix = make_policy({"kind": "mixture", "components": [{"kind": "random"}, {"kind": "sticky"}], "weights": [1, 3]},
                       4000, np.random.default_rng(1))
     mix.begin(np.ones(4000, dtype=bool))
     assert abs(mix.which.mean() - 0.75) < 0.03
-    actions = mix.act()
+    actions = mix.act(None)
     assert actions.min() >= 0 and actions.max() <= 5
 
 
@@ -81,3 +82,50 @@ def test_vep_collect_prints_and_writes_the_summary(tmp_path, capsys):
     assert summary["policy"] == {"kind": "random"} and summary["values"]["gamma"] == 0.95
     assert main(["collect", str(tmp_path / "e"), "--games", "Pong"]) == 2
     assert "'Pong' is not in the Atari shooter suite" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def agent_run(tmp_path_factory):
+    run = tmp_path_factory.mktemp("agent") / "run"
+    assert main(["train", "env=atari:Phoenix", "encoder=random", f"run_dir={run}", "ppo.num_envs=2", "ppo.frames_per_batch=128",
+                 "ppo.total_frames=128", "ppo.collector_workers=0", "eval_episodes=0", "encoder_arch.embed_dim=8"]) == 0
+    return run
+
+
+def test_a_trained_agent_acts_exactly_as_its_training_pipeline(agent_run):
+    from torchrl.envs import ExplorationType, set_exploration_type
+
+    from vep_torchrl.envs import AtariShooterEnv
+    from vep_torchrl.rl import load_trained, make_pipeline
+
+    ppo, _ = load_trained(agent_run)
+    agent = make_policy({"kind": "epsilon_greedy", "run": str(agent_run), "epsilon": 0.0}, 2, np.random.default_rng(0))
+    short = functools.partial(AtariShooterEnv, "Phoenix", max_episode_frames=800)  # truncated every 200 steps
+    piped, raw = make_pipeline(short, 2, ppo.encoder, trainable=False, num_frames=4), short(2)
+    piped.set_seed(5)
+    raw.set_seed(5)
+    td_p, td_r = piped.reset(), raw.reset()
+    agent.begin(np.ones(2, dtype=bool))
+    episodes_ended = 0
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        for _ in range(450):
+            expected = ppo.actor(td_p)["action"]
+            td_r["action"] = torch.from_numpy(agent.act(td_r["pixels"]))
+            assert torch.equal(td_r["action"], expected)
+            assert torch.equal(agent.stack.flatten(1), td_p["embedding_stack"])  # the same input to the head
+            td_p, next_p = piped.step_and_maybe_reset(td_p)
+            td_r, next_r = raw.step_and_maybe_reset(td_r)
+            ended = td_r["next", "done"].reshape(2).numpy()
+            agent.begin(ended)
+            episodes_ended += int(ended.sum())
+            td_p, td_r = next_p, next_r
+    assert episodes_ended == 4  # the stacks were compared across resets too
+
+
+def test_softmax_agent_collection_and_agent_errors(tmp_path, agent_run):
+    collect_atari(str(tmp_path / "d"), ["Phoenix"], 200, policy={"kind": "softmax", "run": str(agent_run), "temperature": 2.0}, num_envs=2)
+    assert OfflineDataset.load(tmp_path / "d").validate() == []
+    with pytest.raises(ValueError, match="epsilon is a probability"):
+        make_policy({"kind": "epsilon_greedy", "run": str(agent_run), "epsilon": 2}, 1, np.random.default_rng(0))
+    with pytest.raises(FileNotFoundError, match="is not a vep train run"):
+        make_policy({"kind": "softmax", "run": str(tmp_path)}, 1, np.random.default_rng(0))

@@ -65,7 +65,6 @@ def test_end_to_end_trains_the_encoder_and_multisync_collection_matches_the_fram
     ppo = train_ppo(TOY, encoder, PPOConfig(total_frames=1024, **{**FAST, "collector_workers": 2}), trainable_encoder=True)
     assert ppo.frames == 1024 and ppo.updates == 2 * 4 * 4
     assert not all(torch.equal(a, b) for a, b in zip(before, encoder.parameters(), strict=True))
-    assert "encoder" in ppo.state_dict()
 
 
 class _BrokenToy(ToyClimbEnv):

@@ -12,8 +12,16 @@ Behaviour policies act on the six shared actions:
 - ``{"kind": "random"}``: uniform;
 - ``{"kind": "sticky", "repeat": 0.8}``: repeat the previous action with that
   probability, else draw uniformly (longer moves, as a human-like random player);
+- ``{"kind": "epsilon_greedy", "run": DIR, "epsilon": 0.1}``: the most likely action of a
+  trained ``vep train`` agent, a uniform one with probability epsilon;
+- ``{"kind": "softmax", "run": DIR, "temperature": 1.0}``: the agent's action
+  distribution, its logits divided by the temperature;
 - ``{"kind": "mixture", "components": [spec, ...], "weights": [w, ...]}``: each episode
   is played by one component, drawn with those weights.
+
+A trained agent sees what it saw in training: each frame embedded by its encoder and the
+last ``num_frames`` embeddings concatenated, repeated at an episode's first frame (as
+``CatFrames`` pads).
 """
 
 from __future__ import annotations
@@ -35,7 +43,7 @@ __all__ = ["BehaviourPolicy", "collect_atari", "make_policy"]
 
 class BehaviourPolicy:
     """Actions for ``num_envs`` envs from a seeded numpy generator; ``begin(mask)`` marks
-    the envs whose episodes start now."""
+    the envs whose episodes start now, ``act(pixels)`` gets their current frames."""
 
     def __init__(self, num_envs: int, rng: np.random.Generator):
         self.num_envs, self.rng = num_envs, rng
@@ -43,12 +51,12 @@ class BehaviourPolicy:
     def begin(self, mask: np.ndarray) -> None:
         """Called with the envs starting an episode (all of them first)."""
 
-    def act(self) -> np.ndarray:
+    def act(self, pixels: torch.Tensor) -> np.ndarray:
         raise NotImplementedError
 
 
 class _Random(BehaviourPolicy):
-    def act(self) -> np.ndarray:
+    def act(self, pixels: torch.Tensor) -> np.ndarray:
         return self.rng.integers(0, len(SHOOTER_ACTIONS), self.num_envs)
 
 
@@ -63,7 +71,7 @@ class _Sticky(BehaviourPolicy):
     def begin(self, mask: np.ndarray) -> None:
         self.last[mask] = self.rng.integers(0, len(SHOOTER_ACTIONS), int(mask.sum()))
 
-    def act(self) -> np.ndarray:
+    def act(self, pixels: torch.Tensor) -> np.ndarray:
         fresh = self.rng.integers(0, len(SHOOTER_ACTIONS), self.num_envs)
         keep = self.rng.random(self.num_envs) < self.repeat
         self.last = np.where(keep, self.last, fresh)
@@ -84,9 +92,48 @@ class _Mixture(BehaviourPolicy):
         for c in self.components:
             c.begin(mask)
 
-    def act(self) -> np.ndarray:
-        actions = np.stack([c.act() for c in self.components])
+    def act(self, pixels: torch.Tensor) -> np.ndarray:
+        actions = np.stack([c.act(pixels) for c in self.components])
         return actions[self.which, np.arange(self.num_envs)]
+
+
+class _Agent(BehaviourPolicy):
+    """A trained ``vep train`` agent, epsilon-greedy (``temperature is None``) or softmax."""
+
+    def __init__(self, num_envs: int, rng: np.random.Generator, run: str, epsilon: float | None, temperature: float | None):
+        from .rl.train import load_trained
+
+        super().__init__(num_envs, rng)
+        if epsilon is not None and not 0.0 <= epsilon <= 1.0:
+            raise ValueError(f"epsilon is a probability in [0, 1], got {epsilon}.")
+        if temperature is not None and temperature <= 0:
+            raise ValueError(f"a softmax temperature must be > 0, got {temperature}.")
+        ppo, config = load_trained(run)
+        if config.env_family()[0] != "atari":
+            raise ValueError(f"{run} was trained on {config.env}, not on an Atari shooter: its actions mean nothing here.")
+        self.encoder, self.head = ppo.encoder.eval(), ppo.policy_head.eval()
+        self.num_frames, self.epsilon, self.temperature = ppo.config.num_frames, epsilon, temperature
+        self.stack: torch.Tensor | None = None
+        self.fresh = np.ones(num_envs, dtype=bool)
+
+    def begin(self, mask: np.ndarray) -> None:
+        self.fresh |= mask
+
+    @torch.no_grad()
+    def act(self, pixels: torch.Tensor) -> np.ndarray:
+        emb = self.encoder(pixels).unsqueeze(1)  # [N, 1, D]
+        repeated = emb.expand(-1, self.num_frames, -1)
+        shifted = repeated if self.stack is None else torch.cat([self.stack[:, 1:], emb], dim=1)
+        self.stack = torch.where(torch.from_numpy(self.fresh)[:, None, None], repeated, shifted)
+        self.fresh[:] = False
+        logits = self.head(self.stack.flatten(1)).double()
+        if self.temperature is None:
+            greedy = logits.argmax(-1).numpy()
+            explore = self.rng.random(self.num_envs) < self.epsilon
+            return np.where(explore, self.rng.integers(0, len(SHOOTER_ACTIONS), self.num_envs), greedy)
+        cdf = torch.softmax(logits / self.temperature, -1).cumsum(-1).numpy()
+        u = self.rng.random((self.num_envs, 1)) * cdf[:, -1:]
+        return np.minimum((cdf < u).sum(-1), len(SHOOTER_ACTIONS) - 1)
 
 
 def make_policy(spec: dict[str, Any], num_envs: int, rng: np.random.Generator) -> BehaviourPolicy:
@@ -97,10 +144,15 @@ def make_policy(spec: dict[str, Any], num_envs: int, rng: np.random.Generator) -
         return _Random(num_envs, rng)
     if kind == "sticky" and set(spec) <= {"repeat"}:
         return _Sticky(num_envs, rng, float(spec.get("repeat", 0.8)))
+    if kind == "epsilon_greedy" and "run" in spec and set(spec) <= {"run", "epsilon"}:
+        return _Agent(num_envs, rng, spec["run"], float(spec.get("epsilon", 0.1)), None)
+    if kind == "softmax" and "run" in spec and set(spec) <= {"run", "temperature"}:
+        return _Agent(num_envs, rng, spec["run"], None, float(spec.get("temperature", 1.0)))
     if kind == "mixture" and set(spec) == {"components", "weights"}:
         return _Mixture(num_envs, rng, [make_policy(c, num_envs, rng) for c in spec["components"]], spec["weights"])
     raise ValueError(
-        f"bad behaviour policy {dict(kind=kind, **spec)!r}: use {{kind: random}}, {{kind: sticky, repeat: 0.8}} "
+        f"bad behaviour policy {dict(kind=kind, **spec)!r}: use {{kind: random}}, {{kind: sticky, repeat: 0.8}}, "
+        "{kind: epsilon_greedy, run: DIR, epsilon: 0.1}, {kind: softmax, run: DIR, temperature: 1.0} "
         "or {kind: mixture, components: [...], weights: [...]}."
     )
 
@@ -156,7 +208,7 @@ def collect_atari(
         td = env.reset()
         actor.begin(np.ones(num_envs, dtype=bool))
         while written < frames_per_game:
-            td["action"] = torch.from_numpy(actor.act())
+            td["action"] = torch.from_numpy(actor.act(td["pixels"]))
             td, following = env.step_and_maybe_reset(td)
             reward = td["next", "raw_reward"].reshape(num_envs).tolist()
             for i in range(num_envs):

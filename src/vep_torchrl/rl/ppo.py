@@ -188,7 +188,9 @@ class PPO:
 
     # -- state --------------------------------------------------------------------------
     def state_dict(self) -> dict:
-        state = {
+        return {
+            # the encoder too, frozen or not: a saved agent acts without its pretraining run
+            "encoder": self.encoder.state_dict(),
             "policy_head": self.policy_head.state_dict(),
             "value_head": self.value_head.state_dict(),
             "optimizer": self.optimizer.state_dict(),
@@ -196,15 +198,11 @@ class PPO:
             "updates": self.updates,
             "episode_returns": torch.tensor(self.episode_returns, dtype=torch.float64).reshape(-1, 2),
         }
-        if self.trainable:
-            state["encoder"] = self.encoder.state_dict()
-        return state
 
     def load_state_dict(self, state: dict) -> None:
+        self.encoder.load_state_dict(state["encoder"])
         self.policy_head.load_state_dict(state["policy_head"])
         self.value_head.load_state_dict(state["value_head"])
-        if self.trainable:
-            self.encoder.load_state_dict(state["encoder"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.frames, self.updates = int(state["frames"]), int(state["updates"])
         self.episode_returns = [(int(f), float(r)) for f, r in state["episode_returns"].tolist()]

@@ -40,7 +40,7 @@ from ..runs import (
 )
 from .ppo import PPO, PPOConfig, serial_envs
 
-__all__ = ["ENV_FAMILIES", "TrainConfig", "run_training"]
+__all__ = ["ENV_FAMILIES", "TrainConfig", "load_trained", "run_training"]
 
 #: env families: the defaults a run's ``env_kwargs`` and ``ppo`` settings start from (over
 #: :class:`PPOConfig`'s). Atari collects with two worker processes, which overlap env
@@ -254,6 +254,20 @@ def run_training(config: TrainConfig, *, resume: bool = False) -> dict[str, Any]
     write_json_atomic(run_dir / "metrics.json", metrics)
     _plot(metrics, run_dir / "curve.png")
     return metrics
+
+
+def load_trained(run_dir: str | Path) -> tuple[PPO, TrainConfig]:
+    """The learner of a ``vep train`` run at its newest checkpoint, and the run's config."""
+    run_dir = Path(run_dir)
+    if not (run_dir / "config.json").exists():
+        raise FileNotFoundError(f"{run_dir} is not a vep train run: it has no config.json.")
+    config = TrainConfig.from_dict(_read_json(run_dir / "config.json")["config"])
+    found = complete_checkpoints(run_dir)
+    if not found:
+        raise FileNotFoundError(f"{run_dir} holds no complete checkpoint: train it with checkpoint_every or to its end.")
+    ppo, _ = _build(config)
+    ppo.load_state_dict(load_state(found[-1] / "state.pt")["ppo"])
+    return ppo, config
 
 
 def _read_json(path: Path) -> dict:
