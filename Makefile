@@ -6,7 +6,7 @@ TORCH_SPEC ?= torch==2.13.0
 BIN := $(VENV)/bin
 DEMO_DIR ?= runs/demo
 
-.PHONY: install demo test lint bench clean
+.PHONY: install demo demo-toy test lint bench clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -19,13 +19,18 @@ install: $(BIN)/.installed
 
 demo: $(BIN)/.installed
 	rm -rf $(DEMO_DIR)
-	$(BIN)/vep toy $(DEMO_DIR)/toy --tasks 2 --episodes 40 --seed 0
-	$(BIN)/vep values $(DEMO_DIR)/toy --gamma 0.95
-	$(BIN)/vep inspect $(DEMO_DIR)/toy --json $(DEMO_DIR)/toy_summary.json
-	$(BIN)/vep pretrain dataset=$(DEMO_DIR)/toy method=vep steps=200 batch_size=32 \
-		optimizer.lr=0.001 checkpoint_every=100 run_dir=$(DEMO_DIR)/pretrain_vep
-	$(BIN)/vep train env=toy:2 encoder=$(DEMO_DIR)/pretrain_vep/encoder ppo.total_frames=4096 \
-		eval_episodes=5 run_dir=$(DEMO_DIR)/ppo_toy
+	$(BIN)/vep demo --run-dir $(DEMO_DIR)
+
+# the same stages on the toy task, in under a minute
+demo-toy: $(BIN)/.installed
+	rm -rf $(DEMO_DIR)_toy
+	$(BIN)/vep toy $(DEMO_DIR)_toy/toy --tasks 2 --episodes 40 --seed 0
+	$(BIN)/vep values $(DEMO_DIR)_toy/toy --gamma 0.95
+	$(BIN)/vep inspect $(DEMO_DIR)_toy/toy --json $(DEMO_DIR)_toy/toy_summary.json
+	$(BIN)/vep pretrain dataset=$(DEMO_DIR)_toy/toy method=vep steps=200 batch_size=32 \
+		optimizer.lr=0.001 checkpoint_every=100 run_dir=$(DEMO_DIR)_toy/pretrain_vep
+	$(BIN)/vep train env=toy:2 encoder=$(DEMO_DIR)_toy/pretrain_vep/encoder ppo.total_frames=4096 \
+		eval_episodes=5 run_dir=$(DEMO_DIR)_toy/ppo_toy
 
 test: $(BIN)/.installed
 	$(BIN)/python -m pytest -q

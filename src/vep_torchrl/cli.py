@@ -168,6 +168,45 @@ def _cmd_train(args) -> int:
     return 0
 
 
+def _print_report(report: dict, started: float) -> None:
+    import time
+
+    print()
+    print(report["markdown"])
+    print(f"report in {Path(report['run_dir']) / 'report'} (report.md, report.json, curves.png, finals.png); "
+          f"{time.perf_counter() - started:.0f} s")
+
+
+def _cmd_experiment(args) -> int:
+    import time
+
+    from .experiment import ExperimentConfig, run_experiment
+
+    started = time.perf_counter()
+    _print_report(run_experiment(ExperimentConfig.load(args.config, args.overrides)), started)
+    return 0
+
+
+def _cmd_demo(args) -> int:
+    import time
+
+    from .experiment import ExperimentConfig, run_experiment
+
+    started = time.perf_counter()
+    print("vep demo: DemonAttack + SpaceInvaders -> Phoenix; VEP, TCN and a frozen random encoder; smoke scale")
+    _print_report(run_experiment(ExperimentConfig.load(None, [f"run_dir={args.run_dir}", *args.overrides])), started)
+    return 0
+
+
+def _cmd_report(args) -> int:
+    import time
+
+    from .report import make_report
+
+    _print_report(make_report(args.run_dir, fraction=args.fraction), time.perf_counter())
+    return 0
+
+
 def _config_command(sub, name: str, help: str, description: str) -> argparse.ArgumentParser:
     """A subcommand configured by a YAML file (--config) and key=value overrides."""
     p = sub.add_parser(name, help=help, description=f"{description} Settings come from --config and key=value overrides.")
@@ -253,6 +292,25 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--resume", action="store_true", help="continue the run in run_dir from its newest checkpoint")
     p.set_defaults(func=_cmd_train)
+
+    p = _config_command(
+        sub,
+        "experiment",
+        "collect, pretrain every method, train PPO per (method, game, seed), report; resumable",
+        "Run a transfer experiment, e.g. `vep experiment --config examples/configs/atari_paper.yaml`; "
+        "finished steps are skipped, interrupted ones resume.",
+    )
+    p.set_defaults(func=_cmd_experiment)
+
+    p = sub.add_parser("demo", help="the built-in smoke-scale experiment (minutes on a 2-core CPU)")
+    p.add_argument("overrides", nargs="*", help="key=value settings of the experiment (see vep experiment)")
+    p.add_argument("--run-dir", default="runs/demo")
+    p.set_defaults(func=_cmd_demo)
+
+    p = sub.add_parser("report", help="tables and plots of an experiment's PPO runs")
+    p.add_argument("run_dir")
+    p.add_argument("--fraction", type=float, default=0.8, help="sample efficiency: fraction of the best final return")
+    p.set_defaults(func=_cmd_report)
     return parser
 
 

@@ -1,0 +1,151 @@
+"""``vep experiment``: the paper's transfer experiment as one resumable pipeline.
+
+One YAML names the source (train) games, the target (test) games, the methods, the seeds
+and the budgets. The runner then
+
+1. collects suboptimal data on the train games (``vep collect``) into ``RUN/data``;
+2. adds Monte Carlo values (paper Eq. 3; the authors' per-reward-segment Atari values);
+3. pretrains one encoder per pretraining method (``vep``, ``tcn``, ``vip``, ``som``,
+   ``vr``, ...) into ``RUN/pretrain/<method>``;
+4. trains PPO for every (method, game, seed) into ``RUN/train/<method>/<game>/seed_<s>``;
+   ``random`` (frozen random encoder) and ``e2e`` (trained end to end) need no pretraining;
+5. writes the report (``vep report``) into ``RUN/report``.
+
+Every step's output is its completion marker (``metadata.json``, ``summary.json``,
+``metrics.json``): a finished step is skipped, an interrupted one resumes from its chunks
+or checkpoints, so the runner can be stopped and restarted at any time.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .config import YamlConfig
+from .data.schema import package_versions, write_json_atomic
+from .envs import shooter_game
+from .runs import complete_checkpoints
+
+__all__ = ["BASELINE_ENCODERS", "ExperimentConfig", "run_experiment"]
+
+#: methods that need no pretraining: ``vep train``'s own encoder options
+BASELINE_ENCODERS = ("random", "e2e")
+
+
+@dataclass
+class ExperimentConfig(YamlConfig):
+    """A transfer experiment (defaults: the built-in smoke-scale demo).
+
+    ``collect`` reaches :func:`~vep_torchrl.collect.collect_atari`, ``values``
+    :meth:`OfflineDataset.add_values`, ``pretrain`` :class:`PretrainConfig` (for every
+    pretraining method) and ``train`` :class:`TrainConfig` (for every PPO run). With
+    ``rl_on_train_games`` PPO also runs on the source games (in-distribution).
+    """
+
+    run_dir: str = "runs/experiment"
+    scale: str = "smoke"  # "smoke" or "paper": printed on the report
+    train_games: list[str] = field(default_factory=lambda: ["DemonAttack", "SpaceInvaders"])
+    test_games: list[str] = field(default_factory=lambda: ["Phoenix"])
+    methods: list[str] = field(default_factory=lambda: ["vep", "tcn", "random"])
+    seeds: list[int] = field(default_factory=lambda: [0])
+    rl_on_train_games: bool = False
+    collect: dict[str, Any] = field(default_factory=lambda: {"frames_per_game": 10_000, "policy": {"kind": "random"}, "num_envs": 8})
+    values: dict[str, Any] = field(default_factory=lambda: {"gamma": 0.95, "reset_on_reward": True})
+    pretrain: dict[str, Any] = field(default_factory=lambda: {"steps": 300, "batch_size": 32, "checkpoint_every": 100, "optimizer": {"lr": 1e-3}})
+    train: dict[str, Any] = field(default_factory=lambda: {"ppo": {"total_frames": 16_384}, "eval_episodes": 4, "eval_every": 8192})
+
+    def validate(self) -> None:
+        from .pretrain import METHODS
+
+        for name in ("train_games", "test_games", "methods", "seeds"):
+            if not isinstance(getattr(self, name), list) or not getattr(self, name):
+                raise ValueError(f"{name} must be a non-empty list, got {getattr(self, name)!r}.")
+        for game in (*self.train_games, *self.test_games):
+            shooter_game(game)
+        known = sorted(METHODS) + list(BASELINE_ENCODERS)
+        unknown = [m for m in self.methods if m not in known]
+        if unknown:
+            raise ValueError(f"unknown method(s) {unknown}; known: {known}.")
+        if self.scale not in ("smoke", "paper"):
+            raise ValueError(f"scale must be 'smoke' or 'paper', got {self.scale!r}.")
+        for name in ("run_dir", "dataset", "method", "seed"):
+            if name in self.pretrain:
+                raise ValueError(f"pretrain.{name} is set by the runner; remove it.")
+        for name in ("run_dir", "env", "encoder", "seed"):
+            if name in self.train:
+                raise ValueError(f"train.{name} is set by the runner; remove it.")
+
+    @property
+    def pretrain_methods(self) -> list[str]:
+        return [m for m in self.methods if m not in BASELINE_ENCODERS]
+
+    @property
+    def rl_games(self) -> list[str]:
+        games = [shooter_game(g).name for g in self.test_games]
+        if self.rl_on_train_games:
+            games = [shooter_game(g).name for g in self.train_games] + games
+        return games
+
+    def train_dir(self, method: str, game: str, seed: int) -> Path:
+        return Path(self.run_dir) / "train" / method / game / f"seed_{seed}"
+
+
+def _merged(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
+    out = copy.deepcopy(base)
+    for key, value in update.items():
+        out[key] = _merged(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
+    return out
+
+
+def _status(done: bool, started: bool) -> str:
+    return "done, skipped" if done else ("resuming" if started else "running")
+
+
+def run_experiment(config: ExperimentConfig) -> dict[str, Any]:
+    """Run (or finish) every step; returns the report (also in ``RUN/report``)."""
+    from .collect import collect_atari
+    from .data import OfflineDataset
+    from .pretrain import PretrainConfig, Pretrainer
+    from .report import make_report
+    from .rl.train import TrainConfig, run_training
+
+    root = Path(config.run_dir)
+    root.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(root / "experiment.json", {"config": config.to_dict(), "versions": package_versions()})
+
+    data = root / "data"
+    done, started = (data / "metadata.json").exists(), (data / "chunks").exists()
+    print(f"[collect] {', '.join(config.train_games)} -> {data}: {_status(done, started)}")
+    if not done:
+        collect_atari(str(data), config.train_games, resume=started, **config.collect)
+    dataset = OfflineDataset.load(data)
+    wanted = {"binarize": True, "normalize": False, **config.values}
+    if not dataset.has_values or any(dataset.value_config.get(k) != v for k, v in wanted.items()):
+        print(f"[values] {wanted}")
+        dataset.add_values(**config.values)
+
+    for method in config.pretrain_methods:
+        run = root / "pretrain" / method
+        done, started = (run / "summary.json").exists(), bool(complete_checkpoints(run))
+        print(f"[pretrain] {method} -> {run}: {_status(done, started)}")
+        if not done:
+            spec = _merged(dataclasses.asdict(PretrainConfig()), {**config.pretrain, "dataset": str(data), "method": method, "run_dir": str(run)})
+            Pretrainer(PretrainConfig.from_dict(spec), resume=started).run()
+
+    # random and e2e build the pretrained methods' architecture: the comparison is of weights
+    architecture = _merged(dataclasses.asdict(PretrainConfig()), config.pretrain)["encoder"]
+    for method in config.methods:
+        encoder = method if method in BASELINE_ENCODERS else str(root / "pretrain" / method / "encoder")
+        for game in config.rl_games:
+            for seed in config.seeds:
+                run = config.train_dir(method, game, seed)
+                done, started = (run / "metrics.json").exists(), bool(complete_checkpoints(run))
+                print(f"[train] {method} on {game}, seed {seed} -> {run}: {_status(done, started)}")
+                if not done:
+                    spec = {"encoder_arch": architecture, **config.train, "env": f"atari:{game}", "encoder": encoder, "seed": seed, "run_dir": str(run)}
+                    run_training(TrainConfig.from_dict(_merged(TrainConfig().to_dict(), spec)), resume=started)
+
+    return make_report(root)

@@ -1,0 +1,226 @@
+"""``vep report RUN``: the comparison an experiment's PPO runs support, with its uncertainty.
+
+From ``RUN/experiment.json`` and every ``RUN/train/<method>/<game>/seed_<s>/metrics.json``:
+
+- the final return per (method, game): mean over seeds with a 95% confidence interval
+  (Student t, ``n - 1`` degrees of freedom; one seed gives no interval), and the score
+  normalised by the game's reference score (REFERENCE.md section 1);
+- learning curves (mean return of the last 20 training episodes against env frames),
+  interpolated onto one frame grid per game, mean and 95% band over seeds;
+- sample efficiency: the env frames each seed needs before its curve first reaches
+  ``fraction`` of the best method's final return on that game (mean over the seeds that
+  reach it, and how many do);
+- in-distribution (source) and out-of-distribution (target) games in separate tables.
+
+Writes ``RUN/report/report.md``, ``report.json``, ``curves.png`` and ``finals.png``. The
+final return is the last evaluation's mean when the run evaluated, else the curve's last
+point.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .data.schema import write_json_atomic
+from .envs import SHOOTER_GAMES
+
+__all__ = ["confidence_interval", "make_report", "t_quantile_975"]
+
+# Student t 97.5% quantiles for 1..30 degrees of freedom (standard tables)
+_T975 = (
+    12.7062, 4.3027, 3.1824, 2.7764, 2.5706, 2.4469, 2.3646, 2.3060, 2.2622, 2.2281,
+    2.2010, 2.1788, 2.1604, 2.1448, 2.1314, 2.1199, 2.1098, 2.1009, 2.0930, 2.0860,
+    2.0796, 2.0739, 2.0687, 2.0639, 2.0595, 2.0555, 2.0518, 2.0484, 2.0452, 2.0423,
+)
+
+
+def t_quantile_975(df: int) -> float:
+    """The 97.5% quantile of Student's t with ``df`` degrees of freedom (a two-sided 95%
+    interval); beyond the table, the Cornish-Fisher expansion around the normal's 1.96."""
+    if df < 1:
+        raise ValueError(f"a t quantile needs df >= 1, got {df}.")
+    if df <= len(_T975):
+        return _T975[df - 1]
+    z = 1.959963984540054
+    return z + (z**3 + z) / (4 * df) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)
+
+
+def confidence_interval(values) -> tuple[float, float, int]:
+    """``(mean, half-width of the 95% interval, n)``; the half-width is NaN for one value."""
+    x = np.asarray([v for v in values if not math.isnan(v)], dtype=np.float64)
+    if x.size == 0:
+        return math.nan, math.nan, 0
+    if x.size == 1:
+        return float(x[0]), math.nan, 1
+    return float(x.mean()), float(t_quantile_975(x.size - 1) * x.std(ddof=1) / math.sqrt(x.size)), int(x.size)
+
+
+def _final(metrics: dict) -> float:
+    evals = metrics.get("evaluations") or []
+    if evals:
+        return float(evals[-1]["mean_return"])
+    curve = [c["mean_return"] for c in metrics["curve"] if not math.isnan(c["mean_return"])]
+    return float(curve[-1]) if curve else math.nan
+
+
+def _curve(metrics: dict) -> tuple[np.ndarray, np.ndarray]:
+    pts = [(c["frames"], c["mean_return"]) for c in metrics["curve"] if not math.isnan(c["mean_return"])]
+    return np.asarray([p[0] for p in pts], dtype=np.float64), np.asarray([p[1] for p in pts], dtype=np.float64)
+
+
+def _frames_to_reach(frames: np.ndarray, returns: np.ndarray, threshold: float) -> float:
+    hit = np.flatnonzero(returns >= threshold)
+    return float(frames[hit[0]]) if hit.size else math.nan
+
+
+def _fmt(mean: float, half: float) -> str:
+    if math.isnan(mean):
+        return "n/a"
+    return f"{mean:.1f}" if math.isnan(half) else f"{mean:.1f} ± {half:.1f}"
+
+
+def make_report(run_dir: str | Path, *, fraction: float = 0.8, grid_points: int = 50) -> dict[str, Any]:
+    """Aggregate an experiment's PPO runs; writes and returns the report."""
+    root = Path(run_dir)
+    if not (root / "experiment.json").exists():
+        raise FileNotFoundError(f"{root} is not an experiment run: it has no experiment.json (run vep experiment first).")
+    config = json.loads((root / "experiment.json").read_text())["config"]
+    train_games = {SHOOTER_GAMES[g].name if g in SHOOTER_GAMES else g for g in config["train_games"]}
+    runs: dict[tuple[str, str], list[dict]] = {}
+    for path in sorted((root / "train").glob("*/*/seed_*/metrics.json")):
+        method, game = path.parts[-4], path.parts[-3]
+        runs.setdefault((method, game), []).append(json.loads(path.read_text()))
+    if not runs:
+        raise FileNotFoundError(f"{root / 'train'} holds no finished PPO run (metrics.json).")
+    methods = [m for m in config["methods"] if any(k[0] == m for k in runs)]
+    games = sorted({k[1] for k in runs}, key=lambda g: (g not in train_games, g))
+
+    cells: dict[str, dict[str, Any]] = {}
+    for (method, game), group in runs.items():
+        finals = [_final(m) for m in group]
+        mean, half, n = confidence_interval(finals)
+        reference = SHOOTER_GAMES[game].reference_score if game in SHOOTER_GAMES else None
+        cells[f"{method}/{game}"] = {
+            "method": method, "game": game, "split": "in-distribution" if game in train_games else "out-of-distribution",
+            "seeds": n, "finals": finals, "mean": mean, "ci95": half,
+            "normalized": mean / reference if reference else None,
+            "normalized_ci95": half / reference if reference and not math.isnan(half) else None,
+        }
+    for game in games:
+        best = max((cells[f"{m}/{game}"]["mean"] for m in methods if f"{m}/{game}" in cells), default=math.nan)
+        for method in methods:
+            cell = cells.get(f"{method}/{game}")
+            if cell is None:
+                continue
+            reach = [_frames_to_reach(*_curve(m), fraction * best) for m in runs[(method, game)]] if best > 0 else []
+            reached = [r for r in reach if not math.isnan(r)]
+            cell["frames_to_reach"] = {"fraction": fraction, "threshold": fraction * best if best > 0 else None,
+                                       "mean": float(np.mean(reached)) if reached else None, "reached": len(reached), "of": len(reach)}
+
+    out = root / "report"
+    out.mkdir(parents=True, exist_ok=True)
+    curves = _plot_curves(runs, methods, games, out / "curves.png", grid_points)
+    _plot_finals(cells, methods, games, out / "finals.png")
+    report = {"run_dir": str(root), "scale": config.get("scale", "smoke"), "methods": methods, "games": games, "cells": cells, "curves": curves}
+    markdown = _markdown(report, config, train_games)
+    (out / "report.md").write_text(markdown)
+    write_json_atomic(out / "report.json", report)
+    report["markdown"] = markdown
+    return report
+
+
+def _markdown(report: dict, config: dict, train_games: set[str]) -> str:
+    cells, methods = report["cells"], report["methods"]
+    lines = [f"# VEP transfer experiment: {report['run_dir']}", ""]
+    if report["scale"] == "smoke":
+        lines += ["**Smoke scale**: budgets far below the paper's (25M frames per PPO run); these numbers test the "
+                  "pipeline and say nothing about the methods.", ""]
+    lines += [f"Source games (pretraining data): {', '.join(config['train_games'])}. Seeds: {config['seeds']}. "
+              f"Final return: last evaluation, mean ± 95% CI over seeds (Student t).", ""]
+    for split, games in (("In-distribution", [g for g in report["games"] if g in train_games]),
+                         ("Out-of-distribution", [g for g in report["games"] if g not in train_games])):
+        if not games:
+            continue
+        lines += [f"## {split} games", "", "| method | " + " | ".join(games) + " |", "|---" * (len(games) + 1) + "|"]
+        for method in methods:
+            row = []
+            for game in games:
+                cell = cells.get(f"{method}/{game}")
+                if cell is None:
+                    row.append("")
+                    continue
+                text = _fmt(cell["mean"], cell["ci95"])
+                if cell["normalized"] is not None:
+                    text += f" ({cell['normalized']:.2f})"
+                reach = cell["frames_to_reach"]
+                if reach["of"]:
+                    text += f"; {reach['mean']:.0f} frames" if reach["mean"] is not None else "; not reached"
+                row.append(text)
+            lines.append(f"| {method} | " + " | ".join(row) + " |")
+        lines += ["", f"(return ± CI (normalised score); env frames to reach {cells[next(iter(cells))]['frames_to_reach']['fraction']:.0%} "
+                      "of the best method's final return)", ""]
+    lines += ["Plots: `curves.png` (learning curves, 95% bands), `finals.png` (final returns). Data: `report.json`."]
+    return "\n".join(lines) + "\n"
+
+
+def _plot_curves(runs, methods, games, path: Path, grid_points: int) -> dict:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    summary: dict[str, dict] = {}
+    fig, axes = plt.subplots(1, len(games), figsize=(4.5 * len(games), 3.4), squeeze=False)
+    for ax, game in zip(axes[0], games, strict=True):
+        for method in methods:
+            group = [_curve(m) for m in runs.get((method, game), [])]
+            group = [(f, r) for f, r in group if f.size]
+            if not group:
+                continue
+            grid = np.linspace(max(f[0] for f, _ in group), min(f[-1] for f, _ in group), grid_points)
+            stacked = np.stack([np.interp(grid, f, r) for f, r in group])
+            stats = [confidence_interval(col) for col in stacked.T]
+            mean = np.array([s[0] for s in stats])
+            half = np.nan_to_num(np.array([s[1] for s in stats]))
+            ax.plot(grid, mean, label=method)
+            ax.fill_between(grid, mean - half, mean + half, alpha=0.2)
+            summary[f"{method}/{game}"] = {"frames": grid.tolist(), "mean": mean.tolist(), "ci95": half.tolist()}
+        ax.set_title(game)
+        ax.set_xlabel("env frames")
+        ax.set_ylabel("return (last 20 episodes)")
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return summary
+
+
+def _plot_finals(cells, methods, games, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(1.2 + 1.4 * len(games) * max(len(methods), 1) / 3, 3.4))
+    width = 0.8 / max(len(methods), 1)
+    for i, method in enumerate(methods):
+        xs, means, halves = [], [], []
+        for j, game in enumerate(games):
+            cell = cells.get(f"{method}/{game}")
+            if cell is not None:
+                xs.append(j + i * width)
+                means.append(cell["mean"])
+                halves.append(0.0 if math.isnan(cell["ci95"]) else cell["ci95"])
+        ax.bar(xs, means, width, yerr=halves, capsize=3, label=method)
+    ax.set_xticks([j + width * (len(methods) - 1) / 2 for j in range(len(games))], games)
+    ax.set_ylabel("final return")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

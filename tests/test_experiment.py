@@ -1,0 +1,101 @@
+"""The experiment runner (skips finished steps, resumes interrupted ones) and the report's statistics."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from vep_torchrl.cli import main
+from vep_torchrl.experiment import ExperimentConfig
+from vep_torchrl.report import confidence_interval, make_report, t_quantile_975
+
+
+@pytest.mark.parametrize("df", [1, 2, 4, 9, 29, 30, 31, 60])
+def test_t_quantiles_match_a_numerical_integration_of_the_t_density(df):
+    t = np.linspace(0.0, t_quantile_975(df), 200_001)
+    log_c = math.lgamma((df + 1) / 2) - math.lgamma(df / 2) - 0.5 * math.log(df * math.pi)
+    density = np.exp(log_c - (df + 1) / 2 * np.log1p(t**2 / df))
+    mass = np.sum((density[1:] + density[:-1]) / 2 * np.diff(t))  # P(0 < T < q)
+    assert abs(mass - 0.475) < 2e-5
+
+
+def test_confidence_intervals_by_hand():
+    mean, half, n = confidence_interval([100.0, 200.0, 300.0])
+    assert (mean, n) == (200.0, 3) and half == pytest.approx(4.3027 * 100 / math.sqrt(3))
+    mean, half, n = confidence_interval([5.0, float("nan")])
+    assert (mean, n) == (5.0, 1) and math.isnan(half)
+    assert confidence_interval([])[2] == 0
+
+
+def _fake_run(root, method, game, seed, final, curve):
+    run = root / "train" / method / game / f"seed_{seed}"
+    run.mkdir(parents=True)
+    metrics = {"curve": [{"frames": f, "mean_return": r} for f, r in curve], "evaluations": [{"frames": curve[-1][0], "mean_return": final, "episodes": 2}]}
+    (run / "metrics.json").write_text(json.dumps(metrics))
+
+
+def test_report_statistics_normalised_scores_and_sample_efficiency(tmp_path):
+    config = ExperimentConfig(run_dir=str(tmp_path), train_games=["SpaceInvaders"], test_games=["Phoenix"], methods=["vep", "random"], seeds=[0, 1, 2])
+    (tmp_path / "experiment.json").write_text(json.dumps({"config": config.to_dict()}))
+    for seed, final in enumerate([100.0, 200.0, 300.0]):
+        _fake_run(tmp_path, "vep", "Phoenix", seed, final, [(1000, float("nan")), (2000, 50.0 * (seed + 1)), (3000, final)])
+    for seed in range(3):
+        _fake_run(tmp_path, "random", "Phoenix", seed, 50.0, [(1000, 10.0), (2000, 20.0), (3000, 50.0)])
+    _fake_run(tmp_path, "vep", "SpaceInvaders", 0, 400.0, [(1000, 400.0), (2000, 400.0)])
+    report = make_report(tmp_path)
+    vep = report["cells"]["vep/Phoenix"]
+    assert vep["mean"] == 200.0 and vep["ci95"] == pytest.approx(4.3027 * 100 / math.sqrt(3))
+    assert vep["normalized"] == pytest.approx(200.0 / 4900.0) and vep["split"] == "out-of-distribution"
+    # 80% of the best final (vep's 200) is 160; the curves (after the NaN) are seed 0: 50, 100 (never),
+    # seed 1: 100, 200 (at 3000), seed 2: 150, 300 (at 3000)
+    assert vep["frames_to_reach"] == {"fraction": 0.8, "threshold": 160.0, "mean": 3000.0, "reached": 2, "of": 3}
+    assert report["cells"]["random/Phoenix"]["frames_to_reach"]["reached"] == 0
+    assert report["cells"]["vep/SpaceInvaders"]["split"] == "in-distribution" and math.isnan(report["cells"]["vep/SpaceInvaders"]["ci95"])
+    md = (tmp_path / "report" / "report.md").read_text()
+    assert "## In-distribution games" in md and "## Out-of-distribution games" in md and "Smoke scale" in md
+    assert "| vep | 200.0 ± 248.4 (0.04); 3000 frames |" in md
+    assert "| random | 50.0 ± 0.0 (0.01); not reached |" in md
+    curve = report["curves"]["vep/Phoenix"]
+    assert curve["frames"][0] == 2000 and curve["mean"][-1] == pytest.approx(200.0)  # NaN points dropped
+    for name in ("curves.png", "finals.png"):
+        assert (tmp_path / "report" / name).read_bytes()[:4] == b"\x89PNG"
+    assert json.loads((tmp_path / "report" / "report.json").read_text())["methods"] == ["vep", "random"]
+
+
+TINY = [
+    "train_games=[SpaceInvaders, DemonAttack]", "test_games=[Phoenix]", "methods=[vep, random]", "seeds=[0]",
+    "collect={frames_per_game: 300, num_envs: 2, chunk_frames: 100}",
+    "pretrain={steps: 4, batch_size: 8, checkpoint_every: 2, log_every: 2}",
+    "train={ppo: {num_envs: 2, frames_per_batch: 128, total_frames: 256, collector_workers: 0}, eval_episodes: 1, eval_max_steps: 20, checkpoint_every: 128}",
+]
+
+
+def test_the_runner_skips_finished_steps_and_resumes_an_interrupted_one(tmp_path, capsys):
+    args = ["experiment", *TINY, f"run_dir={tmp_path}"]
+    assert main(args) == 0
+    first = capsys.readouterr().out
+    assert "[collect] SpaceInvaders, DemonAttack" in first and "[pretrain] vep" in first and "| vep |" in first
+    assert (tmp_path / "pretrain" / "vep" / "encoder").exists() and not (tmp_path / "pretrain" / "random").exists()
+    interrupted = tmp_path / "train" / "random" / "Phoenix" / "seed_0" / "metrics.json"
+    interrupted.unlink()  # its checkpoints stay, as after a kill before the end
+    assert main(args) == 0
+    second = capsys.readouterr().out
+    assert second.count("done, skipped") == 3  # collect, pretrain vep, train vep
+    assert "[train] random on Phoenix, seed 0" in second and "resuming" in second
+    assert interrupted.exists()
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("methods=[vep, dqn]", "unknown method(s) ['dqn']"),
+        ("test_games=[Pong]", "'Pong' is not in the Atari shooter suite"),
+        ("train={encoder: e2e}", "train.encoder is set by the runner"),
+        ("seeds=[]", "seeds must be a non-empty list"),
+    ],
+)
+def test_experiment_config_errors(tmp_path, capsys, override, message):
+    assert main(["experiment", override, f"run_dir={tmp_path / 'x'}"]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
