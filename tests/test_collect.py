@@ -129,3 +129,32 @@ def test_softmax_agent_collection_and_agent_errors(tmp_path, agent_run):
         make_policy({"kind": "epsilon_greedy", "run": str(agent_run), "epsilon": 2}, 1, np.random.default_rng(0))
     with pytest.raises(FileNotFoundError, match="is not a vep train run"):
         make_policy({"kind": "softmax", "run": str(tmp_path)}, 1, np.random.default_rng(0))
+
+
+def test_sigkill_mid_collection_keeps_whole_episode_chunks_and_resume_completes(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from tensordict import TensorDict
+
+    path = tmp_path / "d"
+    args = ["collect", str(path), "--games", "SpaceInvaders", "Phoenix", "--frames", "2500", "--envs", "2", "--chunk-frames", "200"]
+    proc = subprocess.Popen([sys.executable, "-m", "vep_torchrl.cli", *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while len(list((path / "chunks").glob("chunk_*"))) < 2 and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    chunks = sorted((path / "chunks").glob("chunk_*"))
+    assert len(chunks) >= 2 and not (path / "metadata.json").exists()
+    before = [TensorDict.load_memmap(c) for c in chunks]
+    for td in before:  # every committed chunk is readable and holds whole episodes
+        assert bool(td["next", "done"][-1]) and td["pixels"].shape[1:] == (1, 84, 84)
+    assert main([*args, "--resume"]) == 0
+    ds = OfflineDataset.load(path)
+    assert ds.validate() == []
+    assert (torch.bincount(ds.data["task"], minlength=2) >= 2500).all()
+    kept = torch.cat([td["pixels"] for td in before])
+    assert torch.equal(ds.data["pixels"][: len(kept)], kept)  # nothing committed before the kill was lost or rewritten
