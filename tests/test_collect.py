@@ -158,3 +158,12 @@ def test_sigkill_mid_collection_keeps_whole_episode_chunks_and_resume_completes(
     assert (torch.bincount(ds.data["task"], minlength=2) >= 2500).all()
     kept = torch.cat([td["pixels"] for td in before])
     assert torch.equal(ds.data["pixels"][: len(kept)], kept)  # nothing committed before the kill was lost or rewritten
+
+
+def test_collection_in_worker_processes_writes_a_valid_dataset(tmp_path):
+    collect_atari(str(tmp_path / "d"), ["DemonAttack"], 400, num_envs=2, workers=2, seed=1)
+    ds = OfflineDataset.load(tmp_path / "d")
+    assert ds.validate() == [] and len(ds) >= 400
+    assert ds.metadata.extra["workers"] == 2
+    with pytest.raises(ValueError, match=r"workers must be >= 1 and divide num_envs \(2\), got 3"):
+        collect_atari(str(tmp_path / "e"), ["DemonAttack"], 400, num_envs=2, workers=3)

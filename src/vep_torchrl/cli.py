@@ -127,7 +127,8 @@ def _cmd_collect(args) -> int:
     policy = _parse(args.policy)
     if not isinstance(policy, dict):
         raise ValueError(f"--policy must be a mapping such as '{{kind: sticky, repeat: 0.8}}', got {args.policy!r}.")
-    collect_atari(args.path, args.games, args.frames, policy=policy, num_envs=args.envs, sticky_actions=args.sticky_actions,
+    collect_atari(args.path, args.games, args.frames, policy=policy, num_envs=args.envs, workers=args.workers,
+                  sticky_actions=args.sticky_actions,
                   chunk_frames=args.chunk_frames, seed=args.seed, resume=args.resume)
     ds = OfflineDataset.load(args.path)
     ds.add_values(gamma=args.gamma, reset_on_reward=True)  # the authors' Atari values (REFERENCE.md section 1)
@@ -264,6 +265,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="behaviour policy as YAML: {kind: random}, {kind: sticky, repeat: 0.8}, "
                         "{kind: mixture, components: [...], weights: [...]}")
     p.add_argument("--envs", type=int, default=8)
+    p.add_argument("--workers", type=int, default=1, help="processes playing (each with envs / workers envs)")
     p.add_argument("--sticky-actions", type=float, default=0.0, help="ALE's repeat-action probability")
     p.add_argument("--chunk-frames", type=int, default=20_000, help="frames per atomically committed chunk")
     p.add_argument("--gamma", type=float, default=0.95, help="for the Monte Carlo values added at the end")

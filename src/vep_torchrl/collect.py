@@ -5,7 +5,7 @@ finished episode is written whole (pixels, unclipped rewards, terminated / trunc
 actions) through :class:`OfflineDatasetWriter`, whose chunks are committed atomically, so
 an interrupted run keeps every finished chunk and ``resume=True`` tops each game up to its
 frame budget. Episodes still running when a game's budget is reached are dropped: a
-dataset holds whole episodes only.
+dataset holds whole episodes only. ``workers > 1`` plays in several processes.
 
 Behaviour policies act on the six shared actions:
 
@@ -26,8 +26,7 @@ last ``num_frames`` embeddings concatenated, repeated at an episode's first fram
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 import numpy as np
@@ -38,7 +37,7 @@ from .data.schema import TaskInfo
 from .data.writer import OfflineDatasetWriter
 from .envs import SHOOTER_ACTIONS, AtariShooterEnv, shooter_game
 
-__all__ = ["BehaviourPolicy", "collect_atari", "make_policy"]
+__all__ = ["BehaviourPolicy", "collect_atari", "make_policy", "play_episodes"]
 
 
 class BehaviourPolicy:
@@ -157,12 +156,88 @@ def make_policy(spec: dict[str, Any], num_envs: int, rng: np.random.Generator) -
     )
 
 
-@dataclass
-class _Episodes:
-    """Per-env buffers of the episode being played."""
+def play_episodes(
+    game: str,
+    num_envs: int,
+    policy: dict[str, Any],
+    seed: Sequence[int] | int,
+    *,
+    sticky_actions: float = 0.0,
+    max_episode_frames: int = 108_000,
+) -> Iterator[tuple[torch.Tensor, torch.Tensor, bool]]:
+    """Finished episodes of ``game`` under ``policy``, forever: ``(pixels [T, 1, 84, 84],
+    unclipped rewards [T], terminated)``; ``seed`` seeds the envs and the policy."""
+    rng = np.random.default_rng(seed)
+    env = AtariShooterEnv(game, num_envs, sticky_actions=sticky_actions, max_episode_frames=max_episode_frames)
+    env.set_seed(int(rng.integers(2**31)))
+    actor = make_policy(policy, num_envs, rng)
+    pixels: list[list[torch.Tensor]] = [[] for _ in range(num_envs)]
+    rewards: list[list[float]] = [[] for _ in range(num_envs)]
+    try:
+        td = env.reset()
+        actor.begin(np.ones(num_envs, dtype=bool))
+        while True:
+            td["action"] = torch.from_numpy(actor.act(td["pixels"]))
+            td, following = env.step_and_maybe_reset(td)
+            reward = td["next", "raw_reward"].reshape(num_envs).tolist()
+            for i in range(num_envs):
+                pixels[i].append(td["pixels"][i])
+                rewards[i].append(reward[i])
+            ended = td["next", "done"].reshape(num_envs).numpy()
+            terminated = td["next", "terminated"].reshape(num_envs).numpy()
+            for i in np.flatnonzero(ended):
+                yield torch.stack(pixels[i]), torch.tensor(rewards[i]), bool(terminated[i])
+                pixels[i], rewards[i] = [], []
+            if ended.any():
+                actor.begin(ended)
+            td = following
+    finally:
+        env.close()
 
-    pixels: list[list[torch.Tensor]]
-    rewards: list[list[float]]
+
+def _worker(kwargs: dict[str, Any], queue, stop) -> None:
+    """A collection process: episodes onto ``queue`` until ``stop`` is set (or the parent
+    terminates it); errors go onto the queue too."""
+    try:
+        for episode in play_episodes(**kwargs):
+            if stop.is_set():
+                return
+            queue.put(episode)
+    except Exception as err:  # the parent re-raises it with the game's name
+        queue.put(("error", f"{type(err).__name__}: {err}"))
+
+
+def _episodes_from_workers(workers: int, kwargs: dict[str, Any]) -> Iterator[tuple[torch.Tensor, torch.Tensor, bool]]:
+    """Episodes from ``workers`` processes, each with ``num_envs / workers`` envs and its
+    own seed; they stop when the consumer closes this generator."""
+    import torch.multiprocessing as mp
+
+    ctx = mp.get_context("spawn")  # ale-py runs threads: never fork it
+    queue, stop = ctx.Queue(), ctx.Event()
+    per_worker = kwargs["num_envs"] // workers
+    procs = [
+        ctx.Process(target=_worker, args=({**kwargs, "num_envs": per_worker, "seed": [*kwargs["seed"], k]}, queue, stop), daemon=True)
+        for k in range(workers)
+    ]
+    for proc in procs:
+        proc.start()
+    try:
+        while True:
+            try:
+                item = queue.get(timeout=5.0)
+            except Exception:  # queue.Empty: check that the workers are alive
+                if not any(p.is_alive() for p in procs):
+                    raise RuntimeError(f"every collection worker for {kwargs['game']} exited without an episode.") from None
+                continue
+            if isinstance(item[0], str):
+                raise RuntimeError(f"a collection worker for {kwargs['game']} failed: {item[1]}")
+            yield item
+    finally:
+        # the workers hold nothing worth waiting for: only unfinished or unwanted episodes
+        stop.set()
+        for proc in procs:
+            proc.terminate()
+            proc.join()
 
 
 def collect_atari(
@@ -172,6 +247,7 @@ def collect_atari(
     *,
     policy: dict[str, Any] | None = None,
     num_envs: int = 8,
+    workers: int = 1,
     sticky_actions: float = 0.0,
     max_episode_frames: int = 108_000,
     chunk_frames: int = 50_000,
@@ -179,9 +255,16 @@ def collect_atari(
     resume: bool = False,
 ) -> OfflineDatasetWriter:
     """Collect ``frames_per_game`` frames (whole episodes) of each game into ``path`` and
-    close the dataset; returns the closed writer (``OfflineDataset.load(path)`` reads it)."""
+    close the dataset; returns the closed writer (``OfflineDataset.load(path)`` reads it).
+
+    ``workers > 1`` plays in that many processes (``num_envs`` split between them) and
+    writes their episodes in the order they finish: the same seed then gives the same
+    episodes per worker, but which of them make the budget depends on timing.
+    """
     if frames_per_game < 1 or num_envs < 1:
         raise ValueError(f"frames_per_game and num_envs must be >= 1, got {frames_per_game}, {num_envs}.")
+    if workers < 1 or num_envs % workers:
+        raise ValueError(f"workers must be >= 1 and divide num_envs ({num_envs}), got {workers}.")
     policy = policy or {"kind": "random"}
     names = [shooter_game(g).name for g in games]
     tasks = [
@@ -191,7 +274,8 @@ def collect_atari(
     make_policy(policy, 1, np.random.default_rng(0))  # a bad spec fails before anything is written
     writer = OfflineDatasetWriter(
         path, tasks, chunk_frames=chunk_frames, resume=resume,
-        extra_metadata={"collector": "vep collect", "policy": policy, "frames_per_game": frames_per_game, "num_envs": num_envs},
+        extra_metadata={"collector": "vep collect", "policy": policy, "frames_per_game": frames_per_game,
+                        "num_envs": num_envs, "workers": workers, "seed": seed},
     )
     done_frames = writer.committed_frames_per_task()
     bar = tqdm(total=frames_per_game * len(names), initial=sum(min(d, frames_per_game) for d in done_frames), desc="collect", unit="frame")
@@ -200,34 +284,16 @@ def collect_atari(
         if written >= frames_per_game:
             continue
         # a resumed game continues from other seeds than the ones its finished chunks used
-        rng = np.random.default_rng([seed, task, written])
-        env = AtariShooterEnv(name, num_envs, sticky_actions=sticky_actions, max_episode_frames=max_episode_frames)
-        env.set_seed(int(rng.integers(2**31)))
-        actor = make_policy(policy, num_envs, rng)
-        buffers = _Episodes([[] for _ in range(num_envs)], [[] for _ in range(num_envs)])
-        td = env.reset()
-        actor.begin(np.ones(num_envs, dtype=bool))
-        while written < frames_per_game:
-            td["action"] = torch.from_numpy(actor.act(td["pixels"]))
-            td, following = env.step_and_maybe_reset(td)
-            reward = td["next", "raw_reward"].reshape(num_envs).tolist()
-            for i in range(num_envs):
-                buffers.pixels[i].append(td["pixels"][i])
-                buffers.rewards[i].append(reward[i])
-            ended = td["next", "done"].reshape(num_envs).numpy()
-            terminated = td["next", "terminated"].reshape(num_envs).numpy()
-            for i in np.flatnonzero(ended):
-                if written < frames_per_game:
-                    n = len(buffers.rewards[i])
-                    writer.add_episode(torch.stack(buffers.pixels[i]), torch.tensor(buffers.rewards[i]), task=task, terminated=bool(terminated[i]))
-                    written += n
-                    bar.update(n)
-                buffers.pixels[i], buffers.rewards[i] = [], []
-            if ended.any():
-                actor.begin(ended)
-            td = following
-        env.close()
+        kwargs = {"game": name, "num_envs": num_envs, "policy": policy, "seed": [seed, task, written],
+                  "sticky_actions": sticky_actions, "max_episode_frames": max_episode_frames}
+        episodes = play_episodes(**kwargs) if workers == 1 else _episodes_from_workers(workers, kwargs)
+        for pixels, rewards, terminated in episodes:
+            writer.add_episode(pixels, rewards, task=task, terminated=terminated)
+            written += len(rewards)
+            bar.update(len(rewards))
+            if written >= frames_per_game:
+                break
+        episodes.close()
     bar.close()
     writer.close()
     return writer
-
