@@ -33,7 +33,11 @@ def test_bad_policies_fail_before_anything_is_written(tmp_path, spec):
     assert not (tmp_path / "d").exists()
 
 
-@pytest.mark.parametrize("policy", [{"kind": "random"}, {"kind": "sticky", "repeat": 0.9}])
+@pytest.mark.parametrize("policy", [
+    {"kind": "random"},
+    {"kind": "sticky", "repeat": 0.9},
+    {"kind": "mixture", "components": [{"kind": "random"}, {"kind": "sticky", "repeat": 0.5}], "weights": [2, 1]},
+])
 def test_each_policy_writes_a_valid_dataset_of_whole_episodes(tmp_path, policy):
     collect_atari(str(tmp_path / "d"), ["SpaceInvaders"], 300, policy=policy, num_envs=2, seed=3)
     ds = OfflineDataset.load(tmp_path / "d")
