@@ -257,6 +257,10 @@ def test_summary_counts_against_direct_computation():
         assert row["valued_frames"] == int((ds.data["mc_value"][m] > 0).sum())
         assert sum(row["value_histogram"]["counts"]) == row["valued_frames"]
         assert row["episode_return_mean"] == pytest.approx(float(r.sum()) / row["episodes"])
+        episodes = ds.data["episode"][m]
+        per_episode = [float(r[episodes == e].sum()) for e in torch.unique(episodes)]
+        expected = np.percentile(per_episode, [0, 25, 50, 75, 100])  # numpy's linear interpolation
+        assert list(row["episode_return_quantiles"].values()) == pytest.approx(expected.tolist())
 
 
 def test_toy_dataset_is_deterministic_and_value_is_visible():

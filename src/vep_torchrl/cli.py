@@ -34,6 +34,11 @@ def _print_summary(summary: dict, value_config: dict | None, out) -> None:
         if value_config is not None:
             line += f" {t.get('valued_frames', 0):>9}"
         print(line, file=out)
+    print(f"{'episode returns':<20} {'min':>9} {'25%':>8} {'median':>8} {'75%':>8} {'max':>9}", file=out)
+    for t in summary["tasks"]:
+        q = t.get("episode_return_quantiles")
+        if q:
+            print(f"{t['task']:<20} {q['min']:>9.1f} {q['q25']:>8.1f} {q['median']:>8.1f} {q['q75']:>8.1f} {q['max']:>9.1f}", file=out)
     if value_config is None:
         print("values: none (add them with `vep values PATH --gamma 0.95`)", file=out)
         return

@@ -173,8 +173,17 @@ def _check_values(data, metadata, value_config, reward, done, task) -> list[Data
     return out
 
 
+def _quantiles(x: torch.Tensor) -> dict[str, float] | None:
+    """Min, quartiles and max (linear interpolation), the shape of a return distribution."""
+    if not x.numel():
+        return None
+    q = torch.quantile(x.double(), torch.tensor([0.0, 0.25, 0.5, 0.75, 1.0], dtype=torch.float64))
+    return dict(zip(("min", "q25", "median", "q75", "max"), (float(v) for v in q), strict=True))
+
+
 def summarize_dataset(data: TensorDictBase, metadata: DatasetMetadata, bins: int = 10) -> dict[str, Any]:
-    """Per-task counts (frames, episodes, rewards, lengths, returns) and a value histogram."""
+    """Per-task counts (frames, episodes, rewards, lengths, returns and their quartiles) and
+    a value histogram."""
     reward = data.get(REWARD).reshape(-1).double()
     done = data.get(DONE).reshape(-1)
     episode = data.get(EPISODE)
@@ -197,6 +206,7 @@ def summarize_dataset(data: TensorDictBase, metadata: DatasetMetadata, bins: int
             "episode_length_min": int(lengths.min()) if lengths.numel() else 0,
             "episode_length_max": int(lengths.max()) if lengths.numel() else 0,
             "episode_return_mean": float(returns.mean()) if returns.numel() else 0.0,
+            "episode_return_quantiles": _quantiles(returns),
             "episodes_with_reward": int((returns > 0).sum()),
         }
         if value is not None:
