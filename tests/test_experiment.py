@@ -84,6 +84,9 @@ def test_the_runner_skips_finished_steps_and_resumes_an_interrupted_one(tmp_path
     assert second.count("done, skipped") == 3  # collect, pretrain vep, train vep
     assert "[train] random on Phoenix, seed 0" in second and "resuming" in second
     assert interrupted.exists()
+    changed = [a if not a.startswith("pretrain=") else "pretrain={steps: 8, batch_size: 8}" for a in args]
+    assert main(changed) == 2
+    assert "was run with other settings (pretrain was" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize(

@@ -100,6 +100,24 @@ def _merged(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+#: what finished steps were made with: changing it would silently mix two experiments
+_FIXED = ("train_games", "collect", "values", "pretrain", "train")
+
+
+def _check_unchanged(root: Path, config: ExperimentConfig) -> None:
+    """Refuse to continue a run with other data, pretraining or PPO settings (methods,
+    test games, seeds and ``rl_on_train_games`` may grow: their new steps just run)."""
+    import json
+
+    if not (root / "experiment.json").exists():
+        return
+    before, now = json.loads((root / "experiment.json").read_text())["config"], config.to_dict()
+    changed = [k for k in _FIXED if before.get(k) != now[k]]
+    if changed:
+        detail = "; ".join(f"{k} was {before.get(k)!r}, now {now[k]!r}" for k in changed)
+        raise ValueError(f"{root} was run with other settings ({detail}): use a new run_dir, or restore them.")
+
+
 def _status(done: bool, started: bool) -> str:
     return "done, skipped" if done else ("resuming" if started else "running")
 
@@ -113,6 +131,7 @@ def run_experiment(config: ExperimentConfig) -> dict[str, Any]:
     from .rl.train import TrainConfig, run_training
 
     root = Path(config.run_dir)
+    _check_unchanged(root, config)
     root.mkdir(parents=True, exist_ok=True)
     write_json_atomic(root / "experiment.json", {"config": config.to_dict(), "versions": package_versions()})
 
