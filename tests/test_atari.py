@@ -81,3 +81,15 @@ def test_the_same_seed_replays_the_same_frames_and_another_seed_does_not():
     a, b, c = frames(1), frames(1), frames(2)
     assert torch.equal(a, b)
     assert not torch.equal(a, c)  # the no-op starts differ
+
+
+def test_64_bit_seeds_from_torchrl_are_folded_into_ale_seeds():
+    env = AtariShooterEnv("Phoenix", 2)
+    env.set_seed(2**40 + 5)  # MultiSyncCollector and ParallelEnv derive seeds like these
+    td = env.reset()
+    env.set_seed(2**40 + 7)
+    td["_reset"] = torch.tensor([[True], [False]])
+    assert env.reset(td)["pixels"].shape == (2, 1, 84, 84)
+    other = AtariShooterEnv("Phoenix", 2)
+    other.set_seed(2**40 + 5)
+    assert torch.equal(other.reset()["pixels"], td["pixels"])  # still deterministic

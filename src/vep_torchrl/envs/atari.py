@@ -203,8 +203,9 @@ class AtariShooterEnv(EnvBase):
         return TensorDict(out, batch_size=self.batch_size).to(self.device)
 
     def _set_seed(self, seed: int | None) -> None:
-        # applied at the next reset: env i starts from seed + i
-        self._seed = None if seed is None else int(seed)
+        # applied at the next reset: env i starts from seed + i. ALE seeds are 32-bit ints,
+        # while TorchRL's batched envs and collectors derive 64-bit seeds: fold them in.
+        self._seed = None if seed is None else int(seed) % (2**31 - self.num_envs)
 
     def close(self, *, raise_if_closed: bool = True) -> None:
         if getattr(self, "_ale", None) is not None:

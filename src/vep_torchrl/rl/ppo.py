@@ -229,32 +229,38 @@ class PPO:
             weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
             **common,
         )
-        collector.set_seed(cfg.seed + self.frames)
+        try:
+            collector.set_seed(cfg.seed + self.frames)  # the workers reset their envs here
+        except BaseException:
+            _shutdown(collector)  # or its worker processes outlive the error
+            raise
         return collector
 
     def batches(self, frames: int) -> Iterator[TensorDictBase]:
         """Rollout batches ``[num_envs, frames_per_batch / num_envs]`` until ``frames`` more
         frames have been collected; the policy the collector runs follows every update.
-        A failure in an env is re-raised naming the env and the frame count."""
-        collector = self._collector(frames)
+        A failure in an env (when starting or stepping) is re-raised naming the env and
+        the frame count."""
+        collector = None
         try:
+            collector = self._collector(frames)
             it = iter(collector)
             while True:
-                try:
-                    data = next(it)
-                except StopIteration:
-                    return
-                except Exception as err:
-                    raise RuntimeError(
-                        f"collecting rollouts from {self.name} ({self.config.num_envs} envs, "
-                        f"{self.config.collector_workers or 'no'} worker processes) failed after "
-                        f"{self.frames} frames: {type(err).__name__}: {err}"
-                    ) from err
+                data = next(it)
                 self.frames += data.numel()
                 yield data
                 collector.update_policy_weights_()
+        except StopIteration:
+            return
+        except Exception as err:
+            raise RuntimeError(
+                f"collecting rollouts from {self.name} ({self.config.num_envs} envs, "
+                f"{self.config.collector_workers or 'no'} worker processes) failed after "
+                f"{self.frames} frames: {type(err).__name__}: {err}"
+            ) from err
         finally:
-            _shutdown(collector)
+            if collector is not None:
+                _shutdown(collector)
 
     def update(self, data: TensorDictBase) -> dict[str, float]:
         """GAE, then ``epochs`` passes of shuffled minibatches of ClipPPOLoss."""
