@@ -1,0 +1,211 @@
+"""Offline diagnostics of a frozen encoder: does it relate states across tasks by progress?
+
+Each measure works on embeddings ``z`` with their Monte Carlo values ``v`` (paper Eq. 3),
+task ids and episode positions, so it can be checked on synthetic embeddings whose answers
+are known (``tests/test_diagnostics.py``):
+
+- ``value_probe``: a ridge-regularised linear layer fit to ``v`` by least squares (the
+  authors' check: a linear layer on frozen embeddings fit with MSE), R² on held-out
+  episodes of the fitting tasks and on unseen tasks;
+- ``cross_task_alignment``: for frames of task i, the mean value error of their nearest
+  neighbour among task j's frames, next to the error of a random task-j frame (the ratio
+  is < 1 when equal progress embeds together across tasks, ~1 when it does not);
+- ``task_identifiability``: held-out accuracy of a linear (softmax) classifier predicting
+  the task from the embedding, next to chance (lower: more task-agnostic);
+- ``temporal_smoothness``: mean distance between consecutive frames' embeddings over the
+  mean distance between random pairs (lower: smoother along episodes).
+
+Distances are Euclidean between L2-normalised embeddings, the geometry the contrastive
+losses train. ``embed_frames`` draws the frames (seeded) and embeds them.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch
+from torch import nn
+
+__all__ = [
+    "cross_task_alignment",
+    "diagnose",
+    "embed_frames",
+    "task_identifiability",
+    "temporal_smoothness",
+    "tsne_map",
+    "value_probe",
+]
+
+
+def _normalise(z: torch.Tensor) -> torch.Tensor:
+    return nn.functional.normalize(z.double(), dim=-1)
+
+
+def _episode_split(episode: torch.Tensor, task: torch.Tensor, generator: torch.Generator, held_out: float = 0.3) -> torch.Tensor:
+    """A mask of held-out frames: ``held_out`` of each task's episodes (at least one where
+    a task has two or more), whole episodes so that neighbouring frames never leak."""
+    mask = torch.zeros(len(episode), dtype=torch.bool)
+    for t in torch.unique(task).tolist():
+        ids = torch.unique(episode[task == t])
+        if ids.numel() < 2:
+            continue
+        k = min(ids.numel() - 1, max(1, round(held_out * ids.numel())))
+        mask |= torch.isin(episode, ids[torch.randperm(ids.numel(), generator=generator)[:k]])
+    return mask
+
+
+def _r2(pred: torch.Tensor, target: torch.Tensor) -> float:
+    total = ((target - target.mean()) ** 2).sum()
+    return float(1.0 - ((target - pred) ** 2).sum() / total) if total > 0 else math.nan
+
+
+def value_probe(
+    z: torch.Tensor, value: torch.Tensor, task: torch.Tensor, episode: torch.Tensor, fit_tasks, *, ridge: float = 1e-3, seed: int = 0
+) -> dict[str, float]:
+    """R² of a linear probe fit on the ``fit_tasks``' frames outside held-out episodes:
+    on their held-out episodes (``r2_fit_tasks``) and on the other tasks (``r2_unseen_tasks``)."""
+    x = torch.cat([z.double(), torch.ones(len(z), 1, dtype=torch.float64)], 1)
+    v = value.double()
+    fitting = torch.isin(task, torch.as_tensor(list(fit_tasks)))
+    held = _episode_split(episode[fitting], task[fitting], torch.Generator().manual_seed(seed))
+    train_idx = fitting.nonzero().squeeze(1)[~held]
+    test_idx = fitting.nonzero().squeeze(1)[held]
+    a = x[train_idx]
+    reg = ridge * torch.eye(x.shape[1], dtype=torch.float64)
+    reg[-1, -1] = 0.0  # the bias is not shrunk
+    w = torch.linalg.solve(a.T @ a + reg * len(a), a.T @ v[train_idx])
+    out = {"r2_fit_tasks": _r2(x[test_idx] @ w, v[test_idx]), "frames_fit": len(train_idx)}
+    unseen = ~fitting
+    out["r2_unseen_tasks"] = _r2(x[unseen] @ w, v[unseen]) if unseen.any() else math.nan
+    return out
+
+
+def cross_task_alignment(z: torch.Tensor, value: torch.Tensor, task: torch.Tensor, *, seed: int = 0) -> dict[str, Any]:
+    """Per ordered task pair (i, j): the mean |v - v_nn| of task i's frames against their
+    nearest task-j neighbour, the same against random task-j frames, and their ratio."""
+    zn, v = _normalise(z), value.double()
+    gen = torch.Generator().manual_seed(seed)
+    pairs, ratios = {}, []
+    tasks = torch.unique(task).tolist()
+    for i in tasks:
+        for j in tasks:
+            if i == j:
+                continue
+            a, b = task == i, task == j
+            nn_idx = torch.cdist(zn[a], zn[b]).argmin(1)
+            error = float((v[a] - v[b][nn_idx]).abs().mean())
+            random_idx = torch.randint(0, int(b.sum()), (int(a.sum()),), generator=gen)
+            baseline = float((v[a] - v[b][random_idx]).abs().mean())
+            ratio = error / baseline if baseline > 0 else math.nan
+            pairs[f"{i}->{j}"] = {"nn_value_error": error, "random_value_error": baseline, "ratio": ratio}
+            ratios.append(ratio)
+    return {"pairs": pairs, "mean_ratio": float(sum(ratios) / len(ratios)) if ratios else math.nan}
+
+
+def task_identifiability(
+    z: torch.Tensor, task: torch.Tensor, episode: torch.Tensor, *, steps: int = 300, seed: int = 0
+) -> dict[str, float]:
+    """Held-out (whole episodes of every task) accuracy of a softmax classifier of the task,
+    and chance (the most frequent task's share of the held-out frames)."""
+    held = _episode_split(episode, task, torch.Generator().manual_seed(seed))
+    zn = _normalise(z).float()
+    classes, y = torch.unique(task, return_inverse=True)
+    torch.manual_seed(seed)
+    clf = nn.Linear(zn.shape[1], classes.numel())
+    optimizer = torch.optim.LBFGS(clf.parameters(), max_iter=steps, line_search_fn="strong_wolfe")
+
+    def closure():
+        optimizer.zero_grad()
+        loss = nn.functional.cross_entropy(clf(zn[~held]), y[~held]) + 1e-4 * clf.weight.square().sum()
+        loss.backward()
+        return loss
+
+    optimizer.step(closure)
+    with torch.no_grad():
+        accuracy = float((clf(zn[held]).argmax(1) == y[held]).double().mean())
+    chance = float(torch.bincount(y[held], minlength=classes.numel()).max()) / max(int(held.sum()), 1)
+    return {"accuracy": accuracy, "chance": chance}
+
+
+def temporal_smoothness(z: torch.Tensor, episode: torch.Tensor, step: torch.Tensor, *, seed: int = 0) -> dict[str, float]:
+    """Mean distance between embeddings of consecutive frames of an episode, over the mean
+    distance between random frame pairs."""
+    zn = _normalise(z)
+    order = torch.argsort(episode * (int(step.max()) + 1) + step)
+    e, s, zs = episode[order], step[order], zn[order]
+    consecutive = (e[1:] == e[:-1]) & (s[1:] == s[:-1] + 1)
+    if not consecutive.any():
+        return {"consecutive_distance": math.nan, "random_distance": math.nan, "ratio": math.nan}
+    near = float((zs[1:] - zs[:-1]).norm(dim=1)[consecutive].mean())
+    gen = torch.Generator().manual_seed(seed)
+    a, b = torch.randint(0, len(zn), (2, 4 * len(zn)), generator=gen)
+    far = float((zn[a] - zn[b]).norm(dim=1).mean())
+    return {"consecutive_distance": near, "random_distance": far, "ratio": near / far if far > 0 else math.nan}
+
+
+@torch.no_grad()
+def embed_frames(encoder: nn.Module, dataset, *, frames_per_task: int = 2000, seed: int = 0, batch: int = 256) -> dict[str, torch.Tensor]:
+    """Embeddings of up to ``frames_per_task`` valued frames (``mc_value > 0``) per task, drawn
+    as whole episodes in a seeded order, with their values, tasks, episodes and steps."""
+    if not dataset.has_values:
+        raise ValueError("the dataset has no mc_value: add values first (vep values PATH --gamma 0.95).")
+    data = dataset.data
+    value, task, episode = data["mc_value"], data["task"], data["episode"]
+    gen = torch.Generator().manual_seed(seed)
+    chosen = []
+    for t in torch.unique(task).tolist():
+        ids = torch.unique(episode[task == t])
+        picked, count = [], 0
+        for e in ids[torch.randperm(ids.numel(), generator=gen)].tolist():
+            frames = ((episode == e) & (value > 0)).nonzero().squeeze(1)
+            picked.append(frames[: frames_per_task - count])
+            count += len(picked[-1])
+            if count >= frames_per_task:
+                break
+        chosen.append(torch.cat(picked))
+    index = torch.cat(chosen)
+    encoder.eval()
+    z = torch.cat([encoder(data["pixels"][index[i : i + batch]]) for i in range(0, len(index), batch)])
+    return {"z": z.float(), "value": value[index].float(), "task": task[index], "episode": episode[index], "step": data["step"][index]}
+
+
+def diagnose(frames: dict[str, torch.Tensor], fit_tasks, *, seed: int = 0) -> dict[str, Any]:
+    """All four measures on ``embed_frames`` output; the probe is fit on ``fit_tasks``."""
+    z, v, t, e, s = (frames[k] for k in ("z", "value", "task", "episode", "step"))
+    return {
+        "value_probe": value_probe(z, v, t, e, fit_tasks, seed=seed),
+        "cross_task_alignment": cross_task_alignment(z, v, t, seed=seed),
+        "task_identifiability": task_identifiability(z, t, e, seed=seed),
+        "temporal_smoothness": temporal_smoothness(z, e, s, seed=seed),
+        "frames": len(z),
+    }
+
+
+def tsne_map(maps: dict[str, dict[str, torch.Tensor]], task_names: list[str], path, *, seed: int = 0, perplexity: float = 30.0) -> None:
+    """t-SNE maps (scikit-learn) of several encoders' embeddings side by side, coloured by
+    value and marked by task (the paper's Fig. 6)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from sklearn.manifold import TSNE
+
+    markers = "o^sDvP*X"
+    fig, axes = plt.subplots(1, len(maps), figsize=(4.6 * len(maps), 4.2), squeeze=False)
+    for ax, (name, frames) in zip(axes[0], maps.items(), strict=True):
+        z = _normalise(frames["z"]).numpy()
+        xy = TSNE(n_components=2, perplexity=min(perplexity, (len(z) - 1) / 3), random_state=seed, init="pca").fit_transform(z)
+        for k, t in enumerate(torch.unique(frames["task"]).tolist()):
+            m = (frames["task"] == t).numpy()
+            points = ax.scatter(xy[m, 0], xy[m, 1], c=frames["value"].numpy()[m], cmap="viridis", vmin=0, vmax=1,
+                                s=6, marker=markers[k % len(markers)], label=task_names[t])
+        ax.set_title(name)
+        ax.set_xticks([])
+        ax.set_yticks([])
+        legend = ax.legend(fontsize=7, markerscale=2)
+        for handle in legend.legend_handles:  # markers name tasks; colour is the value
+            handle.set_color("gray")
+    fig.colorbar(points, ax=axes[0].tolist(), label="Monte Carlo value", shrink=0.8)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
