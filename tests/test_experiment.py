@@ -68,6 +68,7 @@ TINY = [
     "collect={frames_per_game: 300, num_envs: 2, chunk_frames: 100}",
     "pretrain={steps: 4, batch_size: 8, checkpoint_every: 2, log_every: 2}",
     "train={ppo: {num_envs: 2, frames_per_batch: 128, total_frames: 256, collector_workers: 0}, eval_episodes: 1, eval_max_steps: 20, checkpoint_every: 128}",
+    "diagnostics={frames_per_game: 150, frames_per_task: 60}",
 ]
 
 
@@ -77,11 +78,15 @@ def test_the_runner_skips_finished_steps_and_resumes_an_interrupted_one(tmp_path
     first = capsys.readouterr().out
     assert "[collect] SpaceInvaders, DemonAttack" in first and "[pretrain] vep" in first and "| vep |" in first
     assert (tmp_path / "pretrain" / "vep" / "encoder").exists() and not (tmp_path / "pretrain" / "random").exists()
+    assert "## Encoder diagnostics (held-out data)" in first and "| random |" in first.split("Encoder diagnostics")[1]
+    diagnostics = json.loads((tmp_path / "diagnostics" / "diagnostics.json").read_text())
+    assert set(diagnostics["encoders"]) == {"vep", "random"} and diagnostics["fit_tasks"] == ["SpaceInvaders", "DemonAttack"]
+    assert (tmp_path / "diagnostics" / "tsne.png").exists()
     interrupted = tmp_path / "train" / "random" / "Phoenix" / "seed_0" / "metrics.json"
     interrupted.unlink()  # its checkpoints stay, as after a kill before the end
     assert main(args) == 0
     second = capsys.readouterr().out
-    assert second.count("done, skipped") == 3  # collect, pretrain vep, train vep
+    assert second.count("done, skipped") == 4  # collect, pretrain vep, diagnostics, train vep
     assert "[train] random on Phoenix, seed 0" in second and "resuming" in second
     assert interrupted.exists()
     changed = [a if not a.startswith("pretrain=") else "pretrain={steps: 8, batch_size: 8}" for a in args]

@@ -9,7 +9,11 @@ and the budgets. The runner then
    ``vr``, ...) into ``RUN/pretrain/<method>``;
 4. trains PPO for every (method, game, seed) into ``RUN/train/<method>/<game>/seed_<s>``;
    ``random`` (frozen random encoder) and ``e2e`` (trained end to end) need no pretraining;
-5. writes the report (``vep report``) into ``RUN/report``.
+5. with ``diagnostics``, collects held-out data of every game (another seed) into
+   ``RUN/eval_data`` and diagnoses each pretrained encoder and the random one there
+   (``vep evaluate``: value probe, cross-task alignment, task identifiability, smoothness,
+   t-SNE) into ``RUN/diagnostics``;
+6. writes the report (``vep report``) into ``RUN/report``.
 
 Every step's output is its completion marker (``metadata.json``, ``summary.json``,
 ``metrics.json``): a finished step is skipped, an interrupted one resumes from its chunks
@@ -56,6 +60,8 @@ class ExperimentConfig(YamlConfig):
     values: dict[str, Any] = field(default_factory=lambda: {"gamma": 0.95, "reset_on_reward": True})
     pretrain: dict[str, Any] = field(default_factory=lambda: {"steps": 300, "batch_size": 32, "checkpoint_every": 100, "optimizer": {"lr": 1e-3}})
     train: dict[str, Any] = field(default_factory=lambda: {"ppo": {"total_frames": 16_384}, "eval_episodes": 4, "eval_every": 8192})
+    # {} turns the encoder diagnostics off
+    diagnostics: dict[str, Any] = field(default_factory=lambda: {"frames_per_game": 3000, "frames_per_task": 600})
 
     def validate(self) -> None:
         from .pretrain import METHODS
@@ -101,7 +107,7 @@ def _merged(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
 
 
 #: what finished steps were made with: changing it would silently mix two experiments
-_FIXED = ("train_games", "collect", "values", "pretrain", "train")
+_FIXED = ("train_games", "collect", "values", "pretrain", "train", "diagnostics")
 
 
 def _check_unchanged(root: Path, config: ExperimentConfig) -> None:
@@ -156,6 +162,9 @@ def run_experiment(config: ExperimentConfig) -> dict[str, Any]:
 
     # random and e2e build the pretrained methods' architecture: the comparison is of weights
     architecture = _merged(dataclasses.asdict(PretrainConfig()), config.pretrain)["encoder"]
+    if config.diagnostics:
+        _diagnose_encoders(config, root, architecture)
+
     for method in config.methods:
         encoder = method if method in BASELINE_ENCODERS else str(root / "pretrain" / method / "encoder")
         for game in config.rl_games:
@@ -168,3 +177,39 @@ def run_experiment(config: ExperimentConfig) -> dict[str, Any]:
                     run_training(TrainConfig.from_dict(_merged(TrainConfig().to_dict(), spec)), resume=started)
 
     return make_report(root)
+
+
+def _diagnose_encoders(config: ExperimentConfig, root: Path, architecture: dict[str, Any]) -> None:
+    import torch
+
+    from .collect import collect_atari
+    from .data import OfflineDataset
+    from .diagnostics import diagnose, embed_frames, tsne_map
+    from .models import build_encoder, load_encoder
+
+    out, data = root / "diagnostics", root / "eval_data"
+    done = (out / "diagnostics.json").exists()
+    print(f"[diagnostics] held-out data -> {data}, encoders -> {out}: {_status(done, (data / 'chunks').exists())}")
+    if done:
+        return
+    games = list(dict.fromkeys(shooter_game(g).name for g in (*config.train_games, *config.test_games)))
+    if not (data / "metadata.json").exists():
+        collect = {k: v for k, v in config.collect.items() if k in ("policy", "num_envs", "sticky_actions")}
+        seed = int(config.collect.get("seed", 0)) + 1  # held out: other episodes than the pretraining data's
+        collect_atari(str(data), games, config.diagnostics.get("frames_per_game", 3000), seed=seed,
+                      resume=(data / "chunks").exists(), **collect)
+    dataset = OfflineDataset.load(data)
+    if not dataset.has_values:
+        dataset.add_values(**config.values)
+    encoders = {m: load_encoder(root / "pretrain" / m / "encoder") for m in config.pretrain_methods}
+    if "random" in config.methods:
+        torch.manual_seed(0)  # the encoder of the seed-0 PPO runs
+        encoders["random"] = build_encoder(architecture, dataset.frame_shape, source=str(data))
+    fit = [dataset.task_names.index(shooter_game(g).name) for g in config.train_games]
+    results, maps = {}, {}
+    for method, encoder in encoders.items():
+        frames = embed_frames(encoder, dataset, frames_per_task=config.diagnostics.get("frames_per_task", 600))
+        results[method], maps[method] = diagnose(frames, fit), frames
+    out.mkdir(parents=True, exist_ok=True)
+    tsne_map(maps, dataset.task_names, out / "tsne.png")
+    write_json_atomic(out / "diagnostics.json", {"dataset": str(data), "fit_tasks": [dataset.task_names[i] for i in fit], "encoders": results})

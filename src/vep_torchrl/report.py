@@ -127,6 +127,8 @@ def make_report(run_dir: str | Path, *, fraction: float = 0.8, grid_points: int 
     curves = _plot_curves(runs, methods, games, out / "curves.png", grid_points)
     _plot_finals(cells, methods, games, out / "finals.png")
     report = {"run_dir": str(root), "scale": config.get("scale", "smoke"), "methods": methods, "games": games, "cells": cells, "curves": curves}
+    if (root / "diagnostics" / "diagnostics.json").exists():
+        report["diagnostics"] = json.loads((root / "diagnostics" / "diagnostics.json").read_text())
     markdown = _markdown(report, config, train_games)
     (out / "report.md").write_text(markdown)
     write_json_atomic(out / "report.json", report)
@@ -164,6 +166,16 @@ def _markdown(report: dict, config: dict, train_games: set[str]) -> str:
             lines.append(f"| {method} | " + " | ".join(row) + " |")
         lines += ["", f"(return ± CI (normalised score); env frames to reach {cells[next(iter(cells))]['frames_to_reach']['fraction']:.0%} "
                       "of the best method's final return)", ""]
+    diag = report.get("diagnostics")
+    if diag:
+        lines += ["## Encoder diagnostics (held-out data)", "",
+                  f"Value probe fit on {', '.join(diag['fit_tasks'])}; see docs/evaluation.md. t-SNE: `../diagnostics/tsne.png`.", "",
+                  "| encoder | probe R² fit / unseen | NN value error ratio | task accuracy (chance) | smoothness |", "|---|---|---|---|---|"]
+        for name, r in diag["encoders"].items():
+            p, a, t, s = r["value_probe"], r["cross_task_alignment"], r["task_identifiability"], r["temporal_smoothness"]
+            lines.append(f"| {name} | {p['r2_fit_tasks']:.3f} / {p['r2_unseen_tasks']:.3f} | {a['mean_ratio']:.3f} | "
+                         f"{t['accuracy']:.3f} ({t['chance']:.2f}) | {s['ratio']:.3f} |")
+        lines.append("")
     lines += ["Plots: `curves.png` (learning curves, 95% bands), `finals.png` (final returns). Data: `report.json`."]
     return "\n".join(lines) + "\n"
 
