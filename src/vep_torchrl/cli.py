@@ -147,8 +147,7 @@ def _cmd_collect(args) -> int:
 
 def _cmd_evaluate(args) -> int:
     from .data import OfflineDataset
-    from .data.schema import package_versions, write_json_atomic
-    from .diagnostics import diagnose, embed_frames, tsne_map
+    from .diagnostics import evaluate_encoders
     from .models import load_encoder
 
     ds = OfflineDataset.load(args.dataset)
@@ -157,24 +156,17 @@ def _cmd_evaluate(args) -> int:
         if name not in names:
             raise ValueError(f"unknown task {name!r} in --fit-tasks; the dataset has {names}.")
     fit = [names.index(n) for n in args.fit_tasks] if args.fit_tasks else list(range(len(names)))
-    out = Path(args.out)
-    results, maps = {}, {}
+    encoders = {}
     for path in [args.encoder, *args.compare]:
         label = Path(path).name if Path(path).name != "encoder" else Path(path).parent.name
-        frames = embed_frames(load_encoder(path), ds, frames_per_task=args.frames_per_task, seed=args.seed)
-        results[label], maps[label] = diagnose(frames, fit, seed=args.seed), frames
-    out.mkdir(parents=True, exist_ok=True)
+        encoders[label] = load_encoder(path)
+    report = evaluate_encoders(encoders, ds, fit, args.out, frames_per_task=args.frames_per_task, seed=args.seed)
     print(f"{'encoder':<16} {'value probe R² (fit / unseen)':>30} {'NN value error ratio':>21} {'task acc (chance)':>18} {'smoothness':>11}")
-    for label, r in results.items():
+    for label, r in report["encoders"].items():
         p, a, t, s = r["value_probe"], r["cross_task_alignment"], r["task_identifiability"], r["temporal_smoothness"]
         print(f"{label:<16} {p['r2_fit_tasks']:>14.3f} / {p['r2_unseen_tasks']:<13.3f} {a['mean_ratio']:>21.3f} "
               f"{t['accuracy']:>9.3f} ({t['chance']:.2f}) {s['ratio']:>11.3f}")
-    tsne_map(maps, names, out / "tsne.png", seed=args.seed)
-    write_json_atomic(out / "diagnostics.json", {
-        "dataset": str(args.dataset), "fit_tasks": [names[i] for i in fit], "frames_per_task": args.frames_per_task,
-        "seed": args.seed, "encoders": results, "versions": package_versions(),
-    })
-    print(f"written to {out} (diagnostics.json, tsne.png)")
+    print(f"written to {args.out} (diagnostics.json, tsne.png)")
     return 0
 
 

@@ -31,6 +31,7 @@ __all__ = [
     "cross_task_alignment",
     "diagnose",
     "embed_frames",
+    "evaluate_encoders",
     "task_identifiability",
     "temporal_smoothness",
     "tsne_map",
@@ -180,6 +181,30 @@ def diagnose(frames: dict[str, torch.Tensor], fit_tasks, *, seed: int = 0) -> di
         "temporal_smoothness": temporal_smoothness(z, e, s, seed=seed),
         "frames": len(z),
     }
+
+
+def evaluate_encoders(
+    encoders: dict[str, nn.Module], dataset, fit_tasks, out, *, frames_per_task: int = 2000, seed: int = 0
+) -> dict[str, Any]:
+    """:func:`diagnose` each encoder on ``dataset`` and map them side by side; writes
+    ``OUT/diagnostics.json`` and ``OUT/tsne.png`` and returns what the JSON holds."""
+    from pathlib import Path
+
+    from .data.schema import package_versions, write_json_atomic
+
+    results, maps = {}, {}
+    for name, encoder in encoders.items():
+        maps[name] = embed_frames(encoder, dataset, frames_per_task=frames_per_task, seed=seed)
+        results[name] = diagnose(maps[name], fit_tasks, seed=seed)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    tsne_map(maps, dataset.task_names, out / "tsne.png", seed=seed)
+    report = {
+        "dataset": str(dataset.path), "fit_tasks": [dataset.task_names[i] for i in fit_tasks],
+        "frames_per_task": frames_per_task, "seed": seed, "encoders": results, "versions": package_versions(),
+    }
+    write_json_atomic(out / "diagnostics.json", report)
+    return report
 
 
 def tsne_map(maps: dict[str, dict[str, torch.Tensor]], task_names: list[str], path, *, seed: int = 0, perplexity: float = 30.0) -> None:

@@ -184,7 +184,7 @@ def _diagnose_encoders(config: ExperimentConfig, root: Path, architecture: dict[
 
     from .collect import collect_atari
     from .data import OfflineDataset
-    from .diagnostics import diagnose, embed_frames, tsne_map
+    from .diagnostics import evaluate_encoders
     from .models import build_encoder, load_encoder
 
     out, data = root / "diagnostics", root / "eval_data"
@@ -206,10 +206,4 @@ def _diagnose_encoders(config: ExperimentConfig, root: Path, architecture: dict[
         torch.manual_seed(0)  # the encoder of the seed-0 PPO runs
         encoders["random"] = build_encoder(architecture, dataset.frame_shape, source=str(data))
     fit = [dataset.task_names.index(shooter_game(g).name) for g in config.train_games]
-    results, maps = {}, {}
-    for method, encoder in encoders.items():
-        frames = embed_frames(encoder, dataset, frames_per_task=config.diagnostics.get("frames_per_task", 600))
-        results[method], maps[method] = diagnose(frames, fit), frames
-    out.mkdir(parents=True, exist_ok=True)
-    tsne_map(maps, dataset.task_names, out / "tsne.png")
-    write_json_atomic(out / "diagnostics.json", {"dataset": str(data), "fit_tasks": [dataset.task_names[i] for i in fit], "encoders": results})
+    evaluate_encoders(encoders, dataset, fit, out, frames_per_task=config.diagnostics.get("frames_per_task", 600))
