@@ -15,7 +15,7 @@ from typing import Any
 
 import torch
 
-__all__ = ["checkpoint_dir", "complete_checkpoints", "finish_checkpoint", "load_state", "make_logger", "save_state"]
+__all__ = ["check_logger", "checkpoint_dir", "complete_checkpoints", "finish_checkpoint", "load_state", "make_logger", "save_state"]
 
 COMPLETE = "COMPLETE"
 
@@ -51,12 +51,18 @@ def finish_checkpoint(path: Path, step: int, keep: int) -> None:
         shutil.rmtree(old, ignore_errors=True)
 
 
+def check_logger(kind: str) -> None:
+    """Raise unless ``kind`` names a logger :func:`make_logger` builds (run configs call it
+    in ``validate``, so a bad name fails before anything runs)."""
+    if kind not in ("csv", "tensorboard", "none"):
+        raise ValueError(f"logger must be 'csv', 'tensorboard' or 'none', got {kind!r}.")
+
+
 def make_logger(kind: str, run_dir: str | os.PathLike):
     """A TorchRL logger writing under ``RUN/logs``: ``"csv"``, ``"tensorboard"`` or ``"none"``."""
+    check_logger(kind)
     if kind == "none":
         return None
-    if kind not in ("csv", "tensorboard"):
-        raise ValueError(f"logger must be 'csv', 'tensorboard' or 'none', got {kind!r}.")
     from torchrl.record.loggers import CSVLogger
 
     if kind == "tensorboard":

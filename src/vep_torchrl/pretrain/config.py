@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from ..config import YamlConfig
+from ..runs import check_logger
 
 __all__ = ["PretrainConfig"]
 
@@ -44,8 +45,7 @@ class PretrainConfig(YamlConfig):
                 raise ValueError(f"{name} must be a positive integer, got {value!r}.")
         if not isinstance(self.prefetch, int) or self.prefetch < 0:
             raise ValueError(f"prefetch must be an integer >= 0, got {self.prefetch!r}.")
-        if self.logger not in ("csv", "tensorboard", "none"):
-            raise ValueError(f"logger must be 'csv', 'tensorboard' or 'none', got {self.logger!r}.")
+        check_logger(self.logger)
         for name in ("encoder", "sampler", "loss", "optimizer"):
             if not isinstance(getattr(self, name), dict):
                 raise ValueError(f"{name} must be a mapping, got {getattr(self, name)!r}.")

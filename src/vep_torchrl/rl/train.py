@@ -31,6 +31,7 @@ from ..data.schema import PIXELS, package_versions, write_json_atomic
 from ..envs import SHOOTER_GAMES, AtariShooterEnv, ToyClimbEnv, shooter_game
 from ..models import build_encoder, load_encoder
 from ..runs import (
+    check_logger,
     checkpoint_dir,
     complete_checkpoints,
     finish_checkpoint,
@@ -96,8 +97,7 @@ class TrainConfig(YamlConfig):
         for name in ("eval_max_steps", "keep_checkpoints"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {getattr(self, name)!r}.")
-        if self.logger not in ("csv", "tensorboard", "none"):
-            raise ValueError(f"logger must be 'csv', 'tensorboard' or 'none', got {self.logger!r}.")
+        check_logger(self.logger)
         family, arg = self.env_family()
         if family == "atari":
             shooter_game(arg)  # raises with the suite's games
