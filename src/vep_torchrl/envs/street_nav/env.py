@@ -1,0 +1,190 @@
+"""City navigation as a batched TorchRL environment and as registered gymnasium envs.
+
+``StreetNavEnv("WallStreet", num_envs=8)`` steps eight :class:`StreetNav` episodes in one
+city (``batch_size=[8]``), sharing one city and one panorama source (and its cache).
+Observations: ``"pixels"`` (uint8 ``[N, 3, 84, 84]`` RGB) and ``"odometry"`` (float
+``[N, 2]``); TorchRL's ``"_reset"`` mask resets finished episodes. In the PPO pipeline the
+policy reads ``"odometry"`` next to ``"embedding_stack"`` (``PPOConfig.extra_keys``).
+
+``gymnasium.make("vep/StreetNav-WallStreet-v0")`` (one id per city of
+:data:`CITY_STYLES`) gives the same MDP as a single gymnasium env with ``"pixels"`` in
+HWC layout, as gymnasium image envs have them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import ClassVar
+
+import gymnasium as gym
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from .city import CITY_STYLES, DEFAULT_DISPLACEMENT, City, make_city
+from .render import FacadeRenderer, PanoramaSource
+from .task import ACTIONS, StreetNav
+
+__all__ = ["StreetNavEnv", "StreetNavGymEnv", "build_street_nav", "register_gym_envs"]
+
+
+def build_street_nav(
+    city: str | City,
+    *,
+    city_seed: int | None = None,
+    displacement: Sequence[float] = DEFAULT_DISPLACEMENT,
+    cache: int = 0,
+    views: PanoramaSource | None = None,
+    **task,
+) -> StreetNav:
+    """A :class:`StreetNav` for a named city (or a :class:`City`), rendered by
+    :class:`FacadeRenderer` unless ``views`` is given; ``task`` holds its MDP arguments."""
+    if not isinstance(city, City):
+        city = make_city(city, seed=city_seed, displacement=displacement)
+    if views is None:
+        views = FacadeRenderer(city, cache=cache)
+    return StreetNav(city, views, **task)
+
+
+class StreetNavEnv(EnvBase):
+    """``num_envs`` navigation episodes in one city, batched.
+
+    Args:
+        city: a city name (:data:`CITY_STYLES`) or a :class:`City` (e.g. read from
+            StreetLearn data, then pass ``views``).
+        num_envs: episodes stepped together.
+        city_seed: another street layout of the named city's look.
+        displacement: metres (east, north) from the source to the goal.
+        start_radius, milestones, max_steps, goal_radius, forward_cone, odometry_scale:
+            the MDP (:class:`StreetNav`; r = 5, L = 15, 700 steps by default).
+        cache: panoramas kept in memory (0: render each view).
+        views: the panorama source (default: the city's facade renderer).
+    """
+
+    def __init__(
+        self,
+        city: str | City = "WallStreet",
+        num_envs: int = 1,
+        *,
+        city_seed: int | None = None,
+        displacement: Sequence[float] = DEFAULT_DISPLACEMENT,
+        start_radius: int = 5,
+        milestones: int = 15,
+        max_steps: int = 700,
+        goal_radius: float = 1.0,
+        forward_cone: float = 30.0,
+        odometry_scale: float = 100.0,
+        cache: int = 0,
+        views: PanoramaSource | None = None,
+        device=None,
+    ):
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}.")
+        super().__init__(device=device, batch_size=torch.Size([num_envs]))
+        task = dict(start_radius=start_radius, milestones=milestones, max_steps=max_steps, goal_radius=goal_radius,
+                    forward_cone=forward_cone, odometry_scale=odometry_scale)
+        first = build_street_nav(city, city_seed=city_seed, displacement=displacement, cache=cache, views=views, **task)
+        self.navs = [first] + [StreetNav(first.city, first.views, **task) for _ in range(num_envs - 1)]
+        self.city = first.city
+        self.num_envs = int(num_envs)
+        self._rngs = [np.random.default_rng([0, i]) for i in range(self.num_envs)]
+        self._returns = np.zeros(self.num_envs, dtype=np.float32)
+        n, dev = self.num_envs, self.device
+        h, w = first.views.height, first.views.width
+        self.observation_spec = Composite(
+            pixels=Bounded(0, 255, shape=(n, 3, h, w), dtype=torch.uint8, device=dev),
+            odometry=Unbounded(shape=(n, 2), dtype=torch.float32, device=dev),
+            episode_return=Unbounded(shape=(n, 1), dtype=torch.float32, device=dev),
+            shape=(n,),
+            device=dev,
+        )
+        self.action_spec = Categorical(len(ACTIONS), shape=(n,), device=dev)
+        self.reward_spec = Unbounded(shape=(n, 1), dtype=torch.float32, device=dev)
+        flag = Categorical(2, shape=(n, 1), dtype=torch.bool, device=dev)
+        self.done_spec = Composite(done=flag, terminated=flag.clone(), truncated=flag.clone(), shape=(n,), device=dev)
+
+    def _observe(self) -> dict[str, torch.Tensor]:
+        return {
+            "pixels": torch.from_numpy(np.stack([nav.pixels() for nav in self.navs])),
+            "odometry": torch.from_numpy(np.stack([nav.odometry() for nav in self.navs])),
+            "episode_return": torch.from_numpy(self._returns.copy()).reshape(self.num_envs, 1),
+        }
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        mask = None if tensordict is None else tensordict.get("_reset", None)
+        mask = np.ones(self.num_envs, dtype=bool) if mask is None else mask.reshape(self.num_envs).cpu().numpy()
+        for i in np.flatnonzero(mask):
+            self.navs[i].reset(self._rngs[i])
+            self._returns[i] = 0.0
+        done = torch.zeros(self.num_envs, 1, dtype=torch.bool)
+        out = {**self._observe(), "done": done, "terminated": done.clone(), "truncated": done.clone()}
+        return TensorDict(out, batch_size=self.batch_size).to(self.device)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        actions = tensordict.get("action").reshape(self.num_envs).tolist()
+        results = np.asarray([nav.step(int(a)) for nav, a in zip(self.navs, actions, strict=True)], dtype=np.float32)
+        self._returns += results[:, 0]
+        term = torch.from_numpy(results[:, 1] > 0).reshape(self.num_envs, 1)
+        trunc = torch.from_numpy(results[:, 2] > 0).reshape(self.num_envs, 1)
+        out = {
+            **self._observe(),
+            "reward": torch.from_numpy(results[:, :1].copy()),
+            "done": term | trunc,
+            "terminated": term,
+            "truncated": trunc,
+        }
+        return TensorDict(out, batch_size=self.batch_size).to(self.device)
+
+    def _set_seed(self, seed: int | None) -> None:
+        # env i draws its starts from its own stream; TorchRL may hand 64-bit or negative seeds
+        base = 0 if seed is None else int(seed) % 2**63
+        self._rngs = [np.random.default_rng([base, i]) for i in range(self.num_envs)]
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(city={self.city.name!r}, num_envs={self.num_envs})"
+
+
+class StreetNavGymEnv(gym.Env):
+    """One navigation episode as a gymnasium env (``render_mode="rgb_array"`` returns the view)."""
+
+    metadata: ClassVar[dict] = {"render_modes": ["rgb_array"]}
+
+    def __init__(self, city: str | City = "WallStreet", render_mode: str | None = None, **kwargs):
+        self.nav = build_street_nav(city, **kwargs)
+        self.render_mode = render_mode
+        h, w = self.nav.views.height, self.nav.views.width
+        self.observation_space = gym.spaces.Dict(
+            {
+                "pixels": gym.spaces.Box(0, 255, (h, w, 3), dtype=np.uint8),
+                "odometry": gym.spaces.Box(-np.inf, np.inf, (2,), dtype=np.float32),
+            }
+        )
+        self.action_space = gym.spaces.Discrete(len(ACTIONS))
+
+    def _obs(self) -> dict[str, np.ndarray]:
+        return {"pixels": self.nav.pixels().transpose(1, 2, 0), "odometry": self.nav.odometry()}
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self.nav.reset(self.np_random)
+        return self._obs(), {"node": self.nav.node}
+
+    def step(self, action):
+        reward, terminated, truncated = self.nav.step(int(action))
+        return self._obs(), reward, terminated, truncated, {"node": self.nav.node, "distance": float(self.nav.distance[self.nav.node])}
+
+    def render(self):
+        return self.nav.pixels().transpose(1, 2, 0)
+
+
+def register_gym_envs() -> list[str]:
+    """Register ``vep/StreetNav-<City>-v0`` for every named city; returns the ids."""
+    ids = []
+    for name in CITY_STYLES:
+        env_id = f"vep/StreetNav-{name}-v0"
+        if env_id not in gym.registry:
+            gym.register(env_id, entry_point=f"{__name__}:StreetNavGymEnv", kwargs={"city": name})
+        ids.append(env_id)
+    return ids
