@@ -107,3 +107,24 @@ def test_experiment_config_errors(tmp_path, capsys, override, message):
     assert main(["experiment", override, f"run_dir={tmp_path / 'x'}"]) == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_a_navigation_experiment_runs_end_to_end(tmp_path, capsys):
+    args = [
+        "experiment", "benchmark=nav", "train_games=[WallStreet, UnionSquare]", "test_games=[cmu]", "methods=[vep, random]",
+        "seeds=[0]", "collect={frames_per_city: 300, chunk_frames: 200, policy: {kind: route, length: [1, 150]}}",
+        "pretrain={steps: 4, batch_size: 8, checkpoint_every: 2, log_every: 2}",
+        "train={ppo: {num_envs: 2, frames_per_batch: 128, total_frames: 256, collector_workers: 0}, eval_episodes: 1, eval_max_steps: 20}",
+        "diagnostics={frames_per_game: 150, frames_per_task: 60}", f"run_dir={tmp_path}",
+    ]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "[collect] WallStreet, UnionSquare" in out and "[train] vep on CMU, seed 0" in out and "| vep |" in out
+    config = json.loads((tmp_path / "train" / "vep" / "CMU" / "seed_0" / "config.json").read_text())
+    assert config["config"]["env"] == "nav:CMU" and config["resolved"]["ppo"]["extra_keys"] == ["odometry"]
+    meta = json.loads((tmp_path / "data" / "metadata.json").read_text())
+    assert [t["name"] for t in meta["tasks"]] == ["WallStreet", "UnionSquare"]
+    held_out = json.loads((tmp_path / "eval_data" / "metadata.json").read_text())
+    assert [t["name"] for t in held_out["tasks"]] == ["WallStreet", "UnionSquare", "CMU"]
+    assert main(["experiment", "benchmark=nav", "train_games=[Gotham]", f"run_dir={tmp_path / 'x'}"]) == 2
+    assert "unknown city 'Gotham'" in capsys.readouterr().err

@@ -223,3 +223,53 @@ def test_demonstrations_respect_their_dials():
         RouteDemonstrator(nav, min_return=16)
     with pytest.raises(RuntimeError, match="widen the band"):
         next(RouteDemonstrator(nav, length=(1, 3), max_tries=5).episodes(rng))
+
+
+def test_vep_collect_writes_navigation_demonstrations(tmp_path, capsys):
+    import json
+
+    from vep_torchrl.cli import main
+    from vep_torchrl.data import OfflineDataset
+
+    assert main(["collect", str(tmp_path / "d"), "--benchmark", "nav", "--cities", "WallStreet", "cmu", "--frames", "300",
+                 "--policy", "{kind: route, length: [1, 200]}"]) == 0
+    assert "value histogram of CMU" in capsys.readouterr().out
+    ds = OfflineDataset.load(tmp_path / "d")
+    assert ds.validate() == [] and ds.task_names == ["WallStreet", "CMU"]
+    td = ds.data
+    assert td["pixels"].shape[1:] == (3, 84, 84) and "action" not in td.keys()
+    for episode in td["episode"].unique():
+        rows = td["episode"] == episode
+        rewards = td["next", "reward"][rows].reshape(-1)
+        assert 1 <= rows.sum() <= 200
+        assert bool(td["next", "terminated"][rows][-1]) and float(rewards.sum()) == 15.0  # every route reaches the goal
+    summary = json.loads((tmp_path / "d" / "collect_summary.json").read_text())
+    assert summary["policy"] == {"kind": "route", "length": [1, 200]}
+    assert main(["collect", str(tmp_path / "e"), "--benchmark", "nav", "--policy", "{kind: teleport}"]) == 2
+    assert "bad navigation policy" in capsys.readouterr().err and not (tmp_path / "e").exists()
+
+
+def test_navigation_collection_resumes_and_random_play_truncates(tmp_path, monkeypatch):
+    from vep_torchrl import collect
+    from vep_torchrl.data import OfflineDataset
+
+    path = str(tmp_path / "d")
+    original = collect.nav_episodes
+
+    def crash_in_cmu(nav, policy, rng):
+        if nav.city.name == "CMU":
+            raise OSError("killed")
+        return original(nav, policy, rng)
+
+    monkeypatch.setattr(collect, "nav_episodes", crash_in_cmu)
+    kwargs = dict(policy={"kind": "random"}, env_kwargs={"max_steps": 40}, chunk_frames=80)
+    with pytest.raises(OSError, match="killed"):
+        collect.collect_street_nav(path, ["Allegheny", "CMU"], 200, **kwargs)
+    monkeypatch.setattr(collect, "nav_episodes", original)
+    collect.collect_street_nav(path, ["Allegheny", "CMU"], 200, resume=True, **kwargs)
+    ds = OfflineDataset.load(path)
+    assert ds.validate() == []
+    counts = torch.bincount(ds.data["task"], minlength=2).tolist()
+    assert counts == [200, 200]  # 40-step episodes fill 200 exactly, the first city once
+    truncated = ds.data["next", "truncated"].reshape(-1)
+    assert int(truncated.sum()) + int(ds.data["next", "terminated"].sum()) == 10

@@ -125,18 +125,28 @@ def _cmd_import(args) -> int:
 
 
 def _cmd_collect(args) -> int:
-    from .collect import collect_atari
+    from .collect import collect_atari, collect_street_nav
     from .config import _parse
     from .data import OfflineDataset
 
-    policy = _parse(args.policy)
+    nav = args.benchmark == "nav"
+    policy = _parse(args.policy or ("{kind: route}" if nav else "{kind: random}"))
     if not isinstance(policy, dict):
         raise ValueError(f"--policy must be a mapping such as '{{kind: sticky, repeat: 0.8}}', got {args.policy!r}.")
-    collect_atari(args.path, args.games, args.frames, policy=policy, num_envs=args.envs, workers=args.workers,
-                  sticky_actions=args.sticky_actions,
-                  chunk_frames=args.chunk_frames, seed=args.seed, resume=args.resume)
+    env_kwargs = _parse(args.env_kwargs)
+    if not isinstance(env_kwargs, dict):
+        raise ValueError(f"--env-kwargs must be a mapping such as '{{start_radius: 5}}', got {args.env_kwargs!r}.")
+    if nav:
+        collect_street_nav(args.path, args.tasks or ["WallStreet", "UnionSquare"], args.frames, policy=policy,
+                           env_kwargs=env_kwargs, chunk_frames=args.chunk_frames, seed=args.seed, resume=args.resume)
+    else:
+        if env_kwargs:
+            raise ValueError("--env-kwargs is for --benchmark nav; Atari takes --sticky-actions.")
+        collect_atari(args.path, args.tasks or ["SpaceInvaders", "DemonAttack"], args.frames, policy=policy,
+                      num_envs=args.envs, workers=args.workers, sticky_actions=args.sticky_actions,
+                      chunk_frames=args.chunk_frames, seed=args.seed, resume=args.resume)
     ds = OfflineDataset.load(args.path)
-    ds.add_values(gamma=args.gamma, reset_on_reward=True)  # the authors' Atari values (REFERENCE.md section 1)
+    ds.add_values(gamma=args.gamma, reset_on_reward=True)  # the authors' values (REFERENCE.md section 1)
     summary = ds.summary(bins=10)
     _print_summary(summary, ds.value_config, sys.stdout)
     out = Path(args.path) / "collect_summary.json"
@@ -287,16 +297,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--keep-padding", action="store_true", help="keep Dopamine's black padding frames")
     p.set_defaults(func=_cmd_import)
 
-    p = sub.add_parser("collect", help="collect unlabeled data from behaviour policies in Atari shooters")
+    p = sub.add_parser("collect", help="collect unlabeled data from behaviour policies (Atari shooters, city navigation)")
     p.add_argument("path", help="the new dataset folder")
-    p.add_argument("--games", nargs="+", default=["SpaceInvaders", "DemonAttack"], help="suite games, one task each")
-    p.add_argument("--frames", type=int, default=20_000, help="frames per game (whole episodes)")
-    p.add_argument("--policy", default="{kind: random}",
-                   help="behaviour policy as YAML: {kind: random}, {kind: sticky, repeat: 0.8}, "
-                        "{kind: mixture, components: [...], weights: [...]}")
-    p.add_argument("--envs", type=int, default=8)
-    p.add_argument("--workers", type=int, default=1, help="processes playing (each with envs / workers envs)")
-    p.add_argument("--sticky-actions", type=float, default=0.0, help="ALE's repeat-action probability")
+    p.add_argument("--benchmark", choices=["atari", "nav"], default="atari")
+    p.add_argument("--games", "--cities", "--tasks", dest="tasks", nargs="+",
+                   help="one task each: suite games (default SpaceInvaders DemonAttack) or cities (default WallStreet UnionSquare)")
+    p.add_argument("--frames", type=int, default=20_000, help="frames per task (whole episodes)")
+    p.add_argument("--policy",
+                   help="behaviour policy as YAML. Atari: {kind: random} (default), {kind: sticky, repeat: 0.8}, "
+                        "{kind: epsilon_greedy, run: DIR}, {kind: mixture, components: [...], weights: [...]}. "
+                        "nav: {kind: route} (default; options waypoints, length: [lo, hi], completion, min_return) "
+                        "or {kind: random}")
+    p.add_argument("--env-kwargs", default="{}", help="nav: StreetNavEnv settings as YAML, e.g. '{start_radius: 5}'")
+    p.add_argument("--envs", type=int, default=8, help="Atari: envs stepped together")
+    p.add_argument("--workers", type=int, default=1, help="Atari: processes playing (each with envs / workers envs)")
+    p.add_argument("--sticky-actions", type=float, default=0.0, help="Atari: ALE's repeat-action probability")
     p.add_argument("--chunk-frames", type=int, default=20_000, help="frames per atomically committed chunk")
     p.add_argument("--gamma", type=float, default=0.95, help="for the Monte Carlo values added at the end")
     p.add_argument("--seed", type=int, default=0)

@@ -1,4 +1,5 @@
-"""``vep collect``: suboptimal, unlabeled data from behaviour policies in Atari shooters.
+"""``vep collect``: suboptimal, unlabeled data from behaviour policies in Atari shooters and
+in city navigation (:func:`collect_street_nav`, at the end of this module).
 
 Each game is a task. ``num_envs`` copies of it step together (``AtariShooterEnv``); every
 finished episode is written whole (pixels, unclipped rewards, terminated / truncated; no
@@ -37,7 +38,7 @@ from .data.schema import TaskInfo
 from .data.writer import OfflineDatasetWriter
 from .envs import SHOOTER_ACTIONS, AtariShooterEnv, shooter_game
 
-__all__ = ["BehaviourPolicy", "collect_atari", "make_policy", "play_episodes"]
+__all__ = ["NAV_POLICIES", "BehaviourPolicy", "collect_atari", "collect_street_nav", "make_policy", "nav_episodes", "play_episodes"]
 
 
 class BehaviourPolicy:
@@ -240,6 +241,28 @@ def _episodes_from_workers(workers: int, kwargs: dict[str, Any]) -> Iterator[tup
             proc.join()
 
 
+def _fill(writer: OfflineDatasetWriter, frames_per_task: int, episodes) -> None:
+    """Write whole episodes of every task until it holds ``frames_per_task`` frames;
+    ``episodes(task, frames_written)`` gives a task's episodes, ``(pixels, rewards,
+    terminated)``. Tasks already full (a resumed run) are skipped."""
+    done_frames = writer.committed_frames_per_task()
+    n = len(done_frames)
+    bar = tqdm(total=frames_per_task * n, initial=sum(min(d, frames_per_task) for d in done_frames), desc="collect", unit="frame")
+    for task in range(n):
+        written = done_frames[task]
+        if written >= frames_per_task:
+            continue
+        source = episodes(task, written)
+        for pixels, rewards, terminated in source:
+            writer.add_episode(pixels, rewards, task=task, terminated=terminated)
+            written += len(rewards)
+            bar.update(len(rewards))
+            if written >= frames_per_task:
+                break
+        source.close()
+    bar.close()
+
+
 def collect_atari(
     path: str,
     games: Sequence[str],
@@ -277,23 +300,93 @@ def collect_atari(
         extra_metadata={"collector": "vep collect", "policy": policy, "frames_per_game": frames_per_game,
                         "num_envs": num_envs, "workers": workers, "seed": seed},
     )
-    done_frames = writer.committed_frames_per_task()
-    bar = tqdm(total=frames_per_game * len(names), initial=sum(min(d, frames_per_game) for d in done_frames), desc="collect", unit="frame")
-    for task, name in enumerate(names):
-        written = done_frames[task]
-        if written >= frames_per_game:
-            continue
+
+    def episodes(task: int, written: int) -> Iterator[tuple[torch.Tensor, torch.Tensor, bool]]:
         # a resumed game continues from other seeds than the ones its finished chunks used
-        kwargs = {"game": name, "num_envs": num_envs, "policy": policy, "seed": [seed, task, written],
+        kwargs = {"game": names[task], "num_envs": num_envs, "policy": policy, "seed": [seed, task, written],
                   "sticky_actions": sticky_actions, "max_episode_frames": max_episode_frames}
-        episodes = play_episodes(**kwargs) if workers == 1 else _episodes_from_workers(workers, kwargs)
-        for pixels, rewards, terminated in episodes:
-            writer.add_episode(pixels, rewards, task=task, terminated=terminated)
-            written += len(rewards)
-            bar.update(len(rewards))
-            if written >= frames_per_game:
-                break
-        episodes.close()
-    bar.close()
+        return play_episodes(**kwargs) if workers == 1 else _episodes_from_workers(workers, kwargs)
+
+    _fill(writer, frames_per_game, episodes)
+    writer.close()
+    return writer
+
+
+#: navigation behaviour policies (see :func:`collect_street_nav`)
+NAV_POLICIES = ("route", "random")
+
+
+def nav_episodes(nav, policy: dict[str, Any], rng: np.random.Generator) -> Iterator[tuple[list[np.ndarray], list[float], bool]]:
+    """Episodes of a :class:`StreetNav` under a navigation policy spec, forever:
+    ``(views, rewards, reached the goal)``."""
+    from .envs.street_nav.demonstrator import RouteDemonstrator
+
+    spec = dict(policy)
+    kind = spec.pop("kind", None)
+    if kind == "route":
+        yield from RouteDemonstrator(nav, **spec).episodes(rng)
+    elif kind == "random" and not spec:
+        while True:
+            nav.reset(rng)
+            views, rewards, terminated, truncated = [], [], False, False
+            while not (terminated or truncated):
+                views.append(nav.pixels())
+                r, terminated, truncated = nav.step(int(rng.integers(5)))
+                rewards.append(r)
+            yield views, rewards, terminated
+    else:
+        raise ValueError(
+            f"bad navigation policy {policy!r}: use {{kind: route}} (options waypoints: 2, length: [lo, hi], "
+            "completion: 1.0, min_return: 0, max_tries: 200) or {kind: random}."
+        )
+
+
+def collect_street_nav(
+    path: str,
+    cities: Sequence[str],
+    frames_per_city: int,
+    *,
+    policy: dict[str, Any] | None = None,
+    env_kwargs: dict[str, Any] | None = None,
+    chunk_frames: int = 50_000,
+    seed: int = 0,
+    resume: bool = False,
+) -> OfflineDatasetWriter:
+    """Collect ``frames_per_city`` frames (whole episodes) of navigation demonstrations in
+    each city into ``path``, one task per city, and close the dataset.
+
+    ``policy`` is ``{kind: route, ...}`` (the authors' generator: shortest paths through
+    two random waypoints from starts within r hops of the source; the options ``length``,
+    ``completion`` and ``min_return`` are the paper's data-quality dials, see
+    :class:`RouteDemonstrator`) or ``{kind: random}`` (uniform actions until the horizon).
+    ``env_kwargs`` reach :func:`build_street_nav` (``start_radius``, ``milestones``,
+    ``displacement``, ``city_seed``, ``max_steps``, ``cache``, ...). Frames are RGB
+    ``[3, 84, 84]``; rewards are the MDP's milestones.
+    """
+    from .envs.street_nav import build_street_nav, canonical_city
+
+    if frames_per_city < 1:
+        raise ValueError(f"frames_per_city must be >= 1, got {frames_per_city}.")
+    policy = policy or {"kind": "route"}
+    env_kwargs = dict(env_kwargs or {})
+    names = [canonical_city(c) for c in cities]
+    probe = build_street_nav(names[0], **env_kwargs)  # bad settings fail before anything is written
+    next(nav_episodes(probe, policy, np.random.default_rng(0)))
+    tasks = [
+        TaskInfo(name=n, env=f"StreetNavEnv({n!r}, **{env_kwargs!r})", behaviour_policy=repr(policy), seed=seed)
+        for n in names
+    ]
+    writer = OfflineDatasetWriter(
+        path, tasks, chunk_frames=chunk_frames, resume=resume,
+        extra_metadata={"collector": "vep collect", "benchmark": "nav", "policy": policy, "env_kwargs": env_kwargs,
+                        "frames_per_city": frames_per_city, "seed": seed},
+    )
+
+    def episodes(task: int, written: int) -> Iterator[tuple[torch.Tensor, torch.Tensor, bool]]:
+        nav = probe if task == 0 else build_street_nav(names[task], **env_kwargs)
+        for views, rewards, reached in nav_episodes(nav, policy, np.random.default_rng([seed, task, written])):
+            yield torch.from_numpy(np.stack(views)), torch.tensor(rewards, dtype=torch.float32), reached
+
+    _fill(writer, frames_per_city, episodes)
     writer.close()
     return writer

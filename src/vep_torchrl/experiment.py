@@ -1,7 +1,8 @@
 """``vep experiment``: the paper's transfer experiment as one resumable pipeline.
 
-One YAML names the source (train) games, the target (test) games, the methods, the seeds
-and the budgets. The runner then
+One YAML names the benchmark (``atari`` shooters or ``nav``, city navigation), the source
+(train) games or cities, the target (test) ones, the methods, the seeds and the budgets.
+The runner then
 
 1. collects suboptimal data on the train games (``vep collect``) into ``RUN/data``;
 2. adds Monte Carlo values (paper Eq. 3; the authors' per-reward-segment Atari values);
@@ -24,6 +25,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -31,32 +33,61 @@ from typing import Any
 from .config import YamlConfig
 from .data.schema import package_versions, write_json_atomic
 from .envs import shooter_game
+from .envs.street_nav import canonical_city
 from .runs import complete_checkpoints
 
-__all__ = ["BASELINE_ENCODERS", "ExperimentConfig", "run_experiment"]
+__all__ = ["BASELINE_ENCODERS", "BENCHMARKS", "Benchmark", "ExperimentConfig", "run_experiment"]
 
 #: methods that need no pretraining: ``vep train``'s own encoder options
 BASELINE_ENCODERS = ("random", "e2e")
+
+@dataclass(frozen=True)
+class Benchmark:
+    """What the runner needs to know of a benchmark: its tasks' canonical names, its
+    collector and that collector's defaults, and the collect settings the held-out
+    diagnostics data shares with the pretraining data."""
+
+    task_name: Callable[[str], str]
+    collector: str
+    collect_defaults: dict[str, Any]
+    held_out_keys: tuple[str, ...]
+
+    def collect(self, *args, **kwargs):
+        from . import collect
+
+        return getattr(collect, self.collector)(*args, **kwargs)
+
+
+BENCHMARKS = {
+    "atari": Benchmark(lambda name: shooter_game(name).name, "collect_atari",
+                       {"frames_per_game": 10_000, "policy": {"kind": "random"}, "num_envs": 8},
+                       ("policy", "num_envs", "sticky_actions")),
+    "nav": Benchmark(canonical_city, "collect_street_nav",
+                     {"frames_per_city": 10_000, "policy": {"kind": "route"}}, ("policy", "env_kwargs")),
+}
 
 
 @dataclass
 class ExperimentConfig(YamlConfig):
     """A transfer experiment (defaults: the built-in smoke-scale demo).
 
-    ``collect`` reaches :func:`~vep_torchrl.collect.collect_atari`, ``values``
+    ``benchmark`` is ``atari`` (games of the shooter suite) or ``nav`` (cities, trained as
+    ``nav:<City>``). ``collect`` reaches :func:`~vep_torchrl.collect.collect_atari` or
+    :func:`~vep_torchrl.collect.collect_street_nav`, ``values``
     :meth:`OfflineDataset.add_values`, ``pretrain`` :class:`PretrainConfig` (for every
     pretraining method) and ``train`` :class:`TrainConfig` (for every PPO run). With
     ``rl_on_train_games`` PPO also runs on the source games (in-distribution).
     """
 
     run_dir: str = "runs/experiment"
+    benchmark: str = "atari"
     scale: str = "smoke"  # "smoke" or "paper": printed on the report
     train_games: list[str] = field(default_factory=lambda: ["DemonAttack", "SpaceInvaders"])
     test_games: list[str] = field(default_factory=lambda: ["Phoenix"])
     methods: list[str] = field(default_factory=lambda: ["vep", "tcn", "random"])
     seeds: list[int] = field(default_factory=lambda: [0])
     rl_on_train_games: bool = False
-    collect: dict[str, Any] = field(default_factory=lambda: {"frames_per_game": 10_000, "policy": {"kind": "random"}, "num_envs": 8})
+    collect: dict[str, Any] = field(default_factory=dict)  # over the benchmark's collect_defaults
     values: dict[str, Any] = field(default_factory=lambda: {"gamma": 0.95, "reset_on_reward": True})
     pretrain: dict[str, Any] = field(default_factory=lambda: {"steps": 300, "batch_size": 32, "checkpoint_every": 100, "optimizer": {"lr": 1e-3}})
     train: dict[str, Any] = field(default_factory=lambda: {"ppo": {"total_frames": 16_384}, "eval_episodes": 4, "eval_every": 8192})
@@ -69,8 +100,10 @@ class ExperimentConfig(YamlConfig):
         for name in ("train_games", "test_games", "methods", "seeds"):
             if not isinstance(getattr(self, name), list) or not getattr(self, name):
                 raise ValueError(f"{name} must be a non-empty list, got {getattr(self, name)!r}.")
+        if self.benchmark not in BENCHMARKS:
+            raise ValueError(f"benchmark must be one of {sorted(BENCHMARKS)}, got {self.benchmark!r}.")
         for game in (*self.train_games, *self.test_games):
-            shooter_game(game)
+            self.task_name(game)
         known = sorted(METHODS) + list(BASELINE_ENCODERS)
         unknown = [m for m in self.methods if m not in known]
         if unknown:
@@ -88,11 +121,20 @@ class ExperimentConfig(YamlConfig):
     def pretrain_methods(self) -> list[str]:
         return [m for m in self.methods if m not in BASELINE_ENCODERS]
 
+    def task_name(self, name: str) -> str:
+        """The canonical name of a game (Atari) or city (nav); raises for unknown ones."""
+        return BENCHMARKS[self.benchmark].task_name(name)
+
+    @property
+    def collect_settings(self) -> dict[str, Any]:
+        """``collect`` over the benchmark's defaults."""
+        return _merged(BENCHMARKS[self.benchmark].collect_defaults, self.collect)
+
     @property
     def rl_games(self) -> list[str]:
-        games = [shooter_game(g).name for g in self.test_games]
+        games = [self.task_name(g) for g in self.test_games]
         if self.rl_on_train_games:
-            games = [shooter_game(g).name for g in self.train_games] + games
+            games = [self.task_name(g) for g in self.train_games] + games
         return games
 
     def train_dir(self, method: str, game: str, seed: int) -> Path:
@@ -107,7 +149,7 @@ def _merged(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
 
 
 #: what finished steps were made with: changing it would silently mix two experiments
-_FIXED = ("train_games", "collect", "values", "pretrain", "train", "diagnostics")
+_FIXED = ("benchmark", "train_games", "collect", "values", "pretrain", "train", "diagnostics")
 
 
 def _check_unchanged(root: Path, config: ExperimentConfig) -> None:
@@ -118,6 +160,7 @@ def _check_unchanged(root: Path, config: ExperimentConfig) -> None:
     if not (root / "experiment.json").exists():
         return
     before, now = json.loads((root / "experiment.json").read_text())["config"], config.to_dict()
+    before.setdefault("benchmark", "atari")  # runs from before navigation existed
     changed = [k for k in _FIXED if before.get(k) != now[k]]
     if changed:
         detail = "; ".join(f"{k} was {before.get(k)!r}, now {now[k]!r}" for k in changed)
@@ -130,7 +173,6 @@ def _status(done: bool, started: bool) -> str:
 
 def run_experiment(config: ExperimentConfig) -> dict[str, Any]:
     """Run (or finish) every step; returns the report (also in ``RUN/report``)."""
-    from .collect import collect_atari
     from .data import OfflineDataset
     from .pretrain import PretrainConfig, Pretrainer
     from .report import make_report
@@ -145,7 +187,7 @@ def run_experiment(config: ExperimentConfig) -> dict[str, Any]:
     done, started = (data / "metadata.json").exists(), (data / "chunks").exists()
     print(f"[collect] {', '.join(config.train_games)} -> {data}: {_status(done, started)}")
     if not done:
-        collect_atari(str(data), config.train_games, resume=started, **config.collect)
+        BENCHMARKS[config.benchmark].collect(str(data), config.train_games, resume=started, **config.collect_settings)
     dataset = OfflineDataset.load(data)
     wanted = {"binarize": True, "normalize": False, **config.values}
     if not dataset.has_values or any(dataset.value_config.get(k) != v for k, v in wanted.items()):
@@ -173,7 +215,7 @@ def run_experiment(config: ExperimentConfig) -> dict[str, Any]:
                 done, started = (run / "metrics.json").exists(), bool(complete_checkpoints(run))
                 print(f"[train] {method} on {game}, seed {seed} -> {run}: {_status(done, started)}")
                 if not done:
-                    spec = {"encoder_arch": architecture, **config.train, "env": f"atari:{game}", "encoder": encoder, "seed": seed, "run_dir": str(run)}
+                    spec = {"encoder_arch": architecture, **config.train, "env": f"{config.benchmark}:{game}", "encoder": encoder, "seed": seed, "run_dir": str(run)}
                     run_training(TrainConfig.from_dict(_merged(TrainConfig().to_dict(), spec)), resume=started)
 
     return make_report(root)
@@ -182,7 +224,6 @@ def run_experiment(config: ExperimentConfig) -> dict[str, Any]:
 def _diagnose_encoders(config: ExperimentConfig, root: Path, architecture: dict[str, Any]) -> None:
     import torch
 
-    from .collect import collect_atari
     from .data import OfflineDataset
     from .diagnostics import evaluate_encoders
     from .models import build_encoder, load_encoder
@@ -192,11 +233,12 @@ def _diagnose_encoders(config: ExperimentConfig, root: Path, architecture: dict[
     print(f"[diagnostics] held-out data -> {data}, encoders -> {out}: {_status(done, (data / 'chunks').exists())}")
     if done:
         return
-    games = list(dict.fromkeys(shooter_game(g).name for g in (*config.train_games, *config.test_games)))
+    games = list(dict.fromkeys(config.task_name(g) for g in (*config.train_games, *config.test_games)))
     if not (data / "metadata.json").exists():
-        collect = {k: v for k, v in config.collect.items() if k in ("policy", "num_envs", "sticky_actions")}
+        bench = BENCHMARKS[config.benchmark]
+        collect = {k: v for k, v in config.collect_settings.items() if k in bench.held_out_keys}
         seed = int(config.collect.get("seed", 0)) + 1  # held out: other episodes than the pretraining data's
-        collect_atari(str(data), games, config.diagnostics.get("frames_per_game", 3000), seed=seed,
+        bench.collect(str(data), games, config.diagnostics.get("frames_per_game", 3000), seed=seed,
                       resume=(data / "chunks").exists(), **collect)
     dataset = OfflineDataset.load(data)
     if not dataset.has_values:
@@ -205,5 +247,5 @@ def _diagnose_encoders(config: ExperimentConfig, root: Path, architecture: dict[
     if "random" in config.methods:
         torch.manual_seed(0)  # the encoder of the seed-0 PPO runs
         encoders["random"] = build_encoder(architecture, dataset.frame_shape, source=str(data))
-    fit = [dataset.task_names.index(shooter_game(g).name) for g in config.train_games]
+    fit = [dataset.task_names.index(config.task_name(g)) for g in config.train_games]
     evaluate_encoders(encoders, dataset, fit, out, frames_per_task=config.diagnostics.get("frames_per_task", 600))

@@ -15,7 +15,7 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 from tensordict import TensorDictBase
@@ -42,7 +42,7 @@ from ..data.schema import PIXELS
 from ..transforms import encoder_transforms
 from ..transforms.frozen_encoder import check_frame_shape
 
-__all__ = ["PPO", "FrameStackEncoder", "PPOConfig", "make_pipeline", "serial_envs", "train_ppo"]
+__all__ = ["PPO", "ConcatHead", "FrameStackEncoder", "PPOConfig", "make_pipeline", "serial_envs", "train_ppo"]
 
 EnvFactory = Callable[[int], EnvBase]  # num_envs -> a batch of that many envs
 
@@ -70,6 +70,9 @@ class PPOConfig:
     hidden: int = 0  # 0: one linear layer per head (Atari, navigation); > 0: a 2-layer MLP
     num_frames: int = 4  # embeddings (or frames) stacked into the policy input
     collector_workers: int = 0  # 0: collect in this process; k > 0: MultiSyncCollector, k processes
+    # observations the heads read next to the embedding stack (navigation: the odometry,
+    # which the paper passes with the embeddings, Sec. IV-C)
+    extra_keys: list[str] = field(default_factory=list)
     seed: int = 0
 
     def validate(self) -> None:
@@ -83,6 +86,8 @@ class PPOConfig:
         workers = self.collector_workers
         if not isinstance(workers, int) or workers < 0 or (workers and self.num_envs % workers):
             raise ValueError(f"ppo.collector_workers must be 0 or divide ppo.num_envs ({self.num_envs}), got {workers!r}.")
+        if not isinstance(self.extra_keys, (list, tuple)) or not all(isinstance(k, str) for k in self.extra_keys):
+            raise ValueError(f"ppo.extra_keys is a list of observation names, got {self.extra_keys!r}.")
 
 
 class FrameStackEncoder(nn.Module):
@@ -105,10 +110,19 @@ def serial_envs(make_one: Callable[[], EnvBase], num_envs: int) -> EnvBase:
     return SerialEnv(num_envs, make_one)
 
 
-def _head(in_dim: int, out_dim: int, hidden: int) -> nn.Module:
-    if hidden <= 0:
-        return nn.Linear(in_dim, out_dim)
-    return nn.Sequential(nn.Linear(in_dim, hidden), nn.Tanh(), nn.Linear(hidden, hidden), nn.Tanh(), nn.Linear(hidden, out_dim))
+class ConcatHead(nn.Module):
+    """A head over its inputs concatenated on the last dimension (the embedding stack,
+    then any extra observations such as the odometry)."""
+
+    def __init__(self, in_dim: int, out_dim: int, hidden: int):
+        super().__init__()
+        if hidden <= 0:
+            self.net: nn.Module = nn.Linear(in_dim, out_dim)
+        else:
+            self.net = nn.Sequential(nn.Linear(in_dim, hidden), nn.Tanh(), nn.Linear(hidden, hidden), nn.Tanh(), nn.Linear(hidden, out_dim))
+
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        return self.net(inputs[0] if len(inputs) == 1 else torch.cat(inputs, dim=-1))
 
 
 def make_pipeline(make_env: EnvFactory, num_envs: int, encoder: nn.Module, trainable: bool, num_frames: int) -> TransformedEnv:
@@ -161,17 +175,24 @@ class PPO:
             common = [TensorDictModule(stack, ["pixels_stack"], ["embedding_stack"])]
         else:
             in_dim = int(probe.observation_spec["embedding_stack"].shape[-1])
+        observed = list(probe.observation_spec.keys(True, True))
+        missing = [k for k in config.extra_keys if k not in observed]
+        if missing:
+            probe.close(raise_if_closed=False)
+            raise ValueError(f"ppo.extra_keys {missing} are not observed by {name}; its observations: {observed}.")
+        in_dim += sum(int(probe.observation_spec[k].shape[-1]) for k in config.extra_keys)
         probe.close(raise_if_closed=False)
-        self.policy_head = _head(in_dim, n_actions, config.hidden)
-        self.value_head = _head(in_dim, 1, config.hidden)
+        inputs = ["embedding_stack", *config.extra_keys]
+        self.policy_head = ConcatHead(in_dim, n_actions, config.hidden)
+        self.value_head = ConcatHead(in_dim, 1, config.hidden)
         self.actor = ProbabilisticActor(
-            TensorDictSequential(*common, TensorDictModule(self.policy_head, ["embedding_stack"], ["logits"])),
+            TensorDictSequential(*common, TensorDictModule(self.policy_head, inputs, ["logits"])),
             in_keys=["logits"],
             spec=action_spec.clone(),
             distribution_class=torch.distributions.Categorical,
             return_log_prob=True,
         )
-        self.critic = TensorDictSequential(*common, ValueOperator(self.value_head, in_keys=["embedding_stack"]))
+        self.critic = TensorDictSequential(*common, ValueOperator(self.value_head, in_keys=inputs))
         self.advantage = GAE(gamma=config.gamma, lmbda=config.lmbda, value_network=self.critic, average_gae=True)
         self.loss = ClipPPOLoss(
             self.actor,

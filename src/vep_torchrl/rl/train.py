@@ -28,7 +28,8 @@ from tqdm import tqdm
 
 from ..config import YamlConfig
 from ..data.schema import PIXELS, package_versions, write_json_atomic
-from ..envs import SHOOTER_GAMES, AtariShooterEnv, ToyClimbEnv, shooter_game
+from ..envs import CITY_STYLES, SHOOTER_GAMES, AtariShooterEnv, StreetNavEnv, ToyClimbEnv, shooter_game
+from ..envs.street_nav import canonical_city
 from ..models import build_encoder, load_encoder
 from ..runs import (
     check_logger,
@@ -46,24 +47,31 @@ __all__ = ["ENV_FAMILIES", "TrainConfig", "load_trained", "run_training"]
 #: env families: the defaults a run's ``env_kwargs`` and ``ppo`` settings start from (over
 #: :class:`PPOConfig`'s). Atari collects with two worker processes, which overlap env
 #: stepping with the encoder (benchmarks/bench_ppo.py: ~1.3x the in-process Collector on 2
-#: cores); the toy task learns in seconds with a larger learning rate and smaller batches.
+#: cores); navigation passes the odometry to the heads next to the embeddings (paper Sec.
+#: IV-C) and collects in two processes too (the renderer is numpy); the toy task learns in
+#: seconds with a larger learning rate and smaller batches.
 ENV_FAMILIES: dict[str, dict[str, dict[str, Any]]] = {
     "atari": {"env_kwargs": {"reward_clipping": True}, "ppo": {"collector_workers": 2}},  # returns stay unclipped
+    "nav": {"env_kwargs": {}, "ppo": {"extra_keys": ["odometry"], "collector_workers": 2}},
     "toy": {
         "env_kwargs": {"track": 8, "max_steps": 12},
         "ppo": {"num_envs": 4, "frames_per_batch": 512, "total_frames": 12_288, "epochs": 4, "minibatch": 128, "lr": 1e-3, "clip_value": None},
     },
 }
-_ENV_HELP = f"atari:<Game> (Game one of {', '.join(SHOOTER_GAMES)}) or toy:<task> (e.g. toy:1)"
+_ENV_HELP = (
+    f"atari:<Game> (Game one of {', '.join(SHOOTER_GAMES)}), nav:<City> (City one of {', '.join(CITY_STYLES)}) "
+    "or toy:<task> (e.g. toy:1)"
+)
 
 
 @dataclass
 class TrainConfig(YamlConfig):
     """A PPO run.
 
-    ``env`` is ``atari:<Game>`` or ``toy:<task>``. ``env_kwargs`` and ``ppo`` override the
-    family's defaults (:data:`ENV_FAMILIES`), which override :class:`PPOConfig`'s; for the
-    env's arguments see :class:`AtariShooterEnv`. ``encoder`` is a checkpoint folder
+    ``env`` is ``atari:<Game>``, ``nav:<City>`` or ``toy:<task>``. ``env_kwargs`` and
+    ``ppo`` override the family's defaults (:data:`ENV_FAMILIES`), which override
+    :class:`PPOConfig`'s; for the env's arguments see :class:`AtariShooterEnv`,
+    :class:`StreetNavEnv` and :class:`ToyClimbEnv`. ``encoder`` is a checkpoint folder
     (frozen), ``random`` (frozen at a random initialisation) or ``e2e`` (trained with the
     policy); the last two build ``encoder_arch``. ``eval_every`` and ``checkpoint_every``
     count frames (0: at the end only). Evaluation samples actions, as in training, unless
@@ -101,6 +109,8 @@ class TrainConfig(YamlConfig):
         family, arg = self.env_family()
         if family == "atari":
             shooter_game(arg)  # raises with the suite's games
+        elif family == "nav":
+            canonical_city(arg)  # raises with the cities
         elif family == "toy" and not arg.isdigit():
             raise ValueError(f"toy envs are toy:<task number>, got {self.env!r}.")
         extra = sorted(set(self.env_kwargs) - _env_arguments(family))
@@ -126,8 +136,8 @@ class TrainConfig(YamlConfig):
 def _env_arguments(family: str) -> set[str]:
     import inspect
 
-    cls = AtariShooterEnv if family == "atari" else ToyClimbEnv
-    skip = {"self", "game", "task", "num_envs", "device"}
+    cls = {"atari": AtariShooterEnv, "nav": StreetNavEnv, "toy": ToyClimbEnv}[family]
+    skip = {"self", "game", "city", "task", "num_envs", "views", "device"}
     return {p for p in inspect.signature(cls.__init__).parameters if p not in skip}
 
 
@@ -137,6 +147,8 @@ def _env_factory(config: TrainConfig, encoder) -> tuple[Any, dict[str, Any]]:
     kwargs = config.env_config()
     if family == "atari":
         return functools.partial(AtariShooterEnv, shooter_game(arg).name, **kwargs), kwargs
+    if family == "nav":
+        return functools.partial(StreetNavEnv, canonical_city(arg), **kwargs), kwargs
     if encoder is not None:  # toy frames are drawn at any size: match the checkpoint's
         kwargs.setdefault("size", encoder.image_size)
     return functools.partial(serial_envs, functools.partial(ToyClimbEnv, int(arg), **kwargs)), kwargs
