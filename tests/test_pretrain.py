@@ -123,6 +123,9 @@ def test_config_yaml_and_overrides_merge(tmp_path):
     defaults = PretrainConfig()
     for name in ("batch_size", "optimizer", "checkpoint_every", "keep_checkpoints", "log_every", "method"):
         assert getattr(config, name) == getattr(defaults, name), name
+    # an empty section empties it, in a file and as an override
+    file.write_text("optimizer: {}\n")
+    assert PretrainConfig.load(file).optimizer == {} and PretrainConfig.load(None, ["optimizer={}"]).optimizer == {}
     # a config survives its own serialisation
     assert PretrainConfig.from_dict(json.loads(json.dumps(config.to_dict()))) == config
 

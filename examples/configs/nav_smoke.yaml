@@ -16,7 +16,7 @@ pretrain:
   steps: 1500
   batch_size: 64
   encoder: {class: ConvEncoder, embed_dim: 64}
-  optimizer: {lr: 1.0e-3}
+  optimizer: {lr: 1.0e-4}           # 1e-3 collapses the triplet embeddings on these RGB views
   checkpoint_every: 500
 train:
   ppo: {num_envs: 8, frames_per_batch: 4096, minibatch: 512, epochs: 10, lr: 3.0e-4, total_frames: 98304}

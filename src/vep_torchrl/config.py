@@ -30,9 +30,10 @@ def _parse(text: str) -> Any:
 
 
 def _merge(into: dict[str, Any], update: dict[str, Any]) -> None:
-    """Deep-merge ``update`` into ``into``: a section given in part keeps its other defaults."""
+    """Deep-merge ``update`` into ``into``: a section given in part keeps its other defaults;
+    an empty section (``diagnostics: {}``) empties it."""
     for key, value in update.items():
-        if isinstance(value, dict) and isinstance(into.get(key), dict):
+        if isinstance(value, dict) and value and isinstance(into.get(key), dict):
             _merge(into[key], value)
         else:
             into[key] = value

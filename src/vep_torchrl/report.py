@@ -90,7 +90,10 @@ def make_report(run_dir: str | Path, *, fraction: float = 0.8, grid_points: int 
     if not (root / "experiment.json").exists():
         raise FileNotFoundError(f"{root} is not an experiment run: it has no experiment.json (run vep experiment first).")
     config = json.loads((root / "experiment.json").read_text())["config"]
-    train_games = {SHOOTER_GAMES[g].name if g in SHOOTER_GAMES else g for g in config["train_games"]}
+    from .experiment import BENCHMARKS
+
+    canonical = BENCHMARKS[config.get("benchmark", "atari")].task_name
+    train_games = {canonical(g) for g in config["train_games"]}
     runs: dict[tuple[str, str], list[dict]] = {}
     for path in sorted((root / "train").glob("*/*/seed_*/metrics.json")):
         method, game = path.parts[-4], path.parts[-3]

@@ -109,8 +109,8 @@ class TrainConfig(YamlConfig):
         family, arg = self.env_family()
         if family == "atari":
             shooter_game(arg)  # raises with the suite's games
-        elif family == "nav":
-            canonical_city(arg)  # raises with the cities
+        elif family == "nav" and "streetlearn" not in self.env_kwargs:
+            canonical_city(arg)  # raises with the cities (real StreetLearn areas take any name)
         elif family == "toy" and not arg.isdigit():
             raise ValueError(f"toy envs are toy:<task number>, got {self.env!r}.")
         extra = sorted(set(self.env_kwargs) - _env_arguments(family))
@@ -148,7 +148,7 @@ def _env_factory(config: TrainConfig, encoder) -> tuple[Any, dict[str, Any]]:
     if family == "atari":
         return functools.partial(AtariShooterEnv, shooter_game(arg).name, **kwargs), kwargs
     if family == "nav":
-        return functools.partial(StreetNavEnv, canonical_city(arg), **kwargs), kwargs
+        return functools.partial(StreetNavEnv, arg if "streetlearn" in kwargs else canonical_city(arg), **kwargs), kwargs
     if encoder is not None:  # toy frames are drawn at any size: match the checkpoint's
         kwargs.setdefault("size", encoder.image_size)
     return functools.partial(serial_envs, functools.partial(ToyClimbEnv, int(arg), **kwargs)), kwargs

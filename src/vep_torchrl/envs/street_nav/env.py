@@ -61,6 +61,8 @@ class StreetNavEnv(EnvBase):
             the MDP (:class:`StreetNav`; r = 5, L = 15, 700 steps by default).
         cache: panoramas kept in memory (0: render each view).
         views: the panorama source (default: the city's facade renderer).
+        streetlearn: a StreetLearn LevelDB folder: navigate its real panoramas instead
+            (``city`` then only names it; see :func:`read_streetlearn`).
     """
 
     def __init__(
@@ -78,10 +80,15 @@ class StreetNavEnv(EnvBase):
         odometry_scale: float = 100.0,
         cache: int = 0,
         views: PanoramaSource | None = None,
+        streetlearn: str | None = None,
         device=None,
     ):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}.")
+        if streetlearn is not None:
+            from .streetlearn import read_streetlearn
+
+            city, views = read_streetlearn(streetlearn, name=city if isinstance(city, str) else None, displacement=displacement)
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         task = dict(start_radius=start_radius, milestones=milestones, max_steps=max_steps, goal_radius=goal_radius,
                     forward_cone=forward_cone, odometry_scale=odometry_scale)
