@@ -273,3 +273,30 @@ def test_navigation_collection_resumes_and_random_play_truncates(tmp_path, monke
     assert counts == [200, 200]  # 40-step episodes fill 200 exactly, the first city once
     truncated = ds.data["next", "truncated"].reshape(-1)
     assert int(truncated.sum()) + int(ds.data["next", "terminated"].sum()) == 10
+
+
+def test_the_ppo_pipeline_passes_odometry_next_to_the_embeddings():
+    import functools
+
+    from vep_torchrl.models import build_encoder
+    from vep_torchrl.rl import PPO, PPOConfig
+    from vep_torchrl.rl.ppo import make_pipeline
+
+    torch.manual_seed(0)
+    encoder = build_encoder({"class": "ConvEncoder", "embed_dim": 16}, (3, 84, 84))
+    make_env = functools.partial(StreetNavEnv, "CMU")
+    env = make_pipeline(make_env, 2, encoder, trainable=False, num_frames=4)
+    check_env_specs(env)
+    assert env.observation_spec["embedding_stack"].shape == (2, 64) and env.observation_spec["odometry"].shape == (2, 2)
+    assert "pixels" not in env.observation_spec.keys()
+    config = PPOConfig(num_envs=2, frames_per_batch=32, total_frames=32, epochs=1, minibatch=16, extra_keys=["odometry"])
+    ppo = PPO(make_env, encoder, config, name="nav:CMU")
+    assert ppo.policy_head.net.in_features == 64 + 2
+    td = ppo.env(2).reset()
+    td["odometry"] = torch.randn(2, 2)  # zero at a reset: make it count
+    logits = ppo.actor(td)["logits"]
+    head = ppo.policy_head.net
+    expected = torch.cat([td["embedding_stack"], td["odometry"]], -1) @ head.weight.T + head.bias
+    assert torch.allclose(logits, expected, atol=1e-6)
+    with pytest.raises(ValueError, match=r"ppo.extra_keys \['compass'\] are not observed by nav:CMU"):
+        PPO(make_env, encoder, PPOConfig(num_envs=2, frames_per_batch=32, extra_keys=["compass"]), name="nav:CMU")
