@@ -43,6 +43,7 @@ bench: $(BIN)/.installed
 	$(BIN)/python benchmarks/bench_sampler.py --json benchmarks/results_bench_sampler.json
 	$(BIN)/python benchmarks/bench_pretrain.py --json benchmarks/results_bench_pretrain.json
 	$(BIN)/python benchmarks/bench_ppo.py --json benchmarks/results_bench_ppo.json
+	$(BIN)/python benchmarks/bench_street_nav.py --json benchmarks/results_bench_street_nav.json
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

@@ -143,15 +143,17 @@ def _markdown(report: dict, config: dict, train_games: set[str]) -> str:
     cells, methods = report["cells"], report["methods"]
     lines = [f"# VEP transfer experiment: {report['run_dir']}", ""]
     if report["scale"] == "smoke":
-        lines += ["**Smoke scale**: budgets far below the paper's (25M frames per PPO run); these numbers test the "
+        paper = {"atari": "25M", "nav": "20M"}.get(config.get("benchmark", "atari"), "millions of")
+        lines += [f"**Smoke scale**: budgets far below the paper's ({paper} frames per PPO run); these numbers test the "
                   "pipeline and say nothing about the methods.", ""]
-    lines += [f"Source games (pretraining data): {', '.join(config['train_games'])}. Seeds: {config['seeds']}. "
+    tasks = "cities" if config.get("benchmark") == "nav" else "games"
+    lines += [f"Source {tasks} (pretraining data): {', '.join(config['train_games'])}. Seeds: {config['seeds']}. "
               f"Final return: last evaluation, mean ± 95% CI over seeds (Student t).", ""]
     for split, games in (("In-distribution", [g for g in report["games"] if g in train_games]),
                          ("Out-of-distribution", [g for g in report["games"] if g not in train_games])):
         if not games:
             continue
-        lines += [f"## {split} games", "", "| method | " + " | ".join(games) + " |", "|---" * (len(games) + 1) + "|"]
+        lines += [f"## {split} {tasks}", "", "| method | " + " | ".join(games) + " |", "|---" * (len(games) + 1) + "|"]
         for method in methods:
             row = []
             for game in games:
