@@ -300,3 +300,14 @@ def test_the_ppo_pipeline_passes_odometry_next_to_the_embeddings():
     assert torch.allclose(logits, expected, atol=1e-6)
     with pytest.raises(ValueError, match=r"ppo.extra_keys \['compass'\] are not observed by nav:CMU"):
         PPO(make_env, encoder, PPOConfig(num_envs=2, frames_per_batch=32, extra_keys=["compass"]), name="nav:CMU")
+
+
+def test_navigation_collection_in_worker_processes(tmp_path):
+    from vep_torchrl.collect import collect_street_nav
+    from vep_torchrl.data import OfflineDataset
+
+    collect_street_nav(str(tmp_path / "d"), ["SouthShore"], 300, policy={"kind": "route", "length": [1, 120]}, workers=2)
+    ds = OfflineDataset.load(tmp_path / "d")
+    assert ds.validate() == [] and len(ds) >= 300 and ds.metadata.extra["workers"] == 2
+    returns = [float(ds.data["next", "reward"][ds.data["episode"] == e].sum()) for e in ds.data["episode"].unique()]
+    assert returns and all(r == 15.0 for r in returns)

@@ -138,7 +138,8 @@ def _cmd_collect(args) -> int:
         raise ValueError(f"--env-kwargs must be a mapping such as '{{start_radius: 5}}', got {args.env_kwargs!r}.")
     if nav:
         collect_street_nav(args.path, args.tasks or ["WallStreet", "UnionSquare"], args.frames, policy=policy,
-                           env_kwargs=env_kwargs, chunk_frames=args.chunk_frames, seed=args.seed, resume=args.resume)
+                           env_kwargs=env_kwargs, workers=args.workers, chunk_frames=args.chunk_frames, seed=args.seed,
+                           resume=args.resume)
     else:
         if env_kwargs:
             raise ValueError("--env-kwargs is for --benchmark nav; Atari takes --sticky-actions.")
@@ -310,7 +311,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "or {kind: random}")
     p.add_argument("--env-kwargs", default="{}", help="nav: StreetNavEnv settings as YAML, e.g. '{start_radius: 5}'")
     p.add_argument("--envs", type=int, default=8, help="Atari: envs stepped together")
-    p.add_argument("--workers", type=int, default=1, help="Atari: processes playing (each with envs / workers envs)")
+    p.add_argument("--workers", type=int, default=1, help="processes playing (Atari: each with envs / workers envs)")
     p.add_argument("--sticky-actions", type=float, default=0.0, help="Atari: ALE's repeat-action probability")
     p.add_argument("--chunk-frames", type=int, default=20_000, help="frames per atomically committed chunk")
     p.add_argument("--gamma", type=float, default=0.95, help="for the Monte Carlo values added at the end")

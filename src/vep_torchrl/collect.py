@@ -196,30 +196,27 @@ def play_episodes(
         env.close()
 
 
-def _worker(kwargs: dict[str, Any], queue, stop) -> None:
-    """A collection process: episodes onto ``queue`` until ``stop`` is set (or the parent
-    terminates it); errors go onto the queue too."""
+def _worker(produce, kwargs: dict[str, Any], queue, stop) -> None:
+    """A collection process: ``produce(**kwargs)``'s episodes onto ``queue`` until ``stop``
+    is set (or the parent terminates it); errors go onto the queue too."""
     try:
-        for episode in play_episodes(**kwargs):
+        for episode in produce(**kwargs):
             if stop.is_set():
                 return
             queue.put(episode)
-    except Exception as err:  # the parent re-raises it with the game's name
+    except Exception as err:  # the parent re-raises it with the task's name
         queue.put(("error", f"{type(err).__name__}: {err}"))
 
 
-def _episodes_from_workers(workers: int, kwargs: dict[str, Any]) -> Iterator[tuple[torch.Tensor, torch.Tensor, bool]]:
-    """Episodes from ``workers`` processes, each with ``num_envs / workers`` envs and its
-    own seed; they stop when the consumer closes this generator."""
+def _episodes_from_workers(produce, task: str, per_worker: list[dict[str, Any]]) -> Iterator[tuple[torch.Tensor, torch.Tensor, bool]]:
+    """Episodes of ``produce(**kwargs)`` from one spawned process per entry of
+    ``per_worker``, in the order they finish; the workers stop when the consumer closes
+    this generator."""
     import torch.multiprocessing as mp
 
     ctx = mp.get_context("spawn")  # ale-py runs threads: never fork it
     queue, stop = ctx.Queue(), ctx.Event()
-    per_worker = kwargs["num_envs"] // workers
-    procs = [
-        ctx.Process(target=_worker, args=({**kwargs, "num_envs": per_worker, "seed": [*kwargs["seed"], k]}, queue, stop), daemon=True)
-        for k in range(workers)
-    ]
+    procs = [ctx.Process(target=_worker, args=(produce, kwargs, queue, stop), daemon=True) for kwargs in per_worker]
     for proc in procs:
         proc.start()
     try:
@@ -228,10 +225,10 @@ def _episodes_from_workers(workers: int, kwargs: dict[str, Any]) -> Iterator[tup
                 item = queue.get(timeout=5.0)
             except Exception:  # queue.Empty: check that the workers are alive
                 if not any(p.is_alive() for p in procs):
-                    raise RuntimeError(f"every collection worker for {kwargs['game']} exited without an episode.") from None
+                    raise RuntimeError(f"every collection worker for {task} exited without an episode.") from None
                 continue
             if isinstance(item[0], str):
-                raise RuntimeError(f"a collection worker for {kwargs['game']} failed: {item[1]}")
+                raise RuntimeError(f"a collection worker for {task} failed: {item[1]}")
             yield item
     finally:
         # the workers hold nothing worth waiting for: only unfinished or unwanted episodes
@@ -305,7 +302,10 @@ def collect_atari(
         # a resumed game continues from other seeds than the ones its finished chunks used
         kwargs = {"game": names[task], "num_envs": num_envs, "policy": policy, "seed": [seed, task, written],
                   "sticky_actions": sticky_actions, "max_episode_frames": max_episode_frames}
-        return play_episodes(**kwargs) if workers == 1 else _episodes_from_workers(workers, kwargs)
+        if workers == 1:
+            return play_episodes(**kwargs)
+        per = [{**kwargs, "num_envs": num_envs // workers, "seed": [*kwargs["seed"], k]} for k in range(workers)]
+        return _episodes_from_workers(play_episodes, names[task], per)
 
     _fill(writer, frames_per_game, episodes)
     writer.close()
@@ -341,6 +341,15 @@ def nav_episodes(nav, policy: dict[str, Any], rng: np.random.Generator) -> Itera
         )
 
 
+def _city_episodes(city: str, policy: dict[str, Any], env_kwargs: dict[str, Any], seed: Sequence[int]) -> Iterator[tuple[torch.Tensor, torch.Tensor, bool]]:
+    """Episodes of ``policy`` in ``city`` as tensors, forever (one collection process)."""
+    from .envs.street_nav import build_street_nav
+
+    nav = build_street_nav(city, **env_kwargs)
+    for views, rewards, reached in nav_episodes(nav, policy, np.random.default_rng(seed)):
+        yield torch.from_numpy(np.stack(views)), torch.tensor(rewards, dtype=torch.float32), reached
+
+
 def collect_street_nav(
     path: str,
     cities: Sequence[str],
@@ -348,6 +357,7 @@ def collect_street_nav(
     *,
     policy: dict[str, Any] | None = None,
     env_kwargs: dict[str, Any] | None = None,
+    workers: int = 1,
     chunk_frames: int = 50_000,
     seed: int = 0,
     resume: bool = False,
@@ -361,12 +371,13 @@ def collect_street_nav(
     :class:`RouteDemonstrator`) or ``{kind: random}`` (uniform actions until the horizon).
     ``env_kwargs`` reach :func:`build_street_nav` (``start_radius``, ``milestones``,
     ``displacement``, ``city_seed``, ``max_steps``, ``cache``, ...). Frames are RGB
-    ``[3, 84, 84]``; rewards are the MDP's milestones.
+    ``[3, 84, 84]``; rewards are the MDP's milestones. ``workers > 1`` plays in that many
+    processes, each from its own seed, writing episodes in the order they finish.
     """
     from .envs.street_nav import build_street_nav, canonical_city
 
-    if frames_per_city < 1:
-        raise ValueError(f"frames_per_city must be >= 1, got {frames_per_city}.")
+    if frames_per_city < 1 or workers < 1:
+        raise ValueError(f"frames_per_city and workers must be >= 1, got {frames_per_city}, {workers}.")
     policy = policy or {"kind": "route"}
     env_kwargs = dict(env_kwargs or {})
     names = [canonical_city(c) for c in cities]
@@ -379,13 +390,14 @@ def collect_street_nav(
     writer = OfflineDatasetWriter(
         path, tasks, chunk_frames=chunk_frames, resume=resume,
         extra_metadata={"collector": "vep collect", "benchmark": "nav", "policy": policy, "env_kwargs": env_kwargs,
-                        "frames_per_city": frames_per_city, "seed": seed},
+                        "frames_per_city": frames_per_city, "workers": workers, "seed": seed},
     )
 
     def episodes(task: int, written: int) -> Iterator[tuple[torch.Tensor, torch.Tensor, bool]]:
-        nav = probe if task == 0 else build_street_nav(names[task], **env_kwargs)
-        for views, rewards, reached in nav_episodes(nav, policy, np.random.default_rng([seed, task, written])):
-            yield torch.from_numpy(np.stack(views)), torch.tensor(rewards, dtype=torch.float32), reached
+        kwargs = {"city": names[task], "policy": policy, "env_kwargs": env_kwargs, "seed": [seed, task, written]}
+        if workers == 1:
+            return _city_episodes(**kwargs)
+        return _episodes_from_workers(_city_episodes, names[task], [{**kwargs, "seed": [*kwargs["seed"], k]} for k in range(workers)])
 
     _fill(writer, frames_per_city, episodes)
     writer.close()
