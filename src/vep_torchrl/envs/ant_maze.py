@@ -106,7 +106,7 @@ STATE_SIZE = sum(n for _, n in STATE_LAYOUT)
 NUM_ACTIONS = 8
 
 
-def _maze_name(maze: str) -> str:
+def maze_name(maze: str) -> str:
     if maze not in MAZES:
         raise ValueError(f"unknown maze {maze!r}; the ant mazes are {', '.join(MAZES)} (DMC-VB's 7x7 layouts).")
     return maze
@@ -114,7 +114,7 @@ def _maze_name(maze: str) -> str:
 
 def maze_walls(maze: str) -> np.ndarray:
     """``bool [rows, cols]``: True where the layout has a wall (row 0 is the top, +y, edge)."""
-    return np.array([[c == "*" for c in row] for row in MAZES[_maze_name(maze)].split("\n")], dtype=bool)
+    return np.array([[c == "*" for c in row] for row in MAZES[maze_name(maze)].split("\n")], dtype=bool)
 
 
 def free_cells(maze: str) -> list[tuple[int, int]]:
@@ -394,7 +394,7 @@ def build_task(maze: str = "empty7x7", *, style: int = 2, texture: int | tuple[i
     """A fresh :class:`AntMazeTask` (new dm_control entities) whose arena is already regenerated."""
     labmaze_style = STYLES[_check_style(style)]
     wall, floor = texture_indices(style, texture)
-    layout = labmaze.FixedMazeWithRandomGoals(entity_layer=MAZES[_maze_name(maze)] + "\n",
+    layout = labmaze.FixedMazeWithRandomGoals(entity_layer=MAZES[maze_name(maze)] + "\n",
                                               random_state=np.random.RandomState(0))  # no tokens: never drawn
     arena = mazes.MazeWithTargets(
         maze=layout, xy_scale=XY_SCALE, z_height=WALL_HEIGHT,
@@ -499,7 +499,7 @@ class AntMaze:
                  physics_dt: float = 0.001, control_dt: float = 0.025, action_repeat: int = 2, max_steps: int = 1200,
                  goal_radius: float = TARGET_RADIUS, start_jitter: float = 0.25, goal_jitter: float = 0.5,
                  grid_resolution: float = 0.25, wall_margin: float = 0.25, share: AntMaze | None = None):
-        self.maze = _maze_name(maze)
+        self.maze = maze_name(maze)
         self.style = _check_style(style)
         if start_goal not in ("fixed", "random"):
             raise ValueError(f"start_goal must be 'fixed' (per seed) or 'random' (per episode); got {start_goal!r}.")

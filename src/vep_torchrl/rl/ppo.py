@@ -19,9 +19,10 @@ from dataclasses import dataclass, field
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModule, TensorDictSequential
+from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.data import Categorical
 from torchrl.envs import (
     CatFrames,
     Compose,
@@ -33,7 +34,7 @@ from torchrl.envs import (
     TransformedEnv,
 )
 from torchrl.envs.utils import set_exploration_type
-from torchrl.modules import ProbabilisticActor, ValueOperator
+from torchrl.modules import ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 from torchrl.weight_update import SharedMemWeightSyncScheme
@@ -42,7 +43,7 @@ from ..data.schema import PIXELS
 from ..transforms import encoder_transforms
 from ..transforms.frozen_encoder import check_frame_shape
 
-__all__ = ["PPO", "ConcatHead", "FrameStackEncoder", "PPOConfig", "make_pipeline", "serial_envs", "train_ppo"]
+__all__ = ["PPO", "ConcatHead", "FrameStackEncoder", "GaussianHead", "PPOConfig", "make_pipeline", "serial_envs", "train_ppo"]
 
 EnvFactory = Callable[[int], EnvBase]  # num_envs -> a batch of that many envs
 
@@ -69,6 +70,9 @@ class PPOConfig:
     max_grad_norm: float = 0.5
     hidden: int = 0  # 0: one linear layer per head (Atari, navigation); > 0: a 2-layer MLP
     num_frames: int = 4  # embeddings (or frames) stacked into the policy input
+    # observations stacked on channels *before* the encoder (ant maze: 3 steps of 9 channels,
+    # the paper's 27-channel input); 1: the encoder embeds each frame alone
+    frame_stack: int = 1
     collector_workers: int = 0  # 0: collect in this process; k > 0: MultiSyncCollector, k processes
     # observations the heads read next to the embedding stack (navigation: the odometry,
     # which the paper passes with the embeddings, Sec. IV-C)
@@ -76,7 +80,7 @@ class PPOConfig:
     seed: int = 0
 
     def validate(self) -> None:
-        for name in ("num_envs", "frames_per_batch", "total_frames", "epochs", "minibatch", "num_frames"):
+        for name in ("num_envs", "frames_per_batch", "total_frames", "epochs", "minibatch", "num_frames", "frame_stack"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
                 raise ValueError(f"ppo.{name} must be an integer >= 1, got {getattr(self, name)!r}.")
         if self.frames_per_batch % self.num_envs:
@@ -110,6 +114,36 @@ def serial_envs(make_one: Callable[[], EnvBase], num_envs: int) -> EnvBase:
     return SerialEnv(num_envs, make_one)
 
 
+def make_pipeline(
+    make_env: EnvFactory, num_envs: int, encoder: nn.Module, trainable: bool, num_frames: int, frame_stack: int = 1
+) -> TransformedEnv:
+    """``make_env(num_envs)`` seen through the encoder: ``"embedding_stack"`` when frozen,
+    ``"pixels_stack"`` when trainable; always an ``"episode_return"`` (the env's own, for
+    envs that report unclipped returns, else a ``RewardSum`` of the training reward).
+    ``frame_stack > 1`` stacks that many observations on channels into each encoder input."""
+    env = make_env(num_envs)
+    if trainable:
+        transform = Compose(
+            CatFrames(N=num_frames * frame_stack, dim=-3, in_keys=[PIXELS], out_keys=["pixels_stack"]),
+            ExcludeTransform(PIXELS),
+        )
+    elif frame_stack > 1:
+        transform = Compose(
+            CatFrames(N=frame_stack, dim=-3, in_keys=[PIXELS], out_keys=["frames"]),
+            ExcludeTransform(PIXELS),
+            encoder_transforms(encoder, num_frames=num_frames, in_key="frames"),
+        )
+    else:
+        transform = encoder_transforms(encoder, num_frames=num_frames)
+    env = TransformedEnv(env, transform)
+    if trainable:
+        shape = env.observation_spec["pixels_stack"].shape
+        check_frame_shape(encoder, (*shape[:-3], shape[-3] // num_frames, *shape[-2:]), PIXELS)
+    if "episode_return" not in env.observation_spec.keys():
+        env.append_transform(RewardSum(in_keys=env.reward_keys, out_keys=["episode_return"]))
+    return env
+
+
 class ConcatHead(nn.Module):
     """A head over its inputs concatenated on the last dimension (the embedding stack,
     then any extra observations such as the odometry)."""
@@ -125,23 +159,16 @@ class ConcatHead(nn.Module):
         return self.net(inputs[0] if len(inputs) == 1 else torch.cat(inputs, dim=-1))
 
 
-def make_pipeline(make_env: EnvFactory, num_envs: int, encoder: nn.Module, trainable: bool, num_frames: int) -> TransformedEnv:
-    """``make_env(num_envs)`` seen through the encoder: ``"embedding_stack"`` when frozen,
-    ``"pixels_stack"`` when trainable; always an ``"episode_return"`` (the env's own, for
-    envs that report unclipped returns, else a ``RewardSum`` of the training reward)."""
-    env = make_env(num_envs)
-    if trainable:
-        check_frame_shape(encoder, env.observation_spec[PIXELS].shape, PIXELS)
-        transform = Compose(
-            CatFrames(N=num_frames, dim=-3, in_keys=[PIXELS], out_keys=["pixels_stack"]),
-            ExcludeTransform(PIXELS),
-        )
-    else:
-        transform = encoder_transforms(encoder, num_frames=num_frames)
-    env = TransformedEnv(env, transform)
-    if "episode_return" not in env.observation_spec.keys():
-        env.append_transform(RewardSum(in_keys=env.reward_keys, out_keys=["episode_return"]))
-    return env
+class GaussianHead(ConcatHead):
+    """A :class:`ConcatHead` giving the ``loc`` and positive ``scale`` of a Gaussian over
+    ``action_dim`` continuous actions (squashed into the action bounds by ``TanhNormal``)."""
+
+    def __init__(self, in_dim: int, action_dim: int, hidden: int):
+        super().__init__(in_dim, 2 * action_dim, hidden)
+        self.split = NormalParamExtractor()
+
+    def forward(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.split(super().forward(*inputs))
 
 
 class PPO:
@@ -162,10 +189,12 @@ class PPO:
         self.config, self.name, self.trainable = config, name, bool(trainable_encoder)
         self.encoder = encoder
         torch.manual_seed(config.seed)
-        self._pipeline = functools.partial(make_pipeline, make_env, encoder=encoder, trainable=self.trainable, num_frames=config.num_frames)
+        self._pipeline = functools.partial(
+            make_pipeline, make_env, encoder=encoder, trainable=self.trainable, num_frames=config.num_frames, frame_stack=config.frame_stack
+        )
         probe = self._pipeline(1)
         action_spec = probe.full_action_spec["action"]
-        n_actions = int(action_spec.space.n)
+        self.continuous = not isinstance(action_spec, Categorical)
         common: list[TensorDictModule] = []
         if self.trainable:
             encoder.train().requires_grad_(True)
@@ -183,13 +212,20 @@ class PPO:
         in_dim += sum(int(probe.observation_spec[k].shape[-1]) for k in config.extra_keys)
         probe.close(raise_if_closed=False)
         inputs = ["embedding_stack", *config.extra_keys]
-        self.policy_head = ConcatHead(in_dim, n_actions, config.hidden)
+        if self.continuous:  # a Gaussian squashed into the action bounds (ant maze)
+            self.policy_head: nn.Module = GaussianHead(in_dim, int(action_spec.shape[-1]), config.hidden)
+            params, distribution = ["loc", "scale"], TanhNormal
+            dist_kwargs = {"low": action_spec.space.low[0], "high": action_spec.space.high[0]}
+        else:
+            self.policy_head = ConcatHead(in_dim, int(action_spec.space.n), config.hidden)
+            params, distribution, dist_kwargs = ["logits"], torch.distributions.Categorical, {}
         self.value_head = ConcatHead(in_dim, 1, config.hidden)
         self.actor = ProbabilisticActor(
-            TensorDictSequential(*common, TensorDictModule(self.policy_head, inputs, ["logits"])),
-            in_keys=["logits"],
+            TensorDictSequential(*common, TensorDictModule(self.policy_head, inputs, params)),
+            in_keys=params,
             spec=action_spec.clone(),
-            distribution_class=torch.distributions.Categorical,
+            distribution_class=distribution,
+            distribution_kwargs=dist_kwargs,
             return_log_prob=True,
         )
         self.critic = TensorDictSequential(*common, ValueOperator(self.value_head, in_keys=inputs))

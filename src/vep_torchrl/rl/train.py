@@ -53,14 +53,21 @@ __all__ = ["ENV_FAMILIES", "TrainConfig", "load_trained", "run_training"]
 ENV_FAMILIES: dict[str, dict[str, dict[str, Any]]] = {
     "atari": {"env_kwargs": {"reward_clipping": True}, "ppo": {"collector_workers": 2}},  # returns stay unclipped
     "nav": {"env_kwargs": {}, "ppo": {"extra_keys": ["odometry"], "collector_workers": 2}},
+    # the paper's ant policy (Sec. V): 2x256 MLP on a 64-d embedding of 3 stacked steps of
+    # the 3 cameras (27 channels), 20 epochs per update, 1200-step horizon (4 envs x 1200)
+    "ant": {
+        "env_kwargs": {},
+        "ppo": {"hidden": 256, "epochs": 20, "frame_stack": 3, "num_frames": 1, "num_envs": 4, "frames_per_batch": 4800,
+                "minibatch": 600, "gamma": 0.99, "collector_workers": 2},
+    },
     "toy": {
         "env_kwargs": {"track": 8, "max_steps": 12},
         "ppo": {"num_envs": 4, "frames_per_batch": 512, "total_frames": 12_288, "epochs": 4, "minibatch": 128, "lr": 1e-3, "clip_value": None},
     },
 }
 _ENV_HELP = (
-    f"atari:<Game> (Game one of {', '.join(SHOOTER_GAMES)}), nav:<City> (City one of {', '.join(CITY_STYLES)}) "
-    "or toy:<task> (e.g. toy:1)"
+    f"atari:<Game> (Game one of {', '.join(SHOOTER_GAMES)}), nav:<City> (City one of {', '.join(CITY_STYLES)}), "
+    "ant:<maze> (e.g. ant:empty7x7, ant:medium7x7a) or toy:<task> (e.g. toy:1)"
 )
 
 
@@ -111,6 +118,10 @@ class TrainConfig(YamlConfig):
             shooter_game(arg)  # raises with the suite's games
         elif family == "nav" and "streetlearn" not in self.env_kwargs:
             canonical_city(arg)  # raises with the cities (real StreetLearn areas take any name)
+        elif family == "ant":
+            from ..envs.ant_maze import maze_name
+
+            maze_name(arg)  # raises with the seven mazes
         elif family == "toy" and not arg.isdigit():
             raise ValueError(f"toy envs are toy:<task number>, got {self.env!r}.")
         extra = sorted(set(self.env_kwargs) - _env_arguments(family))
@@ -136,9 +147,14 @@ class TrainConfig(YamlConfig):
 def _env_arguments(family: str) -> set[str]:
     import inspect
 
-    cls = {"atari": AtariShooterEnv, "nav": StreetNavEnv, "toy": ToyClimbEnv}[family]
-    skip = {"self", "game", "city", "task", "num_envs", "views", "device"}
-    return {p for p in inspect.signature(cls.__init__).parameters if p not in skip}
+    if family == "ant":  # AntMazeEnv passes its keyword arguments on to AntMaze
+        from ..envs.ant_maze import AntMaze, AntMazeEnv
+
+        classes = [AntMazeEnv, AntMaze]
+    else:
+        classes = [{"atari": AtariShooterEnv, "nav": StreetNavEnv, "toy": ToyClimbEnv}[family]]
+    skip = {"self", "game", "city", "task", "maze", "num_envs", "views", "device", "kwargs", "share"}
+    return {p for cls in classes for p in inspect.signature(cls.__init__).parameters if p not in skip}
 
 
 def _env_factory(config: TrainConfig, encoder) -> tuple[Any, dict[str, Any]]:
@@ -149,6 +165,10 @@ def _env_factory(config: TrainConfig, encoder) -> tuple[Any, dict[str, Any]]:
         return functools.partial(AtariShooterEnv, shooter_game(arg).name, **kwargs), kwargs
     if family == "nav":
         return functools.partial(StreetNavEnv, arg if "streetlearn" in kwargs else canonical_city(arg), **kwargs), kwargs
+    if family == "ant":
+        from ..envs.ant_maze import AntMazeEnv, maze_name
+
+        return functools.partial(AntMazeEnv, maze_name(arg), **kwargs), kwargs
     if encoder is not None:  # toy frames are drawn at any size: match the checkpoint's
         kwargs.setdefault("size", encoder.image_size)
     return functools.partial(serial_envs, functools.partial(ToyClimbEnv, int(arg), **kwargs)), kwargs
@@ -158,13 +178,15 @@ def _build(config: TrainConfig) -> tuple[PPO, dict[str, Any]]:
     pretrained = config.encoder not in ("random", "e2e")
     encoder = load_encoder(config.encoder) if pretrained else None
     make_env, env_kwargs = _env_factory(config, encoder)
+    ppo_config = config.ppo_config()
     if encoder is None:
         probe = make_env(1)
-        frame_shape = probe.observation_spec[PIXELS].shape[-3:]
+        c, h, w = probe.observation_spec[PIXELS].shape[-3:]
         probe.close(raise_if_closed=False)
         torch.manual_seed(config.seed)
-        encoder = build_encoder(config.encoder_arch, frame_shape, source=config.env)
-    ppo = PPO(make_env, encoder, config.ppo_config(), trainable_encoder=config.encoder == "e2e", name=config.env)
+        # the encoder sees frame_stack observations stacked on channels
+        encoder = build_encoder(config.encoder_arch, (c * ppo_config.frame_stack, h, w), source=config.env)
+    ppo = PPO(make_env, encoder, ppo_config, trainable_encoder=config.encoder == "e2e", name=config.env)
     return ppo, env_kwargs
 
 
