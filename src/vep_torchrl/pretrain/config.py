@@ -36,10 +36,12 @@ class PretrainConfig(YamlConfig):
     log_every: int = 10
     logger: str = "csv"
     prefetch: int = 0
+    # frames stacked on channels per encoder input (ant maze: 3 steps, 27 channels)
+    frame_stack: int = 1
     threads: int | None = None
 
     def validate(self) -> None:
-        for name in ("steps", "batch_size", "checkpoint_every", "log_every", "keep_checkpoints"):
+        for name in ("steps", "batch_size", "checkpoint_every", "log_every", "keep_checkpoints", "frame_stack"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}.")

@@ -36,6 +36,7 @@ from ..runs import (
     make_logger,
     save_state,
 )
+from ..samplers.frame_stack import FrameStackSampler, StackFrames
 from .config import PretrainConfig
 from .methods import get_method
 
@@ -74,8 +75,11 @@ class Pretrainer:
         self.optimizer = self._build_optimizer()
         self.generator = torch.Generator().manual_seed(config.seed * 1_000_003 + self.rank)
         self.sampler = self.method.make_sampler(**config.sampler)
+        drawing, transform = self.sampler, None
+        if config.frame_stack > 1:
+            drawing, transform = FrameStackSampler(self.sampler, config.frame_stack), StackFrames(config.frame_stack)
         self.buffer = self.dataset.as_replay_buffer(
-            self.sampler, batch_size=config.batch_size, generator=self.generator, prefetch=config.prefetch or None
+            drawing, batch_size=config.batch_size, generator=self.generator, prefetch=config.prefetch or None, transform=transform
         )
         self.step = 0
         if resume:
@@ -100,7 +104,8 @@ class Pretrainer:
         return dataset
 
     def _build_encoder(self) -> ImageEncoder:
-        return build_encoder(self.config.encoder, self.dataset.frame_shape, source="the dataset")
+        c, h, w = self.dataset.frame_shape
+        return build_encoder(self.config.encoder, (c * self.config.frame_stack, h, w), source="the dataset")
 
     def _build_optimizer(self) -> torch.optim.Optimizer:
         spec = dict(self.config.optimizer)

@@ -7,6 +7,7 @@ Each is a ``torchrl.data.replay_buffers.Sampler``: pass it to a ``TensorDictRepl
 
 from .base import IndexedSampler
 from .episodes import EpisodeSampler
+from .frame_stack import FrameStackSampler, StackFrames
 from .occupancy import OccupancySampler, truncated_geometric
 from .temporal_value import TemporalValueSampler
 from .time_contrastive import TimeContrastiveSampler
@@ -15,8 +16,10 @@ from .vip import VIPSampler
 
 __all__ = [
     "EpisodeSampler",
+    "FrameStackSampler",
     "IndexedSampler",
     "OccupancySampler",
+    "StackFrames",
     "TemporalValueSampler",
     "TimeContrastiveSampler",
     "VIPSampler",

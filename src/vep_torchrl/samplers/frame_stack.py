@@ -1,0 +1,113 @@
+"""Frame stacks for pretraining: each drawn frame becomes its episode's last ``frames`` frames.
+
+The ant-maze encoder sees three consecutive steps of the three cameras stacked on channels
+(paper Sec. V: 27 channels), as ``CatFrames(N=3, dim=-3)`` gives it in the env pipeline.
+Datasets store one observation per frame; :class:`FrameStackSampler` wraps any sampler and
+turns each index ``i`` it draws into ``[i - k + 1, ..., i]``, clamped to the first frame of
+``i``'s episode (repeating it, as ``CatFrames`` pads at a reset), and :class:`StackFrames`
+merges the drawn ``[..., k, C, H, W]`` pixels into ``[..., k * C, H, W]`` on the buffer's
+way out. The wrapped sampler's draws, state and statistics are unchanged.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data.replay_buffers import Sampler
+from torchrl.data.replay_buffers.storages import Storage
+from torchrl.envs.transforms import Transform
+
+from ..data.schema import PIXELS
+
+__all__ = ["FrameStackSampler", "StackFrames"]
+
+
+class FrameStackSampler(Sampler):
+    """``sampler``'s draws, each index widened to the last ``frames`` frames of its episode.
+
+    Reads the storage's ``"episode"`` ids (episodes stored contiguously, as
+    :class:`OfflineDatasetWriter` writes them) once per storage length.
+    """
+
+    def __init__(self, sampler: Sampler, frames: int):
+        if int(frames) != frames or frames < 1:
+            raise ValueError(f"frames must be an integer >= 1, got {frames!r}.")
+        super().__init__()
+        self.sampler, self.frames = sampler, int(frames)
+        self._starts: tuple[int, torch.Tensor] | None = None
+
+    def _episode_starts(self, storage: Storage) -> torch.Tensor:
+        if self._starts is None or self._starts[0] != len(storage):
+            episode = storage[: len(storage)]["episode"].reshape(-1)
+            first = torch.ones_like(episode, dtype=torch.bool)
+            first[1:] = episode[1:] != episode[:-1]
+            starts = torch.cummax(torch.where(first, torch.arange(len(episode)), 0), 0).values
+            self._starts = (len(storage), starts)
+        return self._starts[1]
+
+    def sample(self, storage: Storage, batch_size: int) -> tuple[torch.Tensor, dict]:
+        index, info = self.sampler.sample(storage, batch_size)
+        index = torch.as_tensor(index)
+        offsets = torch.arange(1 - self.frames, 1, device=index.device)
+        stacked = torch.maximum(index[..., None] + offsets, self._episode_starts(storage)[index][..., None])
+        return stacked, info
+
+    # the wrapped sampler keeps its own life cycle
+    def extend(self, index: torch.Tensor) -> None:
+        self._starts = None
+        self.sampler.extend(index)
+
+    def add(self, index: int) -> None:
+        self._starts = None
+        self.sampler.add(index)
+
+    def _empty(self) -> None:
+        self._starts = None
+        self.sampler._empty()
+
+    def state_dict(self) -> dict[str, Any]:
+        return self.sampler.state_dict()
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.sampler.load_state_dict(state_dict)
+
+    def dumps(self, path) -> None:
+        self.sampler.dumps(path)
+
+    def loads(self, path) -> None:
+        self.sampler.loads(path)
+
+    @property
+    def _rng(self):
+        return getattr(self.sampler, "_rng", None)
+
+    @_rng.setter
+    def _rng(self, value) -> None:  # the buffer hands its generator to the sampler that draws
+        self.sampler._rng = value
+
+    def __getattr__(self, name: str):  # the wrapped sampler's config, stats, ...
+        if name in ("sampler", "frames", "_starts"):
+            raise AttributeError(name)
+        return getattr(self.sampler, name)
+
+
+class StackFrames(Transform):
+    """Merge the ``frames`` axis of a :class:`FrameStackSampler` batch: ``in_keys`` images
+    ``[..., k, C, H, W]`` become ``[..., k * C, H, W]`` (oldest first, the channel order
+    ``CatFrames(dim=-3)`` gives), every other entry is the newest frame's."""
+
+    def __init__(self, frames: int, in_keys=(PIXELS,)):
+        super().__init__(in_keys=list(in_keys), out_keys=list(in_keys))
+        self.frames = int(frames)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if tensordict.batch_size[-1:] != torch.Size([self.frames]):
+            raise ValueError(f"StackFrames({self.frames}) needs batches whose last dimension is {self.frames} (a FrameStackSampler's), got {tuple(tensordict.batch_size)}.")
+        out = tensordict[..., -1]
+        for key in self.in_keys:
+            out.set(key, tensordict.get(key).flatten(-4, -3))
+        return out
+
+    _call = forward
