@@ -55,3 +55,32 @@ def test_continuous_ppo_samples_bounded_actions_and_updates(encoder):
     assert td["action"].shape == (2, 8) and bool((td["action"].abs() <= 1.0).all())
     result = ppo.evaluate(2, max_steps=10)
     assert result["episodes"] == 2 and result["unfinished"] == 2
+
+
+def test_ant_collection_and_a_tiny_ant_experiment(tmp_path, capsys):
+    import json
+
+    from vep_torchrl.cli import main
+    from vep_torchrl.data import OfflineDataset
+
+    assert main(["collect", str(tmp_path / "d"), "--benchmark", "ant", "--mazes", "empty7x7", "--frames", "60",
+                 "--policy", "{kind: random}", "--env-kwargs", "{max_steps: 30, style: [2, 3]}"]) == 0
+    out = capsys.readouterr().out
+    assert "empty7x7: success 0/2 episodes (0%), mean length 30 steps" in out
+    ds = OfflineDataset.load(tmp_path / "d")
+    assert ds.validate() == [] and ds.data["pixels"].shape[1:] == (9, 64, 64) and float(ds.data["next", "reward"].sum()) == 0.0
+    assert main(["collect", str(tmp_path / "e"), "--benchmark", "ant", "--policy", "{kind: moonwalk}"]) == 2
+    assert "bad ant-maze policy" in capsys.readouterr().err and not (tmp_path / "e").exists()
+
+    run = tmp_path / "run"
+    args = ["experiment", "benchmark=ant", "train_games=[empty7x7]", "test_games=[easy7x7a]", "methods=[tcn, random]", "seeds=[0]",
+            "collect={frames_per_maze: 60, policy: {kind: random}, env_kwargs: {max_steps: 30}}",
+            "pretrain={steps: 2, batch_size: 4, frame_stack: 3, checkpoint_every: 2, log_every: 2}",
+            "train={env_kwargs: {max_steps: 20}, ppo: {num_envs: 2, frames_per_batch: 40, minibatch: 20, total_frames: 40, epochs: 1, collector_workers: 0}, eval_episodes: 1, eval_max_steps: 20}",
+            "diagnostics={}", f"run_dir={run}"]
+    assert main(args) == 0
+    assert "[train] tcn on easy7x7a, seed 0" in capsys.readouterr().out
+    resolved = json.loads((run / "train" / "tcn" / "easy7x7a" / "seed_0" / "config.json").read_text())["resolved"]["ppo"]
+    assert (resolved["frame_stack"], resolved["hidden"], resolved["epochs"]) == (3, 256, 1)
+    assert main([*args[:-2], "diagnostics={frames_per_game: 10}", f"run_dir={tmp_path / 'x'}"]) == 2
+    assert "cannot test a frame-stack encoder" in capsys.readouterr().err

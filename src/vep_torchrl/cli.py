@@ -125,31 +125,41 @@ def _cmd_import(args) -> int:
 
 
 def _cmd_collect(args) -> int:
-    from .collect import collect_atari, collect_street_nav
+    from .collect import collect_ant_maze, collect_atari, collect_street_nav
     from .config import _parse
     from .data import OfflineDataset
 
     nav = args.benchmark == "nav"
-    policy = _parse(args.policy or ("{kind: route}" if nav else "{kind: random}"))
+    policy = _parse(args.policy or {"nav": "{kind: route}", "ant": "{kind: trot}"}.get(args.benchmark, "{kind: random}"))
     if not isinstance(policy, dict):
         raise ValueError(f"--policy must be a mapping such as '{{kind: sticky, repeat: 0.8}}', got {args.policy!r}.")
     env_kwargs = _parse(args.env_kwargs)
     if not isinstance(env_kwargs, dict):
         raise ValueError(f"--env-kwargs must be a mapping such as '{{start_radius: 5}}', got {args.env_kwargs!r}.")
-    if nav:
+    if args.benchmark == "ant":
+        collect_ant_maze(args.path, args.tasks or ["empty7x7", "medium7x7a"], args.frames, policy=policy, env_kwargs=env_kwargs,
+                         workers=args.workers, chunk_frames=args.chunk_frames, seed=args.seed, resume=args.resume)
+    elif nav:
         collect_street_nav(args.path, args.tasks or ["WallStreet", "UnionSquare"], args.frames, policy=policy,
                            env_kwargs=env_kwargs, workers=args.workers, chunk_frames=args.chunk_frames, seed=args.seed,
                            resume=args.resume)
     else:
         if env_kwargs:
-            raise ValueError("--env-kwargs is for --benchmark nav; Atari takes --sticky-actions.")
+            raise ValueError("--env-kwargs is for --benchmark nav or ant; Atari takes --sticky-actions.")
         collect_atari(args.path, args.tasks or ["SpaceInvaders", "DemonAttack"], args.frames, policy=policy,
                       num_envs=args.envs, workers=args.workers, sticky_actions=args.sticky_actions,
                       chunk_frames=args.chunk_frames, seed=args.seed, resume=args.resume)
     ds = OfflineDataset.load(args.path)
-    ds.add_values(gamma=args.gamma, reset_on_reward=True)  # the authors' values (REFERENCE.md section 1)
+    try:
+        ds.add_values(gamma=args.gamma, reset_on_reward=True)  # the authors' values (REFERENCE.md section 1)
+    except ValueError as err:  # e.g. a task without a single reward: the data stays, without values
+        print(f"warning: no Monte Carlo values added: {err}", file=sys.stderr)
     summary = ds.summary(bins=10)
     _print_summary(summary, ds.value_config, sys.stdout)
+    if args.benchmark == "ant":  # the dataset reward is 1 on reaching the goal
+        for task in summary["tasks"]:
+            print(f"{task['task']}: success {task['terminated_episodes']}/{task['episodes']} episodes "
+                  f"({task['terminated_episodes'] / max(task['episodes'], 1):.0%}), mean length {task['episode_length_mean']:.0f} steps")
     out = Path(args.path) / "collect_summary.json"
     out.write_text(json.dumps({"summary": summary, "values": ds.value_config, "policy": policy}, indent=2))
     print(f"wrote {args.path}; summary in {out}")
@@ -300,16 +310,18 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("collect", help="collect unlabeled data from behaviour policies (Atari shooters, city navigation)")
     p.add_argument("path", help="the new dataset folder")
-    p.add_argument("--benchmark", choices=["atari", "nav"], default="atari")
-    p.add_argument("--games", "--cities", "--tasks", dest="tasks", nargs="+",
-                   help="one task each: suite games (default SpaceInvaders DemonAttack) or cities (default WallStreet UnionSquare)")
+    p.add_argument("--benchmark", choices=["atari", "nav", "ant"], default="atari")
+    p.add_argument("--games", "--cities", "--mazes", "--tasks", dest="tasks", nargs="+",
+                   help="one task each: suite games (default SpaceInvaders DemonAttack), cities (default WallStreet "
+                        "UnionSquare) or ant mazes (default empty7x7 medium7x7a)")
     p.add_argument("--frames", type=int, default=20_000, help="frames per task (whole episodes)")
     p.add_argument("--policy",
                    help="behaviour policy as YAML. Atari: {kind: random} (default), {kind: sticky, repeat: 0.8}, "
                         "{kind: epsilon_greedy, run: DIR}, {kind: mixture, components: [...], weights: [...]}. "
                         "nav: {kind: route} (default; options waypoints, length: [lo, hi], completion, min_return) "
-                        "or {kind: random}")
-    p.add_argument("--env-kwargs", default="{}", help="nav: StreetNavEnv settings as YAML, e.g. '{start_radius: 5}'")
+                        "or {kind: random}. ant: {kind: trot} (default; options detour, noise) or {kind: random}")
+    p.add_argument("--env-kwargs", default="{}",
+                   help="nav: StreetNavEnv settings as YAML, e.g. '{start_radius: 5}'; ant: AntMaze settings, e.g. '{style: 3}'")
     p.add_argument("--envs", type=int, default=8, help="Atari: envs stepped together")
     p.add_argument("--workers", type=int, default=1, help="processes playing (Atari: each with envs / workers envs)")
     p.add_argument("--sticky-actions", type=float, default=0.0, help="Atari: ALE's repeat-action probability")

@@ -38,7 +38,7 @@ from .data.schema import TaskInfo
 from .data.writer import OfflineDatasetWriter
 from .envs import SHOOTER_ACTIONS, AtariShooterEnv, shooter_game
 
-__all__ = ["NAV_POLICIES", "BehaviourPolicy", "collect_atari", "collect_street_nav", "make_policy", "nav_episodes", "play_episodes"]
+__all__ = ["ANT_POLICIES", "NAV_POLICIES", "BehaviourPolicy", "collect_ant_maze", "collect_atari", "collect_street_nav", "make_policy", "nav_episodes", "play_episodes"]
 
 
 class BehaviourPolicy:
@@ -400,5 +400,99 @@ def collect_street_nav(
         return _episodes_from_workers(_city_episodes, names[task], [{**kwargs, "seed": [*kwargs["seed"], k]} for k in range(workers)])
 
     _fill(writer, frames_per_city, episodes)
+    writer.close()
+    return writer
+
+
+#: ant-maze behaviour policies (see :func:`collect_ant_maze`)
+ANT_POLICIES = ("trot", "random")
+
+
+def _ant_policy(policy: dict[str, Any]) -> tuple[str, dict[str, Any]]:
+    spec = dict(policy)
+    kind = spec.pop("kind", None)
+    if kind not in ANT_POLICIES or (kind == "random" and spec) or not set(spec) <= {"detour", "noise"}:
+        raise ValueError(f"bad ant-maze policy {policy!r}: use {{kind: trot}} (options detour: 0.0, noise: 0.0) or {{kind: random}}.")
+    return kind, spec
+
+
+def _maze_episodes(maze: str, policy: dict[str, Any], env_kwargs: dict[str, Any], seed: Sequence[int]) -> Iterator[tuple[torch.Tensor, torch.Tensor, bool]]:
+    """Episodes of ``policy`` in an ant maze as tensors, forever: 9-channel frames, the
+    dataset reward (1 on the frame whose action reaches the goal, else 0), reached."""
+    from .envs.ant_demonstrator import TrotDemonstrator
+    from .envs.ant_maze import AntMaze
+
+    kind, spec = _ant_policy(policy)
+    rng = np.random.default_rng(seed)
+    # a list of styles (DMC-VB's training styles 2-5): one env per style, each episode in one
+    styles = env_kwargs.get("style", 2)
+    styles = list(styles) if isinstance(styles, (list, tuple)) else [styles]
+    envs = [AntMaze(maze, **{"start_goal": "random", "seed": int(rng.integers(2**31)), **env_kwargs, "style": s}) for s in styles]
+    demos = [TrotDemonstrator(e, rng, **spec) if kind == "trot" else None for e in envs]
+    try:
+        while True:
+            pick = int(rng.integers(len(envs)))
+            env, demo = envs[pick], demos[pick]
+            env.reset(rng)
+            if demo is not None:
+                demo.begin()
+            frames, terminated, truncated = [], False, False
+            while not (terminated or truncated):
+                frames.append(env.pixels())
+                action = demo.act() if demo is not None else rng.uniform(-1.0, 1.0, 8).astype(np.float32)
+                _, terminated, truncated = env.step(action)
+            rewards = torch.zeros(len(frames))
+            rewards[-1] = float(terminated)  # the paper's pretraining reward: 1 where the goal is reached
+            yield torch.from_numpy(np.stack(frames)), rewards, terminated
+    finally:
+        for env in envs:
+            env.close()
+
+
+def collect_ant_maze(
+    path: str,
+    mazes: Sequence[str],
+    frames_per_maze: int,
+    *,
+    policy: dict[str, Any] | None = None,
+    env_kwargs: dict[str, Any] | None = None,
+    workers: int = 1,
+    chunk_frames: int = 24_000,
+    seed: int = 0,
+    resume: bool = False,
+) -> OfflineDatasetWriter:
+    """Collect ``frames_per_maze`` frames (whole episodes) of ant-maze demonstrations per
+    maze into ``path``, one task per maze, and close the dataset.
+
+    ``policy`` is ``{kind: trot}`` (the scripted trot along a BFS path with a tilt reflex;
+    ``detour`` and ``noise`` are the suboptimality dial) or ``{kind: random}``. Starts and
+    goals are random cells (``env_kwargs.start_goal``), ``env_kwargs`` reach :class:`AntMaze`
+    (``style``, ``max_steps``, ...); ``style`` may be a list (DMC-VB's training styles
+    ``[2, 3, 4, 5]``): each episode is then played in one of them. Frames are the 3 cameras, uint8 ``[9, 64, 64]``; the
+    reward is 1 on the frame that reaches the goal. ``workers > 1`` plays in that many
+    processes (rendering is CPU-bound and scales with them).
+    """
+    from .envs.ant_maze import maze_name
+
+    if frames_per_maze < 1 or workers < 1:
+        raise ValueError(f"frames_per_maze and workers must be >= 1, got {frames_per_maze}, {workers}.")
+    policy = policy or {"kind": "trot"}
+    env_kwargs = dict(env_kwargs or {})
+    names = [maze_name(m) for m in mazes]
+    _ant_policy(policy)  # a bad spec fails before anything is written
+    tasks = [TaskInfo(name=n, env=f"AntMaze({n!r}, **{env_kwargs!r})", behaviour_policy=repr(policy), seed=seed) for n in names]
+    writer = OfflineDatasetWriter(
+        path, tasks, chunk_frames=chunk_frames, resume=resume,
+        extra_metadata={"collector": "vep collect", "benchmark": "ant", "policy": policy, "env_kwargs": env_kwargs,
+                        "frames_per_maze": frames_per_maze, "workers": workers, "seed": seed},
+    )
+
+    def episodes(task: int, written: int) -> Iterator[tuple[torch.Tensor, torch.Tensor, bool]]:
+        kwargs = {"maze": names[task], "policy": policy, "env_kwargs": env_kwargs, "seed": [seed, task, written]}
+        if workers == 1:
+            return _maze_episodes(**kwargs)
+        return _episodes_from_workers(_maze_episodes, names[task], [{**kwargs, "seed": [*kwargs["seed"], k]} for k in range(workers)])
+
+    _fill(writer, frames_per_maze, episodes)
     writer.close()
     return writer

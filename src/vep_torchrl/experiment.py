@@ -58,21 +58,30 @@ class Benchmark:
         return getattr(collect, self.collector)(*args, **kwargs)
 
 
+def _ant_maze_name(name: str) -> str:
+    from .envs.ant_maze import maze_name  # MuJoCo loads only when an ant maze is asked for
+
+    return maze_name(name)
+
+
 BENCHMARKS = {
     "atari": Benchmark(lambda name: shooter_game(name).name, "collect_atari",
                        {"frames_per_game": 10_000, "policy": {"kind": "random"}, "num_envs": 8},
                        ("policy", "num_envs", "sticky_actions")),
     "nav": Benchmark(canonical_city, "collect_street_nav",
                      {"frames_per_city": 10_000, "policy": {"kind": "route"}}, ("policy", "env_kwargs")),
+    "ant": Benchmark(_ant_maze_name, "collect_ant_maze",
+                     {"frames_per_maze": 12_000, "policy": {"kind": "trot"}}, ("policy", "env_kwargs")),
 }
+
 
 
 @dataclass
 class ExperimentConfig(YamlConfig):
     """A transfer experiment (defaults: the built-in smoke-scale demo).
 
-    ``benchmark`` is ``atari`` (games of the shooter suite) or ``nav`` (cities, trained as
-    ``nav:<City>``). ``collect`` reaches :func:`~vep_torchrl.collect.collect_atari` or
+    ``benchmark`` is ``atari`` (games of the shooter suite), ``nav`` (cities, trained as
+    ``nav:<City>``) or ``ant`` (mazes, ``ant:<maze>``). ``collect`` reaches :func:`~vep_torchrl.collect.collect_atari` or
     :func:`~vep_torchrl.collect.collect_street_nav`, ``values``
     :meth:`OfflineDataset.add_values`, ``pretrain`` :class:`PretrainConfig` (for every
     pretraining method) and ``train`` :class:`TrainConfig` (for every PPO run). With
@@ -102,6 +111,8 @@ class ExperimentConfig(YamlConfig):
                 raise ValueError(f"{name} must be a non-empty list, got {getattr(self, name)!r}.")
         if self.benchmark not in BENCHMARKS:
             raise ValueError(f"benchmark must be one of {sorted(BENCHMARKS)}, got {self.benchmark!r}.")
+        if self.diagnostics and int(self.pretrain.get("frame_stack", 1)) > 1:
+            raise ValueError("the encoder diagnostics embed single frames and cannot test a frame-stack encoder yet: set diagnostics: {}.")
         for game in (*self.train_games, *self.test_games):
             self.task_name(game)
         known = sorted(METHODS) + list(BASELINE_ENCODERS)
@@ -190,7 +201,11 @@ def run_experiment(config: ExperimentConfig) -> dict[str, Any]:
         BENCHMARKS[config.benchmark].collect(str(data), config.train_games, resume=started, **config.collect_settings)
     dataset = OfflineDataset.load(data)
     wanted = {"binarize": True, "normalize": False, **config.values}
-    if not dataset.has_values or any(dataset.value_config.get(k) != v for k, v in wanted.items()):
+    from .pretrain import get_method
+
+    # values only where a method samples by them (the diagnostics probe them too)
+    needed = bool(config.diagnostics) or any(get_method(m).needs_values for m in config.pretrain_methods)
+    if needed and (not dataset.has_values or any(dataset.value_config.get(k) != v for k, v in wanted.items())):
         print(f"[values] {wanted}")
         dataset.add_values(**config.values)
 
