@@ -419,10 +419,11 @@ def _ant_policy(policy: dict[str, Any]) -> tuple[str, dict[str, Any]]:
 def _maze_episodes(maze: str, policy: dict[str, Any], env_kwargs: dict[str, Any], seed: Sequence[int]) -> Iterator[tuple[torch.Tensor, torch.Tensor, bool]]:
     """Episodes of ``policy`` in an ant maze as tensors, forever: 9-channel frames, the
     dataset reward (1 on the frame whose action reaches the goal, else 0), reached."""
-    from .envs.ant_demonstrator import TrotDemonstrator
     from .envs.ant_maze import AntMaze
 
     kind, spec = _ant_policy(policy)
+    if kind == "trot":
+        from .envs.ant_demonstrator import TrotDemonstrator
     rng = np.random.default_rng(seed)
     # a list of styles (DMC-VB's training styles 2-5): one env per style, each episode in one
     styles = env_kwargs.get("style", 2)
