@@ -341,11 +341,11 @@ def nav_episodes(nav, policy: dict[str, Any], rng: np.random.Generator) -> Itera
         )
 
 
-def _city_episodes(city: str, policy: dict[str, Any], env_kwargs: dict[str, Any], seed: Sequence[int]) -> Iterator[tuple[torch.Tensor, torch.Tensor, bool]]:
+def _city_episodes(task: str, policy: dict[str, Any], env_kwargs: dict[str, Any], seed: Sequence[int]) -> Iterator[tuple[torch.Tensor, torch.Tensor, bool]]:
     """Episodes of ``policy`` in ``city`` as tensors, forever (one collection process)."""
     from .envs.street_nav import build_street_nav
 
-    nav = build_street_nav(city, **env_kwargs)
+    nav = build_street_nav(task, **env_kwargs)
     for views, rewards, reached in nav_episodes(nav, policy, np.random.default_rng(seed)):
         yield torch.from_numpy(np.stack(views)), torch.tensor(rewards, dtype=torch.float32), reached
 
@@ -383,26 +383,8 @@ def collect_street_nav(
     names = [canonical_city(c) for c in cities]
     probe = build_street_nav(names[0], **env_kwargs)  # bad settings fail before anything is written
     next(nav_episodes(probe, policy, np.random.default_rng(0)))
-    tasks = [
-        TaskInfo(name=n, env=f"StreetNavEnv({n!r}, **{env_kwargs!r})", behaviour_policy=repr(policy), seed=seed)
-        for n in names
-    ]
-    writer = OfflineDatasetWriter(
-        path, tasks, chunk_frames=chunk_frames, resume=resume,
-        extra_metadata={"collector": "vep collect", "benchmark": "nav", "policy": policy, "env_kwargs": env_kwargs,
-                        "frames_per_city": frames_per_city, "workers": workers, "seed": seed},
-    )
-
-    def episodes(task: int, written: int) -> Iterator[tuple[torch.Tensor, torch.Tensor, bool]]:
-        kwargs = {"city": names[task], "policy": policy, "env_kwargs": env_kwargs, "seed": [seed, task, written]}
-        if workers == 1:
-            return _city_episodes(**kwargs)
-        return _episodes_from_workers(_city_episodes, names[task], [{**kwargs, "seed": [*kwargs["seed"], k]} for k in range(workers)])
-
-    _fill(writer, frames_per_city, episodes)
-    writer.close()
-    return writer
-
+    return _collect_tasks(path, names, frames_per_city, _city_episodes, env="StreetNavEnv", benchmark="nav", policy=policy,
+                          env_kwargs=env_kwargs, workers=workers, chunk_frames=chunk_frames, seed=seed, resume=resume)
 
 #: ant-maze behaviour policies (see :func:`collect_ant_maze`)
 ANT_POLICIES = ("trot", "random")
@@ -416,7 +398,7 @@ def _ant_policy(policy: dict[str, Any]) -> tuple[str, dict[str, Any]]:
     return kind, spec
 
 
-def _maze_episodes(maze: str, policy: dict[str, Any], env_kwargs: dict[str, Any], seed: Sequence[int]) -> Iterator[tuple[torch.Tensor, torch.Tensor, bool]]:
+def _maze_episodes(task: str, policy: dict[str, Any], env_kwargs: dict[str, Any], seed: Sequence[int]) -> Iterator[tuple[torch.Tensor, torch.Tensor, bool]]:
     """Episodes of ``policy`` in an ant maze as tensors, forever: 9-channel frames, the
     dataset reward (1 on the frame whose action reaches the goal, else 0), reached."""
     from .envs.ant_maze import AntMaze
@@ -428,7 +410,7 @@ def _maze_episodes(maze: str, policy: dict[str, Any], env_kwargs: dict[str, Any]
     # a list of styles (DMC-VB's training styles 2-5): one env per style, each episode in one
     styles = env_kwargs.get("style", 2)
     styles = list(styles) if isinstance(styles, (list, tuple)) else [styles]
-    envs = [AntMaze(maze, **{"start_goal": "random", "seed": int(rng.integers(2**31)), **env_kwargs, "style": s}) for s in styles]
+    envs = [AntMaze(task, **{"start_goal": "random", "seed": int(rng.integers(2**31)), **env_kwargs, "style": s}) for s in styles]
     demos = [TrotDemonstrator(e, rng, **spec) if kind == "trot" else None for e in envs]
     try:
         while True:
@@ -481,19 +463,28 @@ def collect_ant_maze(
     env_kwargs = dict(env_kwargs or {})
     names = [maze_name(m) for m in mazes]
     _ant_policy(policy)  # a bad spec fails before anything is written
-    tasks = [TaskInfo(name=n, env=f"AntMaze({n!r}, **{env_kwargs!r})", behaviour_policy=repr(policy), seed=seed) for n in names]
+    return _collect_tasks(path, names, frames_per_maze, _maze_episodes, env="AntMaze", benchmark="ant", policy=policy,
+                          env_kwargs=env_kwargs, workers=workers, chunk_frames=chunk_frames, seed=seed, resume=resume)
+
+
+def _collect_tasks(path: str, names: list[str], frames_per_task: int, produce, *, env: str, benchmark: str, policy: dict[str, Any],
+                   env_kwargs: dict[str, Any], workers: int, chunk_frames: int, seed: int, resume: bool) -> OfflineDatasetWriter:
+    """One dataset task per name, filled with ``produce(name, policy, env_kwargs, seed)``'s
+    episodes (in ``workers`` processes, each from its own seed), and closed."""
+    tasks = [TaskInfo(name=n, env=f"{env}({n!r}, **{env_kwargs!r})", behaviour_policy=repr(policy), seed=seed) for n in names]
     writer = OfflineDatasetWriter(
         path, tasks, chunk_frames=chunk_frames, resume=resume,
-        extra_metadata={"collector": "vep collect", "benchmark": "ant", "policy": policy, "env_kwargs": env_kwargs,
-                        "frames_per_maze": frames_per_maze, "workers": workers, "seed": seed},
+        extra_metadata={"collector": "vep collect", "benchmark": benchmark, "policy": policy, "env_kwargs": env_kwargs,
+                        "frames_per_task": frames_per_task, "workers": workers, "seed": seed},
     )
 
     def episodes(task: int, written: int) -> Iterator[tuple[torch.Tensor, torch.Tensor, bool]]:
-        kwargs = {"maze": names[task], "policy": policy, "env_kwargs": env_kwargs, "seed": [seed, task, written]}
+        # a resumed task continues from other seeds than the ones its finished chunks used
+        kwargs = {"task": names[task], "policy": policy, "env_kwargs": env_kwargs, "seed": [seed, task, written]}
         if workers == 1:
-            return _maze_episodes(**kwargs)
-        return _episodes_from_workers(_maze_episodes, names[task], [{**kwargs, "seed": [*kwargs["seed"], k]} for k in range(workers)])
+            return produce(**kwargs)
+        return _episodes_from_workers(produce, names[task], [{**kwargs, "seed": [*kwargs["seed"], k]} for k in range(workers)])
 
-    _fill(writer, frames_per_maze, episodes)
+    _fill(writer, frames_per_task, episodes)
     writer.close()
     return writer
