@@ -121,12 +121,12 @@ def test_the_mdp_runs_on_streetlearn_data(leveldb):
         read_streetlearn(leveldb / "missing")
 
 
-def test_vep_train_runs_on_a_streetlearn_area(leveldb, tmp_path):
+def test_vep_train_runs_on_a_streetlearn_area_in_collector_processes(leveldb, tmp_path):
     from vep_torchrl.cli import main
 
     run = tmp_path / "run"
     assert main(["train", "env=nav:tiny_area", "encoder=random", f"run_dir={run}", f"env_kwargs.streetlearn={leveldb}",
                  "env_kwargs.displacement=[0.0, 40.0]", "env_kwargs.start_radius=1", "env_kwargs.max_steps=30",
-                 "ppo.num_envs=2", "ppo.frames_per_batch=64", "ppo.total_frames=64", "ppo.collector_workers=0",
+                 "ppo.num_envs=2", "ppo.frames_per_batch=64", "ppo.total_frames=64", "ppo.collector_workers=2",
                  "eval_episodes=1", "encoder_arch.embed_dim=8"]) == 0
     assert (run / "metrics.json").exists()

@@ -342,7 +342,7 @@ def nav_episodes(nav, policy: dict[str, Any], rng: np.random.Generator) -> Itera
 
 
 def _city_episodes(task: str, policy: dict[str, Any], env_kwargs: dict[str, Any], seed: Sequence[int]) -> Iterator[tuple[torch.Tensor, torch.Tensor, bool]]:
-    """Episodes of ``policy`` in ``city`` as tensors, forever (one collection process)."""
+    """Episodes of ``policy`` in the city ``task`` as tensors, forever (one collection process)."""
     from .envs.street_nav import build_street_nav
 
     nav = build_street_nav(task, **env_kwargs)

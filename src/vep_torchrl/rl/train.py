@@ -163,8 +163,16 @@ def _env_factory(config: TrainConfig, encoder) -> tuple[Any, dict[str, Any]]:
     kwargs = config.env_config()
     if family == "atari":
         return functools.partial(AtariShooterEnv, shooter_game(arg).name, **kwargs), kwargs
+    if family == "nav" and "streetlearn" in kwargs:
+        # read the LevelDB once, here: it admits one process, and collector workers get
+        # the city and its memory-mapped panoramas by pickling
+        from ..envs.street_nav.streetlearn import read_streetlearn
+
+        rest = {k: v for k, v in kwargs.items() if k != "streetlearn"}
+        city, views = read_streetlearn(kwargs["streetlearn"], name=arg, **({"displacement": rest["displacement"]} if "displacement" in rest else {}))
+        return functools.partial(StreetNavEnv, city, views=views, **rest), kwargs
     if family == "nav":
-        return functools.partial(StreetNavEnv, arg if "streetlearn" in kwargs else canonical_city(arg), **kwargs), kwargs
+        return functools.partial(StreetNavEnv, canonical_city(arg), **kwargs), kwargs
     if family == "ant":
         from ..envs.ant_maze import AntMazeEnv, maze_name
 
