@@ -82,5 +82,3 @@ def test_ant_collection_and_a_tiny_ant_experiment(tmp_path, capsys):
     assert "[train] tcn on easy7x7a, seed 0" in capsys.readouterr().out
     resolved = json.loads((run / "train" / "tcn" / "easy7x7a" / "seed_0" / "config.json").read_text())["resolved"]["ppo"]
     assert (resolved["frame_stack"], resolved["hidden"], resolved["epochs"]) == (3, 256, 1)
-    assert main([*args[:-2], "diagnostics={frames_per_game: 10}", f"run_dir={tmp_path / 'x'}"]) == 2
-    assert "cannot test a frame-stack encoder" in capsys.readouterr().err

@@ -50,3 +50,29 @@ def test_pretraining_on_frame_stacks_builds_a_stacked_encoder(tmp_path):
     assert trainer.encoder.input_shape == (6, 36, 36)
     trainer.run()
     assert trainer.step == 2
+
+
+class FirstPixels(torch.nn.Module):
+    """An 'encoder' of 3 stacked 2-channel frames that returns each frame's first pixel."""
+
+    in_channels = 6
+
+    def forward(self, pixels):
+        return pixels[:, ::2, 0, 0].float()
+
+
+def test_diagnostics_embed_each_frame_with_its_episodes_previous_frames(tmp_path):
+    from vep_torchrl.diagnostics import embed_frames
+
+    ds, lengths = numbered_dataset(tmp_path / "d")
+    starts = torch.repeat_interleave(torch.cumsum(torch.tensor((0, *lengths[:-1])), 0), torch.tensor(lengths))
+    frames = embed_frames(FirstPixels(), ds, frames_per_task=100, batch=3)
+    assert len(frames["z"]) == sum(lengths)  # every frame is valued (a reward ends every episode)
+    newest = frames["z"][:, -1].long()
+    expected = torch.stack([torch.maximum(newest + d, starts[newest]) for d in (-2, -1, 0)], -1)
+    assert torch.equal(frames["z"].long(), expected)
+    assert torch.equal(frames["episode"], ds.data["episode"][newest]) and torch.equal(frames["step"], ds.data["step"][newest])
+    odd = FirstPixels()
+    odd.in_channels = 5
+    with pytest.raises(ValueError, match="not a whole number of the dataset's 2-channel frames"):
+        embed_frames(odd, ds)

@@ -1,5 +1,6 @@
 # A CPU-sized ant-maze transfer: VEP and TCN pretrained on trot demonstrations in empty7x7 +
-# medium7x7a, PPO on the unseen easy7x7a maze, against a frozen random encoder.
+# medium7x7a, PPO on the unseen easy7x7a maze, against a frozen random encoder; the encoder
+# diagnostics and t-SNE maps on held-out data of the three mazes.
 #   vep experiment --config examples/configs/ant_smoke.yaml
 benchmark: ant
 run_dir: runs/ant_smoke
@@ -28,4 +29,5 @@ train:
   eval_every: 9600
   eval_episodes: 4
   eval_max_steps: 600
-diagnostics: {}
+# held-out trot data of all three mazes; t-SNE of VEP vs TCN vs random (Fig. 6)
+diagnostics: {frames_per_game: 3000, frames_per_task: 600}

@@ -27,6 +27,8 @@ from typing import Any
 import torch
 from torch import nn
 
+from .samplers.frame_stack import episode_starts, stack_index
+
 __all__ = [
     "cross_task_alignment",
     "diagnose",
@@ -145,10 +147,23 @@ def temporal_smoothness(z: torch.Tensor, episode: torch.Tensor, step: torch.Tens
     return {"consecutive_distance": near, "random_distance": far, "ratio": near / far if far > 0 else math.nan}
 
 
+def _frames_per_input(encoder: nn.Module, channels: int) -> int:
+    """How many consecutive dataset frames ``encoder`` reads stacked on channels (1, or the
+    ``frame_stack`` it was pretrained with)."""
+    wanted = int(getattr(encoder, "in_channels", channels))
+    if wanted % channels:
+        raise ValueError(f"the encoder reads {wanted} channels, not a whole number of the dataset's {channels}-channel frames: "
+                         "evaluate it on data of the observation it was trained on.")
+    return wanted // channels
+
+
 @torch.no_grad()
 def embed_frames(encoder: nn.Module, dataset, *, frames_per_task: int = 2000, seed: int = 0, batch: int = 256) -> dict[str, torch.Tensor]:
     """Embeddings of up to ``frames_per_task`` valued frames (``mc_value > 0``) per task, drawn
-    as whole episodes in a seeded order, with their values, tasks, episodes and steps."""
+    as whole episodes in a seeded order, with their values, tasks, episodes and steps.
+
+    An encoder pretrained on frame stacks (``in_channels`` a multiple k of the frames') embeds
+    each frame with its episode's k - 1 previous ones, padded at the start as in training."""
     if not dataset.has_values:
         raise ValueError("the dataset has no mc_value: add values first (vep values PATH --gamma 0.95).")
     data = dataset.data
@@ -166,9 +181,15 @@ def embed_frames(encoder: nn.Module, dataset, *, frames_per_task: int = 2000, se
                 break
         chosen.append(torch.cat(picked))
     index = torch.cat(chosen)
+    k = _frames_per_input(encoder, data["pixels"].shape[1])
+    starts = episode_starts(episode) if k > 1 else None
     encoder.eval()
-    z = torch.cat([encoder(data["pixels"][index[i : i + batch]]) for i in range(0, len(index), batch)])
-    return {"z": z.float(), "value": value[index].float(), "task": task[index], "episode": episode[index], "step": data["step"][index]}
+    z = []
+    for i in range(0, len(index), batch):
+        part = index[i : i + batch]
+        pixels = data["pixels"][stack_index(part, starts, k)].flatten(1, 2) if k > 1 else data["pixels"][part]
+        z.append(encoder(pixels))
+    return {"z": torch.cat(z).float(), "value": value[index].float(), "task": task[index], "episode": episode[index], "step": data["step"][index]}
 
 
 def diagnose(frames: dict[str, torch.Tensor], fit_tasks, *, seed: int = 0) -> dict[str, Any]:

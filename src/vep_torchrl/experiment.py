@@ -69,9 +69,9 @@ BENCHMARKS = {
                        {"frames_per_game": 10_000, "policy": {"kind": "random"}, "num_envs": 8},
                        ("policy", "num_envs", "sticky_actions")),
     "nav": Benchmark(canonical_city, "collect_street_nav",
-                     {"frames_per_city": 10_000, "policy": {"kind": "route"}}, ("policy", "env_kwargs")),
+                     {"frames_per_city": 10_000, "policy": {"kind": "route"}}, ("policy", "env_kwargs", "workers")),
     "ant": Benchmark(_ant_maze_name, "collect_ant_maze",
-                     {"frames_per_maze": 12_000, "policy": {"kind": "trot"}}, ("policy", "env_kwargs")),
+                     {"frames_per_maze": 12_000, "policy": {"kind": "trot"}}, ("policy", "env_kwargs", "workers")),
 }
 
 
@@ -111,8 +111,6 @@ class ExperimentConfig(YamlConfig):
                 raise ValueError(f"{name} must be a non-empty list, got {getattr(self, name)!r}.")
         if self.benchmark not in BENCHMARKS:
             raise ValueError(f"benchmark must be one of {sorted(BENCHMARKS)}, got {self.benchmark!r}.")
-        if self.diagnostics and int(self.pretrain.get("frame_stack", 1)) > 1:
-            raise ValueError("the encoder diagnostics embed single frames and cannot test a frame-stack encoder yet: set diagnostics: {}.")
         for game in (*self.train_games, *self.test_games):
             self.task_name(game)
         known = sorted(METHODS) + list(BASELINE_ENCODERS)
@@ -218,9 +216,10 @@ def run_experiment(config: ExperimentConfig) -> dict[str, Any]:
             Pretrainer(PretrainConfig.from_dict(spec), resume=started).run()
 
     # random and e2e build the pretrained methods' architecture: the comparison is of weights
-    architecture = _merged(dataclasses.asdict(PretrainConfig()), config.pretrain)["encoder"]
+    pretrain = _merged(dataclasses.asdict(PretrainConfig()), config.pretrain)
+    architecture = pretrain["encoder"]
     if config.diagnostics:
-        _diagnose_encoders(config, root, architecture)
+        _diagnose_encoders(config, root, architecture, int(pretrain["frame_stack"]))
 
     for method in config.methods:
         encoder = method if method in BASELINE_ENCODERS else str(root / "pretrain" / method / "encoder")
@@ -236,7 +235,7 @@ def run_experiment(config: ExperimentConfig) -> dict[str, Any]:
     return make_report(root)
 
 
-def _diagnose_encoders(config: ExperimentConfig, root: Path, architecture: dict[str, Any]) -> None:
+def _diagnose_encoders(config: ExperimentConfig, root: Path, architecture: dict[str, Any], frame_stack: int) -> None:
     import torch
 
     from .data import OfflineDataset
@@ -261,6 +260,7 @@ def _diagnose_encoders(config: ExperimentConfig, root: Path, architecture: dict[
     encoders = {m: load_encoder(root / "pretrain" / m / "encoder") for m in config.pretrain_methods}
     if "random" in config.methods:
         torch.manual_seed(0)  # the encoder of the seed-0 PPO runs
-        encoders["random"] = build_encoder(architecture, dataset.frame_shape, source=str(data))
+        c, h, w = dataset.frame_shape
+        encoders["random"] = build_encoder(architecture, (c * frame_stack, h, w), source=str(data))
     fit = [dataset.task_names.index(config.task_name(g)) for g in config.train_games]
     evaluate_encoders(encoders, dataset, fit, out, frames_per_task=config.diagnostics.get("frames_per_task", 600))

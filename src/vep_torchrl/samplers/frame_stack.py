@@ -21,7 +21,22 @@ from torchrl.envs.transforms import Transform
 
 from ..data.schema import PIXELS
 
-__all__ = ["FrameStackSampler", "StackFrames"]
+__all__ = ["FrameStackSampler", "StackFrames", "episode_starts", "stack_index"]
+
+
+def episode_starts(episode: torch.Tensor) -> torch.Tensor:
+    """For every frame of contiguously stored episodes, the index of its episode's first frame."""
+    episode = episode.reshape(-1)
+    first = torch.ones_like(episode, dtype=torch.bool)
+    first[1:] = episode[1:] != episode[:-1]
+    return torch.cummax(torch.where(first, torch.arange(len(episode)), 0), 0).values
+
+
+def stack_index(index: torch.Tensor, starts: torch.Tensor, frames: int) -> torch.Tensor:
+    """``index[..., None]`` widened to ``[i - frames + 1, ..., i]``, clamped to the episode's
+    first frame (``starts`` from :func:`episode_starts`): the frames ``CatFrames`` would stack."""
+    offsets = torch.arange(1 - frames, 1, device=index.device)
+    return torch.maximum(index[..., None] + offsets, starts[index][..., None])
 
 
 class FrameStackSampler(Sampler):
@@ -40,19 +55,13 @@ class FrameStackSampler(Sampler):
 
     def _episode_starts(self, storage: Storage) -> torch.Tensor:
         if self._starts is None or self._starts[0] != len(storage):
-            episode = storage[: len(storage)]["episode"].reshape(-1)
-            first = torch.ones_like(episode, dtype=torch.bool)
-            first[1:] = episode[1:] != episode[:-1]
-            starts = torch.cummax(torch.where(first, torch.arange(len(episode)), 0), 0).values
-            self._starts = (len(storage), starts)
+            self._starts = (len(storage), episode_starts(storage[: len(storage)]["episode"]))
         return self._starts[1]
 
     def sample(self, storage: Storage, batch_size: int) -> tuple[torch.Tensor, dict]:
         index, info = self.sampler.sample(storage, batch_size)
         index = torch.as_tensor(index)
-        offsets = torch.arange(1 - self.frames, 1, device=index.device)
-        stacked = torch.maximum(index[..., None] + offsets, self._episode_starts(storage)[index][..., None])
-        return stacked, info
+        return stack_index(index, self._episode_starts(storage), self.frames), info
 
     # the wrapped sampler keeps its own life cycle
     def extend(self, index: torch.Tensor) -> None:
