@@ -355,10 +355,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = _config_command(
         sub,
         "train",
-        "train PPO through a frozen (pretrained or random) or end-to-end encoder",
-        "Train PPO on an Atari shooter or a toy task, e.g. `vep train env=atari:Phoenix "
+        "train PPO through a frozen (pretrained or random) or end-to-end encoder, or on states",
+        "Train PPO on an Atari shooter, a city, an ant maze or a toy task, e.g. `vep train env=atari:Phoenix "
         "encoder=runs/vep_si/encoder ppo.total_frames=200000` (encoder: a checkpoint folder, "
-        "random or e2e; ppo.* reach PPOConfig; env_kwargs.* reach the env).",
+        "random, e2e, or none for state-based heads such as `env=antgoto:empty7x7`, the ant's "
+        "waypoint follower; ppo.* reach PPOConfig; env_kwargs.* reach the env).",
     )
     p.add_argument("--resume", action="store_true", help="continue the run in run_dir from its newest checkpoint")
     p.set_defaults(func=_cmd_train)

@@ -387,15 +387,32 @@ def collect_street_nav(
                           env_kwargs=env_kwargs, workers=workers, chunk_frames=chunk_frames, seed=seed, resume=resume)
 
 #: ant-maze behaviour policies (see :func:`collect_ant_maze`)
-ANT_POLICIES = ("trot", "random")
+ANT_POLICIES = ("trot", "follower", "random")
 
 
 def _ant_policy(policy: dict[str, Any]) -> tuple[str, dict[str, Any]]:
     spec = dict(policy)
     kind = spec.pop("kind", None)
-    if kind not in ANT_POLICIES or (kind == "random" and spec) or not set(spec) <= {"detour", "noise"}:
-        raise ValueError(f"bad ant-maze policy {policy!r}: use {{kind: trot}} (options detour: 0.0, noise: 0.0) or {{kind: random}}.")
+    options = {"trot": {"detour", "noise"}, "follower": {"run", "checkpoint", "detour", "noise"}, "random": set()}.get(kind)
+    if options is None or not set(spec) <= options or (kind == "follower" and "run" not in spec):
+        raise ValueError(f"bad ant-maze policy {policy!r}: use {{kind: trot}} (options detour: 0.0, noise: 0.0), "
+                         "{kind: follower, run: <a vep train env=antgoto:... run>} (options checkpoint: <frames>, detour, noise) "
+                         "or {kind: random}.")
     return kind, spec
+
+
+def _ant_demonstrator(kind: str, spec: dict[str, Any], env, rng: np.random.Generator):
+    """The demonstrator of an ant-maze policy spec in ``env`` (None: uniform random actions)."""
+    if kind == "trot":
+        from .envs.ant_demonstrator import TrotDemonstrator
+
+        return TrotDemonstrator(env, rng, **spec)
+    if kind == "follower":
+        from .envs.ant_goto import FollowerDemonstrator, GoToPolicy
+
+        policy = GoToPolicy(spec["run"], spec.get("checkpoint"))
+        return FollowerDemonstrator(env, policy, rng, detour=spec.get("detour", 0.0), noise=spec.get("noise", 0.0))
+    return None
 
 
 def _maze_episodes(task: str, policy: dict[str, Any], env_kwargs: dict[str, Any], seed: Sequence[int]) -> Iterator[tuple[torch.Tensor, torch.Tensor, bool]]:
@@ -404,14 +421,12 @@ def _maze_episodes(task: str, policy: dict[str, Any], env_kwargs: dict[str, Any]
     from .envs.ant_maze import AntMaze
 
     kind, spec = _ant_policy(policy)
-    if kind == "trot":
-        from .envs.ant_demonstrator import TrotDemonstrator
     rng = np.random.default_rng(seed)
     # a list of styles (DMC-VB's training styles 2-5): one env per style, each episode in one
     styles = env_kwargs.get("style", 2)
     styles = list(styles) if isinstance(styles, (list, tuple)) else [styles]
     envs = [AntMaze(task, **{"start_goal": "random", "seed": int(rng.integers(2**31)), **env_kwargs, "style": s}) for s in styles]
-    demos = [TrotDemonstrator(e, rng, **spec) if kind == "trot" else None for e in envs]
+    demos = [_ant_demonstrator(kind, spec, e, rng) for e in envs]
     try:
         while True:
             pick = int(rng.integers(len(envs)))
@@ -448,7 +463,9 @@ def collect_ant_maze(
     maze into ``path``, one task per maze, and close the dataset.
 
     ``policy`` is ``{kind: trot}`` (the scripted trot along a BFS path with a tilt reflex;
-    ``detour`` and ``noise`` are the suboptimality dial) or ``{kind: random}``. Starts and
+    ``detour`` and ``noise`` are the suboptimality dial), ``{kind: follower, run: RUN}`` (a
+    trained go-to-target policy walking to the same path's waypoints, at the run's newest
+    checkpoint or at ``checkpoint: <frames>``; the same dials) or ``{kind: random}``. Starts and
     goals are random cells (``env_kwargs.start_goal``), ``env_kwargs`` reach :class:`AntMaze`
     (``style``, ``max_steps``, ...); ``style`` may be a list (DMC-VB's training styles
     ``[2, 3, 4, 5]``): each episode is then played in one of them. Frames are the 3 cameras, uint8 ``[9, 64, 64]``; the
@@ -462,7 +479,11 @@ def collect_ant_maze(
     policy = policy or {"kind": "trot"}
     env_kwargs = dict(env_kwargs or {})
     names = [maze_name(m) for m in mazes]
-    _ant_policy(policy)  # a bad spec fails before anything is written
+    kind, spec = _ant_policy(policy)  # a bad spec fails before anything is written
+    if kind == "follower":
+        from .envs.ant_goto import GoToPolicy
+
+        GoToPolicy(spec["run"], spec.get("checkpoint"))
     return _collect_tasks(path, names, frames_per_maze, _maze_episodes, env="AntMaze", benchmark="ant", policy=policy,
                           env_kwargs=env_kwargs, workers=workers, chunk_frames=chunk_frames, seed=seed, resume=resume)
 

@@ -146,7 +146,7 @@ def _markdown(report: dict, config: dict, train_games: set[str]) -> str:
         paper = {"atari": "25M", "nav": "20M"}.get(config.get("benchmark", "atari"), "millions of")
         lines += [f"**Smoke scale**: budgets far below the paper's ({paper} frames per PPO run); these numbers test the "
                   "pipeline and say nothing about the methods.", ""]
-    tasks = "cities" if config.get("benchmark") == "nav" else "games"
+    tasks = {"nav": "cities", "ant": "mazes"}.get(config.get("benchmark", "atari"), "games")
     lines += [f"Source {tasks} (pretraining data): {', '.join(config['train_games'])}. Seeds: {config['seeds']}. "
               f"Final return: last evaluation, mean ± 95% CI over seeds (Student t).", ""]
     for split, games in (("In-distribution", [g for g in report["games"] if g in train_games]),

@@ -47,9 +47,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .ant_maze import XY_SCALE, AntMaze, Placement, cell_to_world, world_to_cell
+from .ant_maze import XY_SCALE, AntMaze, Placement, cell_to_world, wall_clearance, world_to_cell
 
-__all__ = ["DETOUR_STEPS", "LEG_ANGLES", "TrotDemonstrator", "TrotParams", "success_rate", "trot_action", "walk"]
+__all__ = ["DETOUR_STEPS", "LEG_ANGLES", "PathSteering", "TrotDemonstrator", "TrotParams", "success_rate", "trot_action", "walk"]
 
 #: body-frame directions of the four legs, in actuator order: front-left, front-right,
 #: back-right, back-left (each leg drives a hip then an ankle actuator)
@@ -110,17 +110,19 @@ def _tilt(state: np.ndarray) -> float:
     return float(np.arccos(np.clip(up_z, -1.0, 1.0)))
 
 
-class TrotDemonstrator:
-    """The trot steered along the maze's shortest cell path to the goal (see the module doc).
+class PathSteering:
+    """Steering along the maze's shortest cell path to the goal, with the suboptimality dials;
+    subclasses turn "walk towards ``target``" into torques (:meth:`_drive`).
 
     ``detour``: per-step probability of starting a :data:`DETOUR_STEPS`-step walk in a uniformly
-    random world direction; ``noise``: std of the Gaussian action noise. Both 0 by default;
-    randomness is drawn from ``rng`` only. Call :meth:`begin` after each ``env.reset()``, then
-    :meth:`act` before each ``env.step()``.
+    random world direction; ``noise``: std of the Gaussian action noise; ``clearance``: metres a
+    straight-line shortcut keeps from the walls. Both dials are 0 by default; randomness is drawn
+    from ``rng`` only. Call :meth:`begin` after each ``env.reset()``, then :meth:`act` before
+    each ``env.step()``.
     """
 
     def __init__(self, env: AntMaze, rng: np.random.Generator, *, detour: float = 0.0, noise: float = 0.0,
-                 params: TrotParams | None = None):
+                 clearance: float = 0.7):
         if not isinstance(rng, np.random.Generator):
             raise TypeError(f"rng must be a np.random.Generator; got {type(rng).__name__}.")
         if not (np.isfinite(detour) and 0.0 <= detour <= 1.0):
@@ -128,47 +130,45 @@ class TrotDemonstrator:
         if not (np.isfinite(noise) and noise >= 0.0):
             raise ValueError(f"noise is an action-noise std, >= 0; got {noise}.")
         self.env, self.rng = env, rng
-        self.detour, self.noise = float(detour), float(noise)
-        self.params = TrotParams() if params is None else params
+        self.detour, self.noise, self.clearance = float(detour), float(noise), float(clearance)
         self.walls = np.asarray(env.walls, dtype=bool)
-        self._wall_xy = cell_to_world(np.argwhere(self.walls), self.walls.shape)
         self.agent_dt = env.n_sub_steps * env.action_repeat * float(env.model.opt.timestep)
         self._cell_dist: np.ndarray | None = None
 
     # ------------------------------------------------------------------ episodes
 
     def begin(self) -> None:
-        """Start an episode (after ``env.reset()``): the goal's cell distances, no detour or reflex."""
+        """Start an episode (after ``env.reset()``): the goal's cell distances, no detour."""
         if self.env.placement is None:
             raise RuntimeError("call env.reset() before begin().")
         self.goal = np.asarray(self.env.placement.goal, dtype=np.float64)
         self.goal_cell = tuple(int(v) for v in self._cell(self.goal))
         self._cell_dist = self._bfs(self.goal_cell)
         self._detour_left, self._detour_dir = 0, 0.0
-        self._relax_left = 0
 
     def act(self) -> np.ndarray:
         """float32 ``[8]`` in ``[-1, 1]``: the action for the env's current state."""
         if self._cell_dist is None:
             raise RuntimeError("call begin() after env.reset(), before act().")
-        env, p = self.env, self.params
         if self.detour > 0.0 and self._detour_left == 0 and self.rng.random() < self.detour:
             self._detour_left, self._detour_dir = DETOUR_STEPS, float(self.rng.uniform(-np.pi, np.pi))
+        pos = self.env.position()
         if self._detour_left > 0:
             self._detour_left -= 1
             world = self._detour_dir
+            target = pos + XY_SCALE * np.array([np.cos(world), np.sin(world)])
         else:
-            world = self.direction()
-        if self._relax_left == 0 and _tilt(env.state()) > p.tilt:
-            self._relax_left = p.relax_steps
-        if self._relax_left > 0:
-            self._relax_left -= 1
-            action = np.zeros(8)
-        else:
-            action = trot_action(p, world - env.heading(), env.steps * self.agent_dt).astype(np.float64)
+            target = self._next_target(pos)
+            world = float(np.arctan2(target[1] - pos[1], target[0] - pos[0]))
+        action = self._drive(world, target)
         if self.noise > 0.0:
             action = action + self.rng.normal(0.0, self.noise, 8)
         return np.clip(action, -1.0, 1.0).astype(np.float32)
+
+    def _drive(self, direction: float, target: np.ndarray) -> np.ndarray:
+        """float64 ``[8]``: torques that walk towards ``target`` (world xy), in world
+        ``direction`` (radians) from the torso."""
+        raise NotImplementedError
 
     # ------------------------------------------------------------------ steering
 
@@ -208,8 +208,7 @@ class TrotDemonstrator:
         """Whether the segment ``a``-``b`` keeps ``clearance`` from every wall cell."""
         n = max(2, int(np.ceil(np.hypot(*(b - a)) / 0.1)) + 1)
         pts = a + np.linspace(0.0, 1.0, n)[:, None] * (b - a)
-        gap = np.maximum(np.abs(pts[:, None, :] - self._wall_xy[None]) - XY_SCALE / 2, 0.0)
-        return bool(np.hypot(gap[..., 0], gap[..., 1]).min() >= self.params.clearance)
+        return bool(wall_clearance(pts, self.walls).min() >= self.clearance)
 
     def _cell(self, xy) -> np.ndarray:
         return world_to_cell(xy, self.walls.shape)[0]
@@ -238,6 +237,30 @@ class TrotDemonstrator:
         return dist
 
 
+
+class TrotDemonstrator(PathSteering):
+    """The trot (:func:`trot_action`) with the tilt reflex, steered by :class:`PathSteering`
+    (see the module doc); ``params.clearance`` is the steering's clearance."""
+
+    def __init__(self, env: AntMaze, rng: np.random.Generator, *, detour: float = 0.0, noise: float = 0.0,
+                 params: TrotParams | None = None):
+        self.params = TrotParams() if params is None else params
+        super().__init__(env, rng, detour=detour, noise=noise, clearance=self.params.clearance)
+
+    def begin(self) -> None:
+        super().begin()
+        self._relax_left = 0
+
+    def _drive(self, direction: float, target: np.ndarray) -> np.ndarray:
+        env, p = self.env, self.params
+        if self._relax_left == 0 and _tilt(env.state()) > p.tilt:
+            self._relax_left = p.relax_steps
+        if self._relax_left > 0:
+            self._relax_left -= 1
+            return np.zeros(8)
+        return trot_action(p, direction - env.heading(), env.steps * self.agent_dt).astype(np.float64)
+
+
 def walk(env: AntMaze, direction: float, steps: int, *, params: TrotParams | None = None, yaw: float = 0.0,
          start=(0.0, 0.0), hold: bool = True) -> tuple[np.ndarray, float]:
     """Reset ``env`` with the ant at rest at ``start`` facing ``yaw`` and trot ``steps`` agent steps
@@ -260,15 +283,22 @@ def walk(env: AntMaze, direction: float, steps: int, *, params: TrotParams | Non
 
 
 def success_rate(maze: str, episodes: int, *, seed: int = 0, detour: float = 0.0, noise: float = 0.0,
-                 max_steps: int = 1200, params: TrotParams | None = None) -> dict:
-    """Run the demonstrator for ``episodes`` episodes of ``maze`` with random start and goal cells
-    (``start_goal="random"``, no rendering). Returns ``{"success": fraction reached,
-    "mean_steps": mean length of the successful episodes (nan if none), "episodes": n}``."""
+                 max_steps: int = 1200, params: TrotParams | None = None, follower=None) -> dict:
+    """Run the trot demonstrator (or, given a :class:`~vep_torchrl.envs.ant_goto.GoToPolicy` as
+    ``follower``, the :class:`~vep_torchrl.envs.ant_goto.FollowerDemonstrator`) for ``episodes``
+    episodes of ``maze`` with random start and goal cells (``start_goal="random"``, no
+    rendering). Returns ``{"success": fraction reached, "mean_steps": mean length of the
+    successful episodes (nan if none), "episodes": n}``."""
     if int(episodes) < 1:
         raise ValueError(f"episodes must be >= 1; got {episodes}.")
     env = AntMaze(maze, render=False, start_goal="random", seed=seed, max_steps=max_steps)
-    place_rng = np.random.default_rng([seed, 0])
-    demo = TrotDemonstrator(env, np.random.default_rng([seed, 1]), detour=detour, noise=noise, params=params)
+    place_rng, rng = np.random.default_rng([seed, 0]), np.random.default_rng([seed, 1])
+    if follower is None:
+        demo: PathSteering = TrotDemonstrator(env, rng, detour=detour, noise=noise, params=params)
+    else:
+        from .ant_goto import FollowerDemonstrator
+
+        demo = FollowerDemonstrator(env, follower, rng, detour=detour, noise=noise)
     lengths = []
     for _ in range(int(episodes)):
         env.reset(place_rng)

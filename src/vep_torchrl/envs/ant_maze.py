@@ -70,7 +70,7 @@ from torchrl.envs import EnvBase
 __all__ = [
     "CAMERAS", "GYM_IDS", "MAZES", "STATE_LAYOUT", "STATE_SIZE", "STYLES", "TEST_STYLES", "TRAIN_STYLES", "AntMaze",
     "AntMazeEnv", "AntMazeGymEnv", "AntMazeTask", "CameraRig", "GeodesicMap", "Placement", "build_task", "cell_to_world",
-    "free_cells", "grid_geodesic", "maze_walls", "place", "register_gym_envs", "texture_indices", "world_to_cell",
+    "free_cells", "grid_geodesic", "maze_walls", "place", "register_gym_envs", "texture_indices", "wall_clearance", "world_to_cell",
 ]
 
 # DMC-VB's layouts ('*' wall, ' ' floor), rows top (+y) to bottom.
@@ -136,6 +136,15 @@ def world_to_cell(xy, shape: tuple[int, int], xy_scale: float = XY_SCALE) -> np.
     height, width = shape
     rc = np.stack([(height - 1) / 2 - p[:, 1] / xy_scale, (width - 1) / 2 + p[:, 0] / xy_scale], -1)
     return np.floor(rc + 0.5).astype(np.int64)
+
+
+def wall_clearance(points, walls: np.ndarray, xy_scale: float = XY_SCALE) -> np.ndarray:
+    """float64 ``[n]``: each world xy point's distance (metres) to the nearest wall cell of
+    ``walls`` (0 inside a wall)."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    centres = cell_to_world(np.argwhere(walls), walls.shape, xy_scale)
+    gap = np.maximum(np.abs(pts[:, None, :] - centres[None]) - xy_scale / 2, 0.0)
+    return np.hypot(gap[..., 0], gap[..., 1]).min(1)
 
 
 def texture_indices(style: int, texture: int | tuple[int, int]) -> tuple[int, int]:

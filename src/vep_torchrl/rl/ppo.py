@@ -6,8 +6,10 @@ rollouts carry embeddings, not pixels, and the PPO epochs only train the small p
 value heads. With a trainable encoder (the end-to-end baseline) the pipeline stacks the
 last four *frames* into ``"pixels_stack"`` and the actor and critic share the encoder,
 which embeds each frame and concatenates the four embeddings: the same function of the
-same frames, with gradients. ``Collector`` (or ``MultiSyncCollector`` with worker
-processes) gathers rollouts, ``GAE`` computes advantages, ``ClipPPOLoss`` trains.
+same frames, with gradients. Without an encoder (``encoder=None``) the heads read the
+``extra_keys`` observations alone: state-based policies such as the ant's go-to-target
+waypoint follower. ``Collector`` (or ``MultiSyncCollector`` with worker processes) gathers
+rollouts, ``GAE`` computes advantages, ``ClipPPOLoss`` trains.
 """
 
 from __future__ import annotations
@@ -115,14 +117,17 @@ def serial_envs(make_one: Callable[[], EnvBase], num_envs: int) -> EnvBase:
 
 
 def make_pipeline(
-    make_env: EnvFactory, num_envs: int, encoder: nn.Module, trainable: bool, num_frames: int, frame_stack: int = 1
+    make_env: EnvFactory, num_envs: int, encoder: nn.Module | None, trainable: bool, num_frames: int, frame_stack: int = 1
 ) -> TransformedEnv:
     """``make_env(num_envs)`` seen through the encoder: ``"embedding_stack"`` when frozen,
-    ``"pixels_stack"`` when trainable; always an ``"episode_return"`` (the env's own, for
-    envs that report unclipped returns, else a ``RewardSum`` of the training reward).
-    ``frame_stack > 1`` stacks that many observations on channels into each encoder input."""
+    ``"pixels_stack"`` when trainable, the env's own observations without an encoder
+    (``None``); always an ``"episode_return"`` (the env's own, for envs that report
+    unclipped returns, else a ``RewardSum`` of the training reward). ``frame_stack > 1``
+    stacks that many observations on channels into each encoder input."""
     env = make_env(num_envs)
-    if trainable:
+    if encoder is None:
+        transform = Compose()
+    elif trainable:
         transform = Compose(
             CatFrames(N=num_frames * frame_stack, dim=-3, in_keys=[PIXELS], out_keys=["pixels_stack"]),
             ExcludeTransform(PIXELS),
@@ -177,15 +182,19 @@ class PPO:
     Args:
         make_env: ``num_envs -> EnvBase`` with batch size ``[num_envs]`` (picklable when
             ``collector_workers > 0``).
-        encoder: an image encoder (uint8 ``[..., C, H, W]`` -> ``[..., D]``).
+        encoder: an image encoder (uint8 ``[..., C, H, W]`` -> ``[..., D]``), or None: the
+            heads then read only ``config.extra_keys`` (a state-based policy).
         config: :class:`PPOConfig`.
         trainable_encoder: train the encoder with the heads (end to end) instead of
             freezing it.
         name: the env's name in error messages.
     """
 
-    def __init__(self, make_env: EnvFactory, encoder: nn.Module, config: PPOConfig, *, trainable_encoder: bool = False, name: str = "env"):
+    def __init__(self, make_env: EnvFactory, encoder: nn.Module | None, config: PPOConfig, *, trainable_encoder: bool = False, name: str = "env"):
         config.validate()
+        if encoder is None and (trainable_encoder or not config.extra_keys):
+            raise ValueError("without an encoder the heads read only ppo.extra_keys: name the observations to act on "
+                             "(e.g. ppo.extra_keys=[observation]) and do not ask to train an encoder.")
         self.config, self.name, self.trainable = config, name, bool(trainable_encoder)
         self.encoder = encoder
         torch.manual_seed(config.seed)
@@ -202,6 +211,8 @@ class PPO:
             with torch.no_grad():
                 in_dim = int(stack(probe.observation_spec["pixels_stack"].zero()).shape[-1])
             common = [TensorDictModule(stack, ["pixels_stack"], ["embedding_stack"])]
+        elif encoder is None:
+            in_dim = 0
         else:
             in_dim = int(probe.observation_spec["embedding_stack"].shape[-1])
         observed = list(probe.observation_spec.keys(True, True))
@@ -211,7 +222,7 @@ class PPO:
             raise ValueError(f"ppo.extra_keys {missing} are not observed by {name}; its observations: {observed}.")
         in_dim += sum(int(probe.observation_spec[k].shape[-1]) for k in config.extra_keys)
         probe.close(raise_if_closed=False)
-        inputs = ["embedding_stack", *config.extra_keys]
+        inputs = [*([] if encoder is None else ["embedding_stack"]), *config.extra_keys]
         if self.continuous:  # a Gaussian squashed into the action bounds (ant maze)
             self.policy_head: nn.Module = GaussianHead(in_dim, int(action_spec.shape[-1]), config.hidden)
             params, distribution = ["loc", "scale"], TanhNormal
@@ -247,7 +258,7 @@ class PPO:
     def state_dict(self) -> dict:
         return {
             # the encoder too, frozen or not: a saved agent acts without its pretraining run
-            "encoder": self.encoder.state_dict(),
+            "encoder": None if self.encoder is None else self.encoder.state_dict(),
             "policy_head": self.policy_head.state_dict(),
             "value_head": self.value_head.state_dict(),
             "optimizer": self.optimizer.state_dict(),
@@ -257,7 +268,8 @@ class PPO:
         }
 
     def load_state_dict(self, state: dict) -> None:
-        self.encoder.load_state_dict(state["encoder"])
+        if self.encoder is not None:
+            self.encoder.load_state_dict(state["encoder"])
         self.policy_head.load_state_dict(state["policy_head"])
         self.value_head.load_state_dict(state["value_head"])
         self.optimizer.load_state_dict(state["optimizer"])

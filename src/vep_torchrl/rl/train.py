@@ -1,5 +1,6 @@
 """``vep train``: PPO on one env through a pretrained (frozen), random (frozen) or
-end-to-end (trainable) encoder, writing a run directory.
+end-to-end (trainable) encoder, or on state observations alone (``encoder=none``), writing a
+run directory.
 
     RUN/config.json        the full config, the env's resolved arguments and package versions
     RUN/metrics.json       the learning curve (frames, mean return of the last 20 episodes,
@@ -32,6 +33,7 @@ from ..envs import CITY_STYLES, SHOOTER_GAMES, AtariShooterEnv, StreetNavEnv, To
 from ..envs.street_nav import canonical_city
 from ..models import build_encoder, load_encoder
 from ..runs import (
+    COMPLETE,
     check_logger,
     checkpoint_dir,
     complete_checkpoints,
@@ -60,6 +62,14 @@ ENV_FAMILIES: dict[str, dict[str, dict[str, Any]]] = {
         "ppo": {"hidden": 256, "epochs": 20, "frame_stack": 3, "num_frames": 1, "num_envs": 4, "frames_per_batch": 4800,
                 "minibatch": 600, "gamma": 0.99, "collector_workers": 2},
     },
+    # the ant's state-based go-to-target policy (the waypoint follower, envs/ant_goto.py):
+    # 16 envs x 256 steps per batch, 2x256 MLP heads on the 28-d observation
+    "antgoto": {
+        "env_kwargs": {},
+        "ppo": {"extra_keys": ["observation"], "hidden": 256, "num_envs": 16, "frames_per_batch": 4096, "minibatch": 1024,
+                "epochs": 10, "lr": 3e-4, "gamma": 0.99, "clip_epsilon": 0.2, "entropy_coeff": 0.0, "clip_value": None,
+                "total_frames": 851_968, "collector_workers": 2},  # 208 batches
+    },
     "toy": {
         "env_kwargs": {"track": 8, "max_steps": 12},
         "ppo": {"num_envs": 4, "frames_per_batch": 512, "total_frames": 12_288, "epochs": 4, "minibatch": 128, "lr": 1e-3, "clip_value": None},
@@ -67,7 +77,8 @@ ENV_FAMILIES: dict[str, dict[str, dict[str, Any]]] = {
 }
 _ENV_HELP = (
     f"atari:<Game> (Game one of {', '.join(SHOOTER_GAMES)}), nav:<City> (City one of {', '.join(CITY_STYLES)}), "
-    "ant:<maze> (e.g. ant:empty7x7, ant:medium7x7a) or toy:<task> (e.g. toy:1)"
+    "ant:<maze> (e.g. ant:empty7x7, ant:medium7x7a), antgoto:<maze> (the state-based go-to-target task, with "
+    "encoder=none) or toy:<task> (e.g. toy:1)"
 )
 
 
@@ -75,12 +86,13 @@ _ENV_HELP = (
 class TrainConfig(YamlConfig):
     """A PPO run.
 
-    ``env`` is ``atari:<Game>``, ``nav:<City>`` or ``toy:<task>``. ``env_kwargs`` and
-    ``ppo`` override the family's defaults (:data:`ENV_FAMILIES`), which override
-    :class:`PPOConfig`'s; for the env's arguments see :class:`AtariShooterEnv`,
-    :class:`StreetNavEnv` and :class:`ToyClimbEnv`. ``encoder`` is a checkpoint folder
-    (frozen), ``random`` (frozen at a random initialisation) or ``e2e`` (trained with the
-    policy); the last two build ``encoder_arch``. ``eval_every`` and ``checkpoint_every``
+    ``env`` is ``atari:<Game>``, ``nav:<City>``, ``ant:<maze>``, ``antgoto:<maze>`` or
+    ``toy:<task>``. ``env_kwargs`` and ``ppo`` override the family's defaults
+    (:data:`ENV_FAMILIES`), which override :class:`PPOConfig`'s; for the env's arguments see
+    :class:`AtariShooterEnv`, :class:`StreetNavEnv`, :class:`AntMaze`, :class:`AntGoToEnv`
+    and :class:`ToyClimbEnv`. ``encoder`` is a checkpoint folder (frozen), ``random`` (frozen
+    at a random initialisation), ``e2e`` (trained with the policy; these two build
+    ``encoder_arch``) or ``none`` (no encoder: the heads read ``ppo.extra_keys``). ``eval_every`` and ``checkpoint_every``
     count frames (0: at the end only). Evaluation samples actions, as in training, unless
     ``eval_deterministic`` (greedy policies can stall in Atari games).
     """
@@ -118,7 +130,7 @@ class TrainConfig(YamlConfig):
             shooter_game(arg)  # raises with the suite's games
         elif family == "nav" and "streetlearn" not in self.env_kwargs:
             canonical_city(arg)  # raises with the cities (real StreetLearn areas take any name)
-        elif family == "ant":
+        elif family in ("ant", "antgoto"):
             from ..envs.ant_maze import maze_name
 
             maze_name(arg)  # raises with the seven mazes
@@ -127,7 +139,13 @@ class TrainConfig(YamlConfig):
         extra = sorted(set(self.env_kwargs) - _env_arguments(family))
         if extra:
             raise ValueError(f"unknown env_kwargs {extra} for {family} envs; known: {sorted(_env_arguments(family))}.")
-        self.ppo_config().validate()
+        ppo = self.ppo_config()
+        ppo.validate()
+        if self.encoder == "none" and not ppo.extra_keys:
+            raise ValueError(f"encoder=none trains heads on ppo.extra_keys alone, and {self.env} sets none: "
+                             "name the observations to act on (e.g. ppo.extra_keys=[observation]).")
+        if family == "antgoto" and self.encoder != "none":
+            raise ValueError(f"{self.env} observes states, not pixels: train it with encoder=none.")
 
     def env_family(self) -> tuple[str, str]:
         family, _, arg = self.env.partition(":")
@@ -151,9 +169,16 @@ def _env_arguments(family: str) -> set[str]:
         from ..envs.ant_maze import AntMaze, AntMazeEnv
 
         classes = [AntMazeEnv, AntMaze]
+    elif family == "antgoto":
+        from ..envs.ant_goto import AntGoToEnv
+        from ..envs.ant_maze import AntMaze
+
+        classes = [AntGoToEnv, AntMaze]
     else:
         classes = [{"atari": AtariShooterEnv, "nav": StreetNavEnv, "toy": ToyClimbEnv}[family]]
     skip = {"self", "game", "city", "task", "maze", "num_envs", "views", "device", "kwargs", "share"}
+    if family == "antgoto":  # a state task with its own targets
+        skip |= {"render", "start_goal", "goal_radius", "goal_jitter"}
     return {p for cls in classes for p in inspect.signature(cls.__init__).parameters if p not in skip}
 
 
@@ -177,17 +202,22 @@ def _env_factory(config: TrainConfig, encoder) -> tuple[Any, dict[str, Any]]:
         from ..envs.ant_maze import AntMazeEnv, maze_name
 
         return functools.partial(AntMazeEnv, maze_name(arg), **kwargs), kwargs
+    if family == "antgoto":
+        from ..envs.ant_goto import AntGoToEnv
+        from ..envs.ant_maze import maze_name
+
+        return functools.partial(AntGoToEnv, maze_name(arg), **kwargs), kwargs
     if encoder is not None:  # toy frames are drawn at any size: match the checkpoint's
         kwargs.setdefault("size", encoder.image_size)
     return functools.partial(serial_envs, functools.partial(ToyClimbEnv, int(arg), **kwargs)), kwargs
 
 
 def _build(config: TrainConfig) -> tuple[PPO, dict[str, Any]]:
-    pretrained = config.encoder not in ("random", "e2e")
+    pretrained = config.encoder not in ("random", "e2e", "none")
     encoder = load_encoder(config.encoder) if pretrained else None
     make_env, env_kwargs = _env_factory(config, encoder)
     ppo_config = config.ppo_config()
-    if encoder is None:
+    if encoder is None and config.encoder != "none":
         probe = make_env(1)
         c, h, w = probe.observation_spec[PIXELS].shape[-3:]
         probe.close(raise_if_closed=False)
@@ -298,8 +328,9 @@ def run_training(config: TrainConfig, *, resume: bool = False) -> dict[str, Any]
     return metrics
 
 
-def load_trained(run_dir: str | Path) -> tuple[PPO, TrainConfig]:
-    """The learner of a ``vep train`` run at its newest checkpoint, and the run's config."""
+def load_trained(run_dir: str | Path, *, frames: int | None = None) -> tuple[PPO, TrainConfig]:
+    """The learner of a ``vep train`` run at its checkpoint of ``frames`` frames (None: the
+    newest), and the run's config."""
     run_dir = Path(run_dir)
     if not (run_dir / "config.json").exists():
         raise FileNotFoundError(f"{run_dir} is not a vep train run: it has no config.json.")
@@ -307,6 +338,11 @@ def load_trained(run_dir: str | Path) -> tuple[PPO, TrainConfig]:
     found = complete_checkpoints(run_dir)
     if not found:
         raise FileNotFoundError(f"{run_dir} holds no complete checkpoint: train it with checkpoint_every or to its end.")
+    if frames is not None:
+        kept = {int((p / COMPLETE).read_text()): p for p in found}
+        if int(frames) not in kept:
+            raise FileNotFoundError(f"{run_dir} has no checkpoint at {frames} frames; it keeps {sorted(kept)}.")
+        found = [kept[int(frames)]]
     ppo, _ = _build(config)
     ppo.load_state_dict(load_state(found[-1] / "state.pt")["ppo"])
     return ppo, config

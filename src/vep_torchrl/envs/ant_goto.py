@@ -1,0 +1,232 @@
+"""The ant's second behaviour family: a state-based PPO "go to target" policy, and the maze
+demonstrator that follows the shortest path's waypoints with it (REFERENCE.md section 5).
+
+The task (:class:`AntGoToEnv`). The ant stands in a maze (empty7x7 by default: an open
+12.5 m floor) and is given targets one after another: each a point 1-3 m away in a random
+direction that keeps ``clearance`` from the walls. The reward is the per-step decrease of the
+straight-line distance to the target, plus ``reach_bonus`` when the torso comes within
+``reach_radius`` of it, upon which the next target is drawn. An episode ends when the ant
+turns over (its up axis below the horizon) or after ``max_steps``. Physics runs at
+``physics_dt`` 5 ms (the maze's control timing, 25 ms x 2 repeats, is kept), five times
+fewer physics steps than the 1 ms maze, which is what makes a CPU-sized PPO run affordable.
+
+The observation (:func:`goto_observation`, float32 ``[GOTO_OBS_SIZE]``) is invariant to where
+the ant is and which way it faces: the torso height, its up axis and linear velocity in the
+heading frame (x forward, y left), its angular velocity (body frame), the joint angles and
+velocities, and the target in the heading frame, clipped to :data:`TARGET_HORIZON` metres so
+that a far waypoint reads as a near one in the same direction. Velocities are scaled to
+order 1.
+
+The follower (:class:`FollowerDemonstrator`). :class:`~vep_torchrl.envs.ant_demonstrator.PathSteering`
+picks the waypoint (the farthest clear point along the BFS path, or the goal) and the policy
+(:class:`GoToPolicy`, a ``vep train env=antgoto:<maze> encoder=none`` run, at any of its
+checkpoints: early ones are the "medium" policies) walks to it. The detour and noise dials
+are the trot's.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase, ExplorationType
+from torchrl.envs.utils import set_exploration_type
+
+from .ant_demonstrator import PathSteering
+from .ant_maze import NUM_ACTIONS, AntMaze, _fold_seed, cell_to_world, wall_clearance
+
+__all__ = ["GOTO_OBS_SIZE", "TARGET_HORIZON", "AntGoToEnv", "FollowerDemonstrator", "GoToPolicy", "goto_observation"]
+
+#: metres beyond which the target is seen at this distance, in its direction
+TARGET_HORIZON = 3.0
+GOTO_OBS_SIZE = 28
+# scales that bring the velocities to order 1 (typical trot/PPO magnitudes measured here)
+_ANGULAR_SCALE, _JOINT_VEL_SCALE = 0.25, 0.1
+
+
+def goto_observation(ant: AntMaze, target) -> np.ndarray:
+    """float32 ``[GOTO_OBS_SIZE]``: the ant's state and ``target`` (world xy) in its heading frame.
+
+    Layout: torso height (1), up axis in the heading frame (3), torso linear velocity in the
+    heading frame (3), angular velocity in the body frame (3), joint angles (8), joint
+    velocities (8), target vector in the heading frame clipped to :data:`TARGET_HORIZON` (2)."""
+    d = ant.data
+    xmat = d.xmat[ant._torso]
+    yaw = float(np.arctan2(xmat[3], xmat[0]))
+    c, s = np.cos(yaw), np.sin(yaw)
+
+    def heading_frame(x: float, y: float) -> tuple[float, float]:
+        return c * x + s * y, -s * x + c * y
+
+    up = (*heading_frame(xmat[2], xmat[5]), xmat[8])  # the torso's z axis: column 2 of its rotation
+    vel = (*heading_frame(d.qvel[0], d.qvel[1]), d.qvel[2])  # the free joint's linear velocity is in world axes
+    vec = np.asarray(target, dtype=np.float64) - d.xpos[ant._torso, :2]
+    dist = float(np.hypot(*vec))
+    if dist > TARGET_HORIZON:
+        vec = vec * (TARGET_HORIZON / dist)
+    out = np.concatenate([
+        [d.qpos[2]], up, vel, _ANGULAR_SCALE * d.qvel[3:6], d.qpos[7:15], _JOINT_VEL_SCALE * d.qvel[6:14], heading_frame(*vec),
+    ])
+    return out.astype(np.float32)
+
+
+def _upright(ant: AntMaze) -> float:
+    """The z component of the torso's up axis: 1 upright, < 0 turned over."""
+    return float(ant.data.xmat[ant._torso][8])
+
+
+class AntGoToEnv(EnvBase):
+    """``num_envs`` go-to-target episodes (see the module doc) in this process, batched.
+
+    Observations: ``"observation"`` (float32 ``[N, GOTO_OBS_SIZE]``, :func:`goto_observation`),
+    ``"targets_reached"`` (float32 ``[N, 1]``, this episode's count) and ``"episode_return"``.
+    Actions: float ``[N, 8]`` in [-1, 1]. ``target_distance``: the ``(low, high)`` metres of a
+    new target from the torso; ``kwargs`` reach :class:`AntMaze` (``style`` and the like; it is
+    built without rendering, with random starts).
+    """
+
+    def __init__(self, maze: str = "empty7x7", num_envs: int = 1, *, physics_dt: float = 0.005, max_steps: int = 500,
+                 target_distance: tuple[float, float] = (1.0, 3.0), reach_radius: float = 0.5, reach_bonus: float = 1.0,
+                 clearance: float = 0.6, seed: int = 0, device=None, **kwargs):
+        if num_envs < 1 or int(max_steps) < 1:
+            raise ValueError(f"num_envs and max_steps must be >= 1, got {num_envs}, {max_steps}.")
+        low, high = (float(v) for v in target_distance)
+        if not 0 < low <= high:
+            raise ValueError(f"target_distance is (low, high) metres with 0 < low <= high; got {target_distance}.")
+        if not reach_radius > 0 or clearance < 0:
+            raise ValueError(f"reach_radius must be > 0 and clearance >= 0; got {reach_radius}, {clearance}.")
+        common = dict(render=False, start_goal="random", physics_dt=physics_dt, max_steps=2**62, seed=seed, **kwargs)
+        first = AntMaze(maze, **common)
+        self.ants = [first] + [AntMaze(maze, share=first, **common) for _ in range(num_envs - 1)]
+        super().__init__(device=device, batch_size=torch.Size([num_envs]))
+        self.num_envs, self.max_steps = int(num_envs), int(max_steps)
+        self.target_distance, self.reach_radius, self.reach_bonus, self.clearance = (low, high), float(reach_radius), float(reach_bonus), float(clearance)
+        walls = first.walls
+        centres = cell_to_world(first.cells, walls.shape)
+        self._fallback = centres[wall_clearance(centres, walls) >= self.clearance]
+        if len(self._fallback) == 0:
+            raise ValueError(f"no cell centre of {first.maze} keeps clearance {clearance} from the walls.")
+        self._rngs = [np.random.default_rng([0, i]) for i in range(self.num_envs)]
+        self._targets = np.zeros((self.num_envs, 2))
+        self._dist = np.zeros(self.num_envs)
+        self._reached = np.zeros(self.num_envs, dtype=np.float32)
+        self._returns = np.zeros(self.num_envs, dtype=np.float32)
+        n, dev = self.num_envs, device
+        column = Unbounded(shape=(n, 1), dtype=torch.float32, device=dev)
+        self.observation_spec = Composite(
+            observation=Unbounded(shape=(n, GOTO_OBS_SIZE), dtype=torch.float32, device=dev),
+            targets_reached=column.clone(), episode_return=column.clone(), shape=(n,), device=dev,
+        )
+        self.action_spec = Bounded(torch.as_tensor(first.action_low, dtype=torch.float32).expand(n, NUM_ACTIONS),
+                                   torch.as_tensor(first.action_high, dtype=torch.float32).expand(n, NUM_ACTIONS),
+                                   shape=(n, NUM_ACTIONS), dtype=torch.float32, device=dev)
+        self.reward_spec = column.clone()
+        flag = Categorical(2, shape=(n, 1), dtype=torch.bool, device=dev)
+        self.done_spec = Composite(done=flag.clone(), terminated=flag.clone(), truncated=flag.clone(), shape=(n,), device=dev)
+
+    def draw_target(self, i: int) -> np.ndarray:
+        """A new target for env ``i``: ``target_distance`` metres away in a random direction,
+        ``clearance`` from the walls (after 64 misses, a random cell centre that is)."""
+        rng, pos = self._rngs[i], self.ants[i].position()
+        low, high = self.target_distance
+        for _ in range(64):
+            r, a = rng.uniform(low, high), rng.uniform(-np.pi, np.pi)
+            point = pos + r * np.array([np.cos(a), np.sin(a)])
+            if wall_clearance(point, self.ants[i].walls)[0] >= self.clearance:
+                return point
+        return self._fallback[rng.integers(len(self._fallback))].copy()
+
+    def _set_target(self, i: int) -> None:
+        self._targets[i] = self.draw_target(i)
+        self._dist[i] = float(np.hypot(*(self._targets[i] - self.ants[i].position())))
+
+    def _observe(self) -> dict[str, torch.Tensor]:
+        n = self.num_envs
+        return {
+            "observation": torch.from_numpy(np.stack([goto_observation(a, t) for a, t in zip(self.ants, self._targets, strict=True)])),
+            "targets_reached": torch.from_numpy(self._reached.copy()).reshape(n, 1),
+            "episode_return": torch.from_numpy(self._returns.copy()).reshape(n, 1),
+        }
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        mask = None if tensordict is None else tensordict.get("_reset", None)
+        mask = np.ones(self.num_envs, dtype=bool) if mask is None else mask.reshape(self.num_envs).cpu().numpy()
+        for i in np.flatnonzero(mask):
+            self.ants[i].reset(self._rngs[i])
+            self._set_target(i)
+            self._reached[i] = self._returns[i] = 0.0
+        done = torch.zeros(self.num_envs, 1, dtype=torch.bool)
+        out = {**self._observe(), "done": done, "terminated": done.clone(), "truncated": done.clone()}
+        return TensorDict(out, batch_size=self.batch_size).to(self.device)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        actions = tensordict.get("action").reshape(self.num_envs, NUM_ACTIONS).cpu().numpy()
+        n = self.num_envs
+        reward, term, trunc = np.zeros(n, dtype=np.float32), np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
+        for i, (ant, action) in enumerate(zip(self.ants, actions, strict=True)):
+            ant.step(action)  # the maze's own goal and reward are not this task's
+            dist = float(np.hypot(*(self._targets[i] - ant.position())))
+            reward[i] = self._dist[i] - dist
+            self._dist[i] = dist
+            if dist < self.reach_radius:
+                reward[i] += self.reach_bonus
+                self._reached[i] += 1
+                self._set_target(i)
+            term[i] = _upright(ant) < 0.0
+            trunc[i] = ant.steps >= self.max_steps and not term[i]
+        self._returns += reward
+        done = torch.from_numpy(term | trunc).reshape(n, 1)
+        out = {**self._observe(), "reward": torch.from_numpy(reward).reshape(n, 1), "done": done,
+               "terminated": torch.from_numpy(term).reshape(n, 1), "truncated": torch.from_numpy(trunc).reshape(n, 1)}
+        return TensorDict(out, batch_size=self.batch_size).to(self.device)
+
+    def _set_seed(self, seed: int | None) -> None:
+        base = 0 if seed is None else _fold_seed(seed)
+        self._rngs = [np.random.default_rng([base, i]) for i in range(self.num_envs)]
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        for a in reversed(getattr(self, "ants", [])):
+            a.close()
+        super().close(raise_if_closed=raise_if_closed)
+
+
+class GoToPolicy:
+    """A trained go-to-target policy (a ``vep train env=antgoto:<maze> encoder=none`` run):
+    :func:`goto_observation` -> float32 ``[8]`` action, the mode of its action distribution.
+
+    ``checkpoint``: the frame count of the checkpoint to act with (the run keeps
+    ``keep_checkpoints`` of them); None: the newest.
+    """
+
+    def __init__(self, run_dir: str | Path, checkpoint: int | None = None):
+        from ..rl.train import load_trained
+
+        ppo, config = load_trained(run_dir, frames=checkpoint)
+        if ppo.encoder is not None or list(ppo.config.extra_keys) != ["observation"]:
+            raise ValueError(f"{run_dir} is not a go-to-target run (env=antgoto:<maze> encoder=none); it trained {config.env} "
+                             f"with encoder {config.encoder!r}.")
+        self.run_dir, self.frames, self.actor = Path(run_dir), ppo.frames, ppo.actor
+
+    @torch.no_grad()
+    def __call__(self, observation: np.ndarray) -> np.ndarray:
+        td = TensorDict({"observation": torch.as_tensor(observation, dtype=torch.float32)[None]}, batch_size=[1])
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            return self.actor(td)["action"][0].numpy()
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({str(self.run_dir)!r}, checkpoint={self.frames})"
+
+
+class FollowerDemonstrator(PathSteering):
+    """A :class:`GoToPolicy` walking to :class:`PathSteering`'s waypoints (see the module doc)."""
+
+    def __init__(self, env: AntMaze, policy: GoToPolicy, rng: np.random.Generator, *, detour: float = 0.0, noise: float = 0.0,
+                 clearance: float = 0.7):
+        super().__init__(env, rng, detour=detour, noise=noise, clearance=clearance)
+        self.policy = policy
+
+    def _drive(self, direction: float, target: np.ndarray) -> np.ndarray:
+        return np.asarray(self.policy(goto_observation(self.env, target)), dtype=np.float64)
