@@ -39,9 +39,9 @@ def plot(results: dict, path: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(5.5, 3.4))
     frames = [int(f) for f in results["follower"]]
-    for k, maze in enumerate(results["mazes"]):
+    for maze in results["mazes"]:
         line, = ax.plot(frames, [results["follower"][str(f)][maze]["success"] for f in frames], "o-", label=f"follower, {maze}")
-        ax.axhline(results["trot"][maze]["success"], color=line.get_color(), ls=":", label=f"trot, {maze}" if k == 0 else None)
+        ax.axhline(results["trot"][maze]["success"], color=line.get_color(), ls=":", label=f"trot, {maze}")
     ax.set_xlabel("PPO frames of the checkpoint (5 ms physics)")
     ax.set_ylabel(f"success over {results['episodes']} episodes")
     ax.set_ylim(-0.03, 1.03)
@@ -58,12 +58,17 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=30)
     parser.add_argument("--max-steps", type=int, default=1200)
     parser.add_argument("--seed", type=int, default=0, help="placements and dials (the same for every policy)")
+    parser.add_argument("--checkpoints", type=int, nargs="*", default=None, help="frame counts to measure (default: every kept one)")
     parser.add_argument("--out", default=None, help="default: the run directory")
     args = parser.parse_args()
 
     frames = [int((p / COMPLETE).read_text()) for p in complete_checkpoints(args.run)]
     if not frames:
         raise SystemExit(f"{args.run} holds no complete checkpoint.")
+    missing = sorted(set(args.checkpoints or []) - set(frames))
+    if missing:
+        raise SystemExit(f"{args.run} keeps no checkpoint at {missing} frames; it keeps {frames}.")
+    frames = sorted(args.checkpoints) if args.checkpoints else frames
     common = dict(episodes=args.episodes, seed=args.seed, max_steps=args.max_steps)
     results = {"run": str(args.run), "mazes": args.mazes, "episodes": args.episodes, "max_steps": args.max_steps,
                "seed": args.seed, "trot": {}, "follower": {}, "versions": package_versions()}

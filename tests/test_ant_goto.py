@@ -128,6 +128,10 @@ def test_train_a_go_to_policy_and_follow_waypoints_with_its_checkpoints(tmp_path
     assert main(["collect", str(tmp_path / "e"), "--benchmark", "ant", "--policy", f"{{kind: follower, run: {run}, checkpoint: 7}}"]) == 2
     assert "no checkpoint at 7 frames" in capsys.readouterr().err and not (tmp_path / "e").exists()
 
+    from vep_torchrl.rl import PPO, PPOConfig
+
+    with pytest.raises(ValueError, match=r"without an encoder the heads read only ppo\.extra_keys"):
+        PPO(AntGoToEnv, None, PPOConfig())
     with pytest.raises(ValueError, match="train it with encoder=none"):
         TrainConfig(env="antgoto:empty7x7", encoder="random").validate()
     with pytest.raises(ValueError, match=r"encoder=none trains heads on ppo\.extra_keys alone"):

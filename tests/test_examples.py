@@ -41,3 +41,25 @@ def test_navigation_data_quality_study_runs_and_plots(tmp_path):
     meta = json.loads((tmp_path / "length_lt_400" / "data" / "metadata.json").read_text())
     assert meta["extra"]["policy"] == {"kind": "route", "waypoints": 2, "length": [1, 399], "min_return": 12}
     assert not (tmp_path / "length_lt_400" / "eval_data").exists()  # the base config's diagnostics: {}
+
+
+def test_follower_checkpoint_study_measures_every_kept_checkpoint(tmp_path):
+    import json
+
+    from vep_torchrl.cli import main
+
+    run = tmp_path / "goto"
+    assert main(["train", "env=antgoto:empty7x7", "encoder=none", f"run_dir={run}", "checkpoint_every=128", "keep_checkpoints=3",
+                 "ppo={num_envs: 2, frames_per_batch: 128, minibatch: 64, total_frames: 256, epochs: 1, collector_workers: 0}",
+                 "eval_episodes=1", "eval_max_steps=10"]) == 0
+    out = _run("ant_follower_checkpoints.py", str(run), "--mazes", "empty7x7", "--episodes", "2", "--max-steps", "15",
+               "--out", str(tmp_path / "study"))
+    assert "follower @ 128" in out and "follower @ 256" in out and "trot" in out
+    study = json.loads((tmp_path / "study" / "follower_checkpoints.json").read_text())
+    assert set(study["follower"]) == {"128", "256"}
+    assert all(study["follower"][f]["empty7x7"]["episodes"] == 2 for f in study["follower"])
+    assert 0.0 <= study["trot"]["empty7x7"]["success"] <= 1.0
+    assert (tmp_path / "study" / "follower_checkpoints.png").read_bytes()[:4] == b"\x89PNG"
+    _run("ant_follower_checkpoints.py", str(run), "--mazes", "empty7x7", "--episodes", "1", "--max-steps", "5", "--checkpoints", "256",
+         "--out", str(tmp_path / "one"))
+    assert set(json.loads((tmp_path / "one" / "follower_checkpoints.json").read_text())["follower"]) == {"256"}

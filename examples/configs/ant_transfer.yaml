@@ -5,6 +5,11 @@
 # examples/configs/ant_unseen_style.yaml. The v_thresh ablation (0.03, 0.07, 0.15):
 #   for v in 0.03 0.07 0.15; do vep experiment --config examples/configs/ant_transfer.yaml \
 #       methods=[vep] pretrain.sampler.v_thresh=$v run_dir=runs/ant_vthresh_$v; done
+# Demonstrations of the second behaviour family, the PPO waypoint follower (docs/ant_maze.md;
+# train it with `vep train env=antgoto:empty7x7 encoder=none checkpoint_every=100000
+# keep_checkpoints=12 run_dir=runs/ant_goto`), at a "medium" checkpoint:
+#   vep experiment --config examples/configs/ant_transfer.yaml run_dir=runs/ant_follower_data \
+#       "collect.policy={kind: follower, run: runs/ant_goto, checkpoint: 405504}"
 benchmark: ant
 run_dir: runs/ant_transfer
 scale: paper
