@@ -83,11 +83,11 @@ def main() -> None:
                 results["follower"][str(f)][maze] = success_rate(maze, follower=policy, **common)
                 bar.update()
 
-    print(f"success (mean steps of the successful episodes) over {args.episodes} episodes")
-    print(f"{'policy':<18}" + "".join(f"{m:>20}" for m in args.mazes))
+    print(f"success (mean steps of the successful episodes) [share of moving steps facing the way it walks] over {args.episodes} episodes")
+    print(f"{'policy':<18}" + "".join(f"{m:>27}" for m in args.mazes))
     rows = [("trot", results["trot"])] + [(f"follower @ {f}", results["follower"][str(f)]) for f in frames]
     for name, row in rows:
-        print(f"{name:<18}" + "".join(f"{row[m]['success']:>12.2f} ({row[m]['mean_steps']:>5.0f})" for m in args.mazes))
+        print(f"{name:<18}" + "".join(f"{row[m]['success']:>12.2f} ({row[m]['mean_steps']:>5.0f}) [{row[m]['facing']:.2f}]" for m in args.mazes))
     out = Path(args.out or args.run)
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "follower_checkpoints.json", json.loads(json.dumps(results)))

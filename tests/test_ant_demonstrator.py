@@ -72,6 +72,9 @@ def test_demonstrator_reaches_random_goals(maze, clean_empty):
     assert r["episodes"] == 10
     assert r["success"] >= 0.9, r
     assert 20 < r["mean_steps"] < 600, r
+    # the trot never turns on purpose: its heading is unrelated to where it walks, so about a
+    # quarter of its moving steps (chance for a 90-degree cone) face the way it goes
+    assert 0.1 < r["facing"] < 0.45, r
 
 
 def test_dials_lower_success(clean_empty):

@@ -401,18 +401,20 @@ def _ant_policy(policy: dict[str, Any]) -> tuple[str, dict[str, Any]]:
     return kind, spec
 
 
-def _ant_demonstrator(kind: str, spec: dict[str, Any], env, rng: np.random.Generator):
-    """The demonstrator of an ant-maze policy spec in ``env`` (None: uniform random actions)."""
+def _ant_demonstrators(kind: str, spec: dict[str, Any], envs: list, rng: np.random.Generator) -> list:
+    """The demonstrator of an ant-maze policy spec in each of ``envs`` (None: uniform random
+    actions); a follower's policy is loaded once for all of them."""
     if kind == "trot":
         from .envs.ant_demonstrator import TrotDemonstrator
 
-        return TrotDemonstrator(env, rng, **spec)
+        return [TrotDemonstrator(env, rng, **spec) for env in envs]
     if kind == "follower":
         from .envs.ant_goto import FollowerDemonstrator, GoToPolicy
 
         policy = GoToPolicy(spec["run"], spec.get("checkpoint"))
-        return FollowerDemonstrator(env, policy, rng, detour=spec.get("detour", 0.0), noise=spec.get("noise", 0.0))
-    return None
+        dials = {k: spec[k] for k in ("detour", "noise") if k in spec}
+        return [FollowerDemonstrator(env, policy, rng, **dials) for env in envs]
+    return [None] * len(envs)
 
 
 def _maze_episodes(task: str, policy: dict[str, Any], env_kwargs: dict[str, Any], seed: Sequence[int]) -> Iterator[tuple[torch.Tensor, torch.Tensor, bool]]:
@@ -426,7 +428,7 @@ def _maze_episodes(task: str, policy: dict[str, Any], env_kwargs: dict[str, Any]
     styles = env_kwargs.get("style", 2)
     styles = list(styles) if isinstance(styles, (list, tuple)) else [styles]
     envs = [AntMaze(task, **{"start_goal": "random", "seed": int(rng.integers(2**31)), **env_kwargs, "style": s}) for s in styles]
-    demos = [_ant_demonstrator(kind, spec, e, rng) for e in envs]
+    demos = _ant_demonstrators(kind, spec, envs, rng)
     try:
         while True:
             pick = int(rng.integers(len(envs)))

@@ -288,7 +288,9 @@ def success_rate(maze: str, episodes: int, *, seed: int = 0, detour: float = 0.0
     ``follower``, the :class:`~vep_torchrl.envs.ant_goto.FollowerDemonstrator`) for ``episodes``
     episodes of ``maze`` with random start and goal cells (``start_goal="random"``, no
     rendering). Returns ``{"success": fraction reached, "mean_steps": mean length of the
-    successful episodes (nan if none), "episodes": n}``."""
+    successful episodes (nan if none), "episodes": n, "facing": the share of moving steps
+    (torso faster than 0.2 m/s) that travel within 45 degrees of the heading, i.e. where the
+    egocentric camera looks}``."""
     if int(episodes) < 1:
         raise ValueError(f"episodes must be >= 1; got {episodes}.")
     env = AntMaze(maze, render=False, start_goal="random", seed=seed, max_steps=max_steps)
@@ -299,16 +301,20 @@ def success_rate(maze: str, episodes: int, *, seed: int = 0, detour: float = 0.0
         from .ant_goto import FollowerDemonstrator
 
         demo = FollowerDemonstrator(env, follower, rng, detour=detour, noise=noise)
-    lengths = []
+    lengths, facing = [], []
     for _ in range(int(episodes)):
         env.reset(place_rng)
         demo.begin()
+        before = env.position()
         while True:
             _, terminated, truncated = env.step(demo.act())
+            moved, before = env.position() - before, env.position()
+            if np.hypot(*moved) > 0.2 * demo.agent_dt:
+                facing.append(np.cos(np.arctan2(moved[1], moved[0]) - env.heading()) > np.cos(np.pi / 4))
             if terminated or truncated:
                 break
         if env.goal_reached:
             lengths.append(env.steps)
     env.close()
     return {"success": len(lengths) / int(episodes), "mean_steps": float(np.mean(lengths)) if lengths else float("nan"),
-            "episodes": int(episodes)}
+            "episodes": int(episodes), "facing": float(np.mean(facing)) if facing else float("nan")}
