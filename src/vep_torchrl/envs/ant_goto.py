@@ -31,12 +31,12 @@ from pathlib import Path
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Bounded, Categorical, Composite, Unbounded
-from torchrl.envs import EnvBase, ExplorationType
+from torchrl.data import Composite, Unbounded
+from torchrl.envs import ExplorationType
 from torchrl.envs.utils import set_exploration_type
 
 from .ant_demonstrator import PathSteering
-from .ant_maze import NUM_ACTIONS, AntMaze, _fold_seed, cell_to_world, wall_clearance
+from .ant_maze import AntBatchEnv, AntMaze, cell_to_world, wall_clearance
 
 __all__ = ["GOTO_OBS_SIZE", "TARGET_HORIZON", "AntGoToEnv", "FollowerDemonstrator", "GoToPolicy", "goto_observation"]
 
@@ -78,7 +78,7 @@ def _upright(ant: AntMaze) -> float:
     return float(ant.data.xmat[ant._torso][8])
 
 
-class AntGoToEnv(EnvBase):
+class AntGoToEnv(AntBatchEnv):
     """``num_envs`` go-to-target episodes (see the module doc) in this process, batched.
 
     Observations: ``"observation"`` (float32 ``[N, GOTO_OBS_SIZE]``, :func:`goto_observation`),
@@ -91,41 +91,32 @@ class AntGoToEnv(EnvBase):
     def __init__(self, maze: str = "empty7x7", num_envs: int = 1, *, physics_dt: float = 0.005, max_steps: int = 500,
                  target_distance: tuple[float, float] = (1.0, 3.0), reach_radius: float = 0.5, reach_bonus: float = 1.0,
                  clearance: float = 0.6, seed: int = 0, device=None, **kwargs):
-        if num_envs < 1 or int(max_steps) < 1:
-            raise ValueError(f"num_envs and max_steps must be >= 1, got {num_envs}, {max_steps}.")
+        if int(max_steps) < 1:
+            raise ValueError(f"max_steps must be >= 1, got {max_steps}.")
         low, high = (float(v) for v in target_distance)
         if not 0 < low <= high:
             raise ValueError(f"target_distance is (low, high) metres with 0 < low <= high; got {target_distance}.")
         if not reach_radius > 0 or clearance < 0:
             raise ValueError(f"reach_radius must be > 0 and clearance >= 0; got {reach_radius}, {clearance}.")
-        common = dict(render=False, start_goal="random", physics_dt=physics_dt, max_steps=2**62, seed=seed, **kwargs)
-        first = AntMaze(maze, **common)
-        self.ants = [first] + [AntMaze(maze, share=first, **common) for _ in range(num_envs - 1)]
-        super().__init__(device=device, batch_size=torch.Size([num_envs]))
-        self.num_envs, self.max_steps = int(num_envs), int(max_steps)
+        # the maze's own goal, reward and step limit are not this task's
+        super().__init__(maze, num_envs, device=device, render=False, start_goal="random", physics_dt=physics_dt,
+                         max_steps=2**62, seed=seed, **kwargs)
+        self.max_steps = int(max_steps)
         self.target_distance, self.reach_radius, self.reach_bonus, self.clearance = (low, high), float(reach_radius), float(reach_bonus), float(clearance)
-        walls = first.walls
-        centres = cell_to_world(first.cells, walls.shape)
-        self._fallback = centres[wall_clearance(centres, walls) >= self.clearance]
+        first = self.ants[0]
+        centres = cell_to_world(first.cells, first.walls.shape)
+        self._fallback = centres[wall_clearance(centres, first.walls) >= self.clearance]
         if len(self._fallback) == 0:
             raise ValueError(f"no cell centre of {first.maze} keeps clearance {clearance} from the walls.")
-        self._rngs = [np.random.default_rng([0, i]) for i in range(self.num_envs)]
         self._targets = np.zeros((self.num_envs, 2))
         self._dist = np.zeros(self.num_envs)
         self._reached = np.zeros(self.num_envs, dtype=np.float32)
-        self._returns = np.zeros(self.num_envs, dtype=np.float32)
-        n, dev = self.num_envs, device
+        n, dev = self.num_envs, self.device
         column = Unbounded(shape=(n, 1), dtype=torch.float32, device=dev)
         self.observation_spec = Composite(
             observation=Unbounded(shape=(n, GOTO_OBS_SIZE), dtype=torch.float32, device=dev),
             targets_reached=column.clone(), episode_return=column.clone(), shape=(n,), device=dev,
         )
-        self.action_spec = Bounded(torch.as_tensor(first.action_low, dtype=torch.float32).expand(n, NUM_ACTIONS),
-                                   torch.as_tensor(first.action_high, dtype=torch.float32).expand(n, NUM_ACTIONS),
-                                   shape=(n, NUM_ACTIONS), dtype=torch.float32, device=dev)
-        self.reward_spec = column.clone()
-        flag = Categorical(2, shape=(n, 1), dtype=torch.bool, device=dev)
-        self.done_spec = Composite(done=flag.clone(), terminated=flag.clone(), truncated=flag.clone(), shape=(n,), device=dev)
 
     def draw_target(self, i: int) -> np.ndarray:
         """A new target for env ``i``: ``target_distance`` metres away in a random direction,
@@ -152,22 +143,17 @@ class AntGoToEnv(EnvBase):
         }
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        mask = None if tensordict is None else tensordict.get("_reset", None)
-        mask = np.ones(self.num_envs, dtype=bool) if mask is None else mask.reshape(self.num_envs).cpu().numpy()
-        for i in np.flatnonzero(mask):
+        for i in self._to_reset(tensordict):
             self.ants[i].reset(self._rngs[i])
             self._set_target(i)
             self._reached[i] = self._returns[i] = 0.0
-        done = torch.zeros(self.num_envs, 1, dtype=torch.bool)
-        out = {**self._observe(), "done": done, "terminated": done.clone(), "truncated": done.clone()}
-        return TensorDict(out, batch_size=self.batch_size).to(self.device)
+        return self._out(self._observe())
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        actions = tensordict.get("action").reshape(self.num_envs, NUM_ACTIONS).cpu().numpy()
         n = self.num_envs
         reward, term, trunc = np.zeros(n, dtype=np.float32), np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
-        for i, (ant, action) in enumerate(zip(self.ants, actions, strict=True)):
-            ant.step(action)  # the maze's own goal and reward are not this task's
+        for i, (ant, action) in enumerate(zip(self.ants, self._actions(tensordict), strict=True)):
+            ant.step(action)
             dist = float(np.hypot(*(self._targets[i] - ant.position())))
             reward[i] = self._dist[i] - dist
             self._dist[i] = dist
@@ -178,19 +164,7 @@ class AntGoToEnv(EnvBase):
             term[i] = _upright(ant) < 0.0
             trunc[i] = ant.steps >= self.max_steps and not term[i]
         self._returns += reward
-        done = torch.from_numpy(term | trunc).reshape(n, 1)
-        out = {**self._observe(), "reward": torch.from_numpy(reward).reshape(n, 1), "done": done,
-               "terminated": torch.from_numpy(term).reshape(n, 1), "truncated": torch.from_numpy(trunc).reshape(n, 1)}
-        return TensorDict(out, batch_size=self.batch_size).to(self.device)
-
-    def _set_seed(self, seed: int | None) -> None:
-        base = 0 if seed is None else _fold_seed(seed)
-        self._rngs = [np.random.default_rng([base, i]) for i in range(self.num_envs)]
-
-    def close(self, *, raise_if_closed: bool = True) -> None:
-        for a in reversed(getattr(self, "ants", [])):
-            a.close()
-        super().close(raise_if_closed=raise_if_closed)
+        return self._out(self._observe(), reward, term, trunc)
 
 
 class GoToPolicy:

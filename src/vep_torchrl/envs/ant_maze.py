@@ -68,8 +68,8 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 __all__ = [
-    "CAMERAS", "GYM_IDS", "MAZES", "STATE_LAYOUT", "STATE_SIZE", "STYLES", "TEST_STYLES", "TRAIN_STYLES", "AntMaze",
-    "AntMazeEnv", "AntMazeGymEnv", "AntMazeTask", "CameraRig", "GeodesicMap", "Placement", "build_task", "cell_to_world",
+    "CAMERAS", "GYM_IDS", "MAZES", "STATE_LAYOUT", "STATE_SIZE", "STYLES", "TEST_STYLES", "TRAIN_STYLES", "AntBatchEnv",
+    "AntMaze", "AntMazeEnv", "AntMazeGymEnv", "AntMazeTask", "CameraRig", "GeodesicMap", "Placement", "build_task", "cell_to_world",
     "free_cells", "grid_geodesic", "maze_walls", "place", "register_gym_envs", "texture_indices", "wall_clearance", "world_to_cell",
 ]
 
@@ -676,7 +676,60 @@ class AntMaze:
 # --------------------------------------------------------------------------- TorchRL
 
 
-class AntMazeEnv(EnvBase):
+class AntBatchEnv(EnvBase):
+    """The TorchRL pieces every batch of :class:`AntMaze` episodes shares: ``num_envs`` ants of
+    one maze in this process (one compiled model and renderer), one seeded generator per env,
+    the 8 bounded torques as actions, done/terminated/truncated flags, partial resets and
+    closing. Subclasses set ``observation_spec`` and define ``_reset`` and ``_step``."""
+
+    def __init__(self, maze: str, num_envs: int, *, device=None, **kwargs):
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}.")
+        first = AntMaze(maze, **kwargs)
+        self.ants = [first] + [AntMaze(maze, share=first, **kwargs) for _ in range(num_envs - 1)]
+        super().__init__(device=device, batch_size=torch.Size([num_envs]))
+        self.num_envs = int(num_envs)
+        self._rngs = [np.random.default_rng([0, i]) for i in range(self.num_envs)]
+        self._returns = np.zeros(self.num_envs, dtype=np.float32)
+        n, dev = self.num_envs, self.device
+        self.action_spec = Bounded(torch.as_tensor(first.action_low, dtype=torch.float32).expand(n, NUM_ACTIONS),
+                                   torch.as_tensor(first.action_high, dtype=torch.float32).expand(n, NUM_ACTIONS),
+                                   shape=(n, NUM_ACTIONS), dtype=torch.float32, device=dev)
+        self.reward_spec = Unbounded(shape=(n, 1), dtype=torch.float32, device=dev)
+        flag = Categorical(2, shape=(n, 1), dtype=torch.bool, device=dev)
+        self.done_spec = Composite(done=flag.clone(), terminated=flag.clone(), truncated=flag.clone(), shape=(n,), device=dev)
+
+    def _to_reset(self, tensordict: TensorDictBase | None) -> np.ndarray:
+        """The indices of the envs a reset applies to (all, or those of its ``"_reset"`` mask)."""
+        mask = None if tensordict is None else tensordict.get("_reset", None)
+        return np.arange(self.num_envs) if mask is None else np.flatnonzero(mask.reshape(self.num_envs).cpu().numpy())
+
+    def _actions(self, tensordict: TensorDictBase) -> np.ndarray:
+        return tensordict.get("action").reshape(self.num_envs, NUM_ACTIONS).cpu().numpy()
+
+    def _out(self, observation: dict[str, torch.Tensor], reward=None, terminated=None, truncated=None) -> TensorDictBase:
+        """The env's output TensorDict: ``observation`` and, after a step, the float reward and
+        the bool flags per env (numpy ``[N]``); after a reset, all flags False."""
+        n = self.num_envs
+        if reward is None:
+            terminated = truncated = np.zeros(n, dtype=bool)
+        term, trunc = torch.from_numpy(terminated).reshape(n, 1), torch.from_numpy(truncated).reshape(n, 1)
+        out = {**observation, "done": term | trunc, "terminated": term, "truncated": trunc}
+        if reward is not None:
+            out["reward"] = torch.from_numpy(np.asarray(reward, dtype=np.float32)).reshape(n, 1)
+        return TensorDict(out, batch_size=self.batch_size).to(self.device)
+
+    def _set_seed(self, seed: int | None) -> None:
+        base = 0 if seed is None else _fold_seed(seed)
+        self._rngs = [np.random.default_rng([base, i]) for i in range(self.num_envs)]
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        for a in reversed(getattr(self, "ants", [])):  # the first owns the shared renderer
+            a.close()
+        super().close(raise_if_closed=raise_if_closed)
+
+
+class AntMazeEnv(AntBatchEnv):
     """``num_envs`` :class:`AntMaze` episodes of one maze in this process, batched
     (``batch_size=[num_envs]``).
 
@@ -690,28 +743,16 @@ class AntMazeEnv(EnvBase):
     """
 
     def __init__(self, maze: str = "empty7x7", num_envs: int = 1, *, render: bool = True, device=None, **kwargs):
-        if num_envs < 1:
-            raise ValueError(f"num_envs must be >= 1, got {num_envs}.")
-        first = AntMaze(maze, render=render, **kwargs)
-        self.ants = [first] + [AntMaze(maze, render=render, share=first, **kwargs) for _ in range(num_envs - 1)]
-        super().__init__(device=device, batch_size=torch.Size([num_envs]))
-        self.num_envs, self.with_pixels = int(num_envs), bool(render)
-        self._rngs = [np.random.default_rng([0, i]) for i in range(self.num_envs)]
-        self._returns = np.zeros(self.num_envs, dtype=np.float32)
+        super().__init__(maze, num_envs, device=device, render=render, **kwargs)
+        self.with_pixels = bool(render)
         n, dev = self.num_envs, self.device
         column = Unbounded(shape=(n, 1), dtype=torch.float32, device=dev)
-        flag = Categorical(2, shape=(n, 1), dtype=torch.bool, device=dev)
         obs = dict(state=Unbounded(shape=(n, STATE_SIZE), dtype=torch.float32, device=dev), distance=column.clone(),
-                   episode_return=column.clone(), success=flag.clone())
+                   episode_return=column.clone(), success=Categorical(2, shape=(n, 1), dtype=torch.bool, device=dev))
         if render:
             obs["pixels"] = Bounded(0, 255, shape=(n, 3 * len(CAMERAS), IMAGE_SIZE, IMAGE_SIZE), dtype=torch.uint8,
                                     device=dev)
         self.observation_spec = Composite(**obs, shape=(n,), device=dev)
-        self.action_spec = Bounded(torch.as_tensor(first.action_low, dtype=torch.float32).expand(n, NUM_ACTIONS),
-                                   torch.as_tensor(first.action_high, dtype=torch.float32).expand(n, NUM_ACTIONS),
-                                   shape=(n, NUM_ACTIONS), dtype=torch.float32, device=dev)
-        self.reward_spec = column.clone()
-        self.done_spec = Composite(done=flag.clone(), terminated=flag.clone(), truncated=flag.clone(), shape=(n,), device=dev)
 
     def _observe(self) -> dict[str, torch.Tensor]:
         n = self.num_envs
@@ -726,39 +767,15 @@ class AntMazeEnv(EnvBase):
         return out
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        mask = None if tensordict is None else tensordict.get("_reset", None)
-        mask = np.ones(self.num_envs, dtype=bool) if mask is None else mask.reshape(self.num_envs).cpu().numpy()
-        for i in np.flatnonzero(mask):
+        for i in self._to_reset(tensordict):
             self.ants[i].reset(self._rngs[i])
             self._returns[i] = 0.0
-        done = torch.zeros(self.num_envs, 1, dtype=torch.bool)
-        out = {**self._observe(), "done": done, "terminated": done.clone(), "truncated": done.clone()}
-        return TensorDict(out, batch_size=self.batch_size).to(self.device)
+        return self._out(self._observe())
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        actions = tensordict.get("action").reshape(self.num_envs, NUM_ACTIONS).cpu().numpy()
-        results = np.asarray([a.step(act) for a, act in zip(self.ants, actions, strict=True)], dtype=np.float64)
+        results = np.asarray([a.step(act) for a, act in zip(self.ants, self._actions(tensordict), strict=True)], dtype=np.float64)
         self._returns += results[:, 0].astype(np.float32)
-        n = self.num_envs
-        term = torch.from_numpy(results[:, 1] > 0).reshape(n, 1)
-        trunc = torch.from_numpy(results[:, 2] > 0).reshape(n, 1)
-        out = {
-            **self._observe(),
-            "reward": torch.from_numpy(results[:, :1].astype(np.float32)),
-            "done": term | trunc,
-            "terminated": term,
-            "truncated": trunc,
-        }
-        return TensorDict(out, batch_size=self.batch_size).to(self.device)
-
-    def _set_seed(self, seed: int | None) -> None:
-        base = 0 if seed is None else _fold_seed(seed)
-        self._rngs = [np.random.default_rng([base, i]) for i in range(self.num_envs)]
-
-    def close(self, *, raise_if_closed: bool = True) -> None:
-        for a in reversed(getattr(self, "ants", [])):  # the first owns the shared renderer
-            a.close()
-        super().close(raise_if_closed=raise_if_closed)
+        return self._out(self._observe(), results[:, 0], results[:, 1] > 0, results[:, 2] > 0)
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.ants[0]!r}, num_envs={self.num_envs}, render={self.with_pixels})"
