@@ -7,6 +7,8 @@ truncation (1200 steps):
 - ``composer``: ``composer.Environment`` on :class:`AntMazeTask`, state only (its walker
   observables, no camera): the baseline;
 - ``state``: :class:`AntMaze` without rendering (compiled once, ``mj_step`` directly);
+- ``state 5ms``: the same at 5 ms physics (10 physics steps per agent step), the timing the
+  state-based go-to-target policy (:class:`AntGoToEnv`) trains at;
 - ``render``: the same plus the three 64x64 cameras every step, multisampling off;
 - ``render msaa``: with 4x multisampling (dm_control's default);
 - ``torchrl``: :class:`AntMazeEnv` with 4 envs and pixels, agent steps/s over all envs;
@@ -121,13 +123,15 @@ def main() -> None:
 
     ants = {"state": AntMaze(args.maze, seed=args.seed, render=False),
             "render": AntMaze(args.maze, seed=args.seed),
-            "render msaa": AntMaze(args.maze, seed=args.seed, msaa=True)}
+            "render msaa": AntMaze(args.maze, seed=args.seed, msaa=True),
+            "state 5ms": AntMaze(args.maze, seed=args.seed, render=False, physics_dt=0.005)}
     task = build_task(args.maze, style=ants["state"].style, texture=ants["state"].texture)
     task.placement = ants["state"].fixed_placement
     env = composer.Environment(task, time_limit=ants["state"].max_steps * ants["state"].action_repeat * 0.025)
     tenv = AntMazeEnv(args.maze, args.envs, seed=args.seed)
     steps = {"composer": 2 * args.steps, "state": 4 * args.steps, "render": args.steps,
-             "render msaa": max(1, args.steps // 2), "torchrl": max(1, args.steps // args.envs), "2 procs": args.steps}
+             "render msaa": max(1, args.steps // 2), "state 5ms": 8 * args.steps, "torchrl": max(1, args.steps // args.envs),
+             "2 procs": args.steps}
     setups = tuple(steps)
     rows: dict[str, list[float]] = {k: [] for k in setups}
     cpu_per_wall = []
@@ -135,7 +139,7 @@ def main() -> None:
         seed = args.seed + r
         rows["composer"].append(composer_rate(env, ants["state"].action_repeat, steps["composer"], seed))
         for key, ant in ants.items():
-            rate, util = fast_rate(ant, steps[key], seed, render=key != "state")
+            rate, util = fast_rate(ant, steps[key], seed, render=key.startswith("render"))
             rows[key].append(rate)
             if key == "render":
                 cpu_per_wall.append(util)
@@ -151,13 +155,14 @@ def main() -> None:
     med = {k: statistics.median(v) for k, v in rows.items()}
     ratios = {f"{k}/composer": ratio(k, "composer") for k in setups if k != "composer"}
     ratios.update({"render/state": ratio("render", "state"), "render msaa/render": ratio("render msaa", "render"),
-                   "2 procs/render": ratio("2 procs", "render")})
+                   "2 procs/render": ratio("2 procs", "render"), "state 5ms/state": ratio("state 5ms", "state")})
     print(f"\nagent steps/s ({args.maze}, median of {args.rounds} rounds; 1 agent step = 50 physics steps of 1 ms)")
     print(f"{'setup':<13} {'steps/s':>9} {'x composer':>11}")
     for k in setups:
         print(f"{k:<13} {med[k]:>9.0f} {med[k] / med['composer'] if k == 'composer' else ratios[f'{k}/composer']:>10.2f}x")
     print(f"render/state {ratios['render/state']:.2f}x, msaa/no msaa {ratios['render msaa/render']:.2f}x, "
-          f"2 procs/1 proc {ratios['2 procs/render']:.2f}x, render cpu/wall {statistics.median(cpu_per_wall):.2f}")
+          f"2 procs/1 proc {ratios['2 procs/render']:.2f}x, 5 ms/1 ms physics {ratios['state 5ms/state']:.2f}x, "
+          f"render cpu/wall {statistics.median(cpu_per_wall):.2f}")
     write_results(args.json, {
         "config": vars(args),
         "steps_per_setup": steps,
