@@ -67,6 +67,8 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from .registration import register_family
+
 __all__ = [
     "CAMERAS", "GYM_IDS", "MAZES", "STATE_LAYOUT", "STATE_SIZE", "STYLES", "TEST_STYLES", "TRAIN_STYLES", "AntBatchEnv",
     "AntMaze", "AntMazeEnv", "AntMazeGymEnv", "AntMazeTask", "CameraRig", "GeodesicMap", "Placement", "build_task", "cell_to_world",
@@ -832,13 +834,7 @@ class AntMazeGymEnv(gym.Env):
 
 def register_gym_envs() -> list[str]:
     """Register ``vep/AntMaze-<maze>-v0`` for the seven mazes; returns the ids."""
-    ids = []
-    for name in MAZES:
-        env_id = f"vep/AntMaze-{name}-v0"
-        if env_id not in gym.registry:
-            gym.register(env_id, entry_point=f"{__name__}:AntMazeGymEnv", kwargs={"maze": name})
-        ids.append(env_id)
-    return ids
+    return register_family(AntMazeGymEnv, "AntMaze", MAZES, "maze")
 
 
 GYM_IDS = register_gym_envs()

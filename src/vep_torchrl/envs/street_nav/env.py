@@ -23,6 +23,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from ..registration import register_family
 from .city import CITY_STYLES, DEFAULT_DISPLACEMENT, City, make_city
 from .render import FacadeRenderer, PanoramaSource
 from .task import ACTIONS, StreetNav
@@ -188,10 +189,4 @@ class StreetNavGymEnv(gym.Env):
 
 def register_gym_envs() -> list[str]:
     """Register ``vep/StreetNav-<City>-v0`` for every named city; returns the ids."""
-    ids = []
-    for name in CITY_STYLES:
-        env_id = f"vep/StreetNav-{name}-v0"
-        if env_id not in gym.registry:
-            gym.register(env_id, entry_point=f"{__name__}:StreetNavGymEnv", kwargs={"city": name})
-        ids.append(env_id)
-    return ids
+    return register_family(StreetNavGymEnv, "StreetNav", CITY_STYLES, "city")
