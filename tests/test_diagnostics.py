@@ -64,6 +64,24 @@ def test_noise_embeddings_are_not_smooth_and_alignment_matches_a_hand_computatio
     assert pair["nn_value_error"] == pytest.approx((abs(0.2 - 0.3) + abs(0.8 - 0.6)) / 2)
 
 
+def test_alignment_of_collapsed_or_hub_embeddings_is_chance_not_better():
+    # every frame of task 1 but one sits far away: that one frame, of middling value, is the
+    # nearest neighbour of all task-0 frames. Against uniformly drawn task-1 frames this
+    # "hub" scored about 0.67 (the median beats a random value); the shuffled baseline says 1.
+    g = torch.Generator().manual_seed(0)
+    v = torch.rand(2000, generator=g)
+    t = torch.arange(2).repeat_interleave(1000)
+    z = torch.randn(2000, 4, generator=g) * 1e-3 + torch.tensor([1.0, 0, 0, 0])
+    z[1000:] += torch.tensor([0.0, 5.0, 0, 0])
+    hub = 1000 + int(torch.argmin((v[1000:] - 0.5).abs()))
+    z[hub] = torch.tensor([1.0, 0, 0, 0])
+    pair = cross_task_alignment(z, v, t)["pairs"]["0->1"]
+    assert pair["nn_value_error"] == pytest.approx(float((v[:1000] - v[hub]).abs().mean()))
+    assert pair["ratio"] == pytest.approx(1.0, abs=1e-9)  # one neighbour: shuffling changes nothing
+    collapsed = cross_task_alignment(torch.ones(2000, 4) + 1e-6 * torch.randn(2000, 4, generator=g), v, t)
+    assert 0.9 < collapsed["mean_ratio"] < 1.1
+
+
 def test_vep_evaluate_writes_diagnostics_and_a_tsne_map(tmp_path, capsys):
     from vep_torchrl import make_toy_dataset
     from vep_torchrl.models import ConvEncoder, save_encoder

@@ -91,7 +91,7 @@ def _nested_equal(a, b) -> bool:
         return isinstance(b, dict) and a.keys() == b.keys() and all(_nested_equal(a[k], b[k]) for k in a)
     if isinstance(a, (list, tuple)):
         return isinstance(b, (list, tuple)) and len(a) == len(b) and all(map(_nested_equal, a, b))
-    return a == b
+    return a == b or (a != a and b != b)  # NaN figures are equal too
 
 
 # -- 1. the configuration -----------------------------------------------------------------
@@ -457,10 +457,10 @@ def _last_logged_step(file: Path) -> int:
     return int(complete[-1].split(",")[0]) if complete else 0
 
 
-@pytest.mark.parametrize("method", ["vep", "vr"])
-def test_kill_and_resume_ends_bitwise_equal_to_an_uninterrupted_run(valued_toy, tmp_path, method):
+@pytest.mark.parametrize(("method", "probe"), [("vep", ()), ("vr", ()), ("vep", ("probe.every=30",))])
+def test_kill_and_resume_ends_bitwise_equal_to_an_uninterrupted_run(valued_toy, tmp_path, method, probe):
     steps, every = 100, 10
-    extra = ("seed=5", "batch_size=16", "log_every=1")
+    extra = ("seed=5", "batch_size=16", "log_every=1", *probe)
 
     def argv(run_dir):
         return [*_argv(valued_toy, run_dir, method=method, steps=steps, every=every), *extra]
@@ -509,7 +509,7 @@ def test_kill_and_resume_ends_bitwise_equal_to_an_uninterrupted_run(valued_toy, 
     final = f"checkpoints/step_{steps:08d}/trainer_rank0.pt"
     a = torch.load(killed / final, weights_only=True)
     b = torch.load(reference / final, weights_only=True)
-    for key in ("model", "optimizer", "generator", "sampler", "step"):
+    for key in ("model", "optimizer", "generator", "sampler", "step", "collapse", "probe_curve"):
         assert _nested_equal(a[key], b[key]), key
     # the loss curve too: every step is logged, steps redone after the kill with the same value
     ref_loss = dict(_read_scalars(reference / "logs" / "scalars" / "loss.csv"))

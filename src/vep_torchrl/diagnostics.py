@@ -8,8 +8,9 @@ are known (``tests/test_diagnostics.py``):
   authors' check: a linear layer on frozen embeddings fit with MSE), R² on held-out
   episodes of the fitting tasks and on unseen tasks;
 - ``cross_task_alignment``: for frames of task i, the mean value error of their nearest
-  neighbour among task j's frames, next to the error of a random task-j frame (the ratio
-  is < 1 when equal progress embeds together across tasks, ~1 when it does not);
+  neighbour among task j's frames, next to the error of the same neighbours shuffled among
+  task i's frames (the ratio is < 1 when equal progress embeds together across tasks, ~1
+  when it does not, collapsed embeddings included);
 - ``task_identifiability``: held-out accuracy of a linear (softmax) classifier predicting
   the task from the embedding, next to chance (lower: more task-agnostic);
 - ``temporal_smoothness``: mean distance between consecutive frames' embeddings over the
@@ -33,7 +34,9 @@ __all__ = [
     "cross_task_alignment",
     "diagnose",
     "embed_frames",
+    "embed_rows",
     "evaluate_encoders",
+    "split_episodes",
     "task_identifiability",
     "temporal_smoothness",
     "tsne_map",
@@ -45,15 +48,18 @@ def _normalise(z: torch.Tensor) -> torch.Tensor:
     return nn.functional.normalize(z.double(), dim=-1)
 
 
-def _episode_split(episode: torch.Tensor, task: torch.Tensor, generator: torch.Generator, held_out: float = 0.3) -> torch.Tensor:
-    """A mask of held-out frames: ``held_out`` of each task's episodes (at least one where
-    a task has two or more), whole episodes so that neighbouring frames never leak."""
+def split_episodes(
+    episode: torch.Tensor, task: torch.Tensor, generator: torch.Generator, held_out: float = 0.3, *, minimum: int = 1
+) -> torch.Tensor:
+    """A mask of held-out frames: ``held_out`` of each task's episodes (at least ``minimum``
+    where a task has more, never all of them), whole episodes so that neighbouring frames
+    never leak."""
     mask = torch.zeros(len(episode), dtype=torch.bool)
     for t in torch.unique(task).tolist():
         ids = torch.unique(episode[task == t])
         if ids.numel() < 2:
             continue
-        k = min(ids.numel() - 1, max(1, round(held_out * ids.numel())))
+        k = min(ids.numel() - 1, max(minimum, round(held_out * ids.numel())))
         mask |= torch.isin(episode, ids[torch.randperm(ids.numel(), generator=generator)[:k]])
     return mask
 
@@ -71,7 +77,7 @@ def value_probe(
     x = torch.cat([z.double(), torch.ones(len(z), 1, dtype=torch.float64)], 1)
     v = value.double()
     fitting = torch.isin(task, torch.as_tensor(list(fit_tasks)))
-    held = _episode_split(episode[fitting], task[fitting], torch.Generator().manual_seed(seed))
+    held = split_episodes(episode[fitting], task[fitting], torch.Generator().manual_seed(seed))
     train_idx = fitting.nonzero().squeeze(1)[~held]
     test_idx = fitting.nonzero().squeeze(1)[held]
     a = x[train_idx]
@@ -84,9 +90,16 @@ def value_probe(
     return out
 
 
-def cross_task_alignment(z: torch.Tensor, value: torch.Tensor, task: torch.Tensor, *, seed: int = 0) -> dict[str, Any]:
+def cross_task_alignment(z: torch.Tensor, value: torch.Tensor, task: torch.Tensor, *, seed: int = 0, shuffles: int = 8) -> dict[str, Any]:
     """Per ordered task pair (i, j): the mean |v - v_nn| of task i's frames against their
-    nearest task-j neighbour, the same against random task-j frames, and their ratio."""
+    nearest task-j neighbour, the same with the neighbours shuffled among task i's frames,
+    and their ratio (< 1: the pairing carries value; about 1: it does not).
+
+    The baseline keeps the neighbours and only breaks the pairing (``shuffles`` seeded
+    permutations), so it is 1 in expectation whenever the embedding says nothing about
+    value. Against uniformly drawn task-j frames instead, a collapsed or hub-ridden
+    embedding, whose nearest neighbours are always the same few frames of middling value,
+    scores well below 1 without matching anything."""
     zn, v = _normalise(z), value.double()
     gen = torch.Generator().manual_seed(seed)
     pairs, ratios = {}, []
@@ -96,12 +109,13 @@ def cross_task_alignment(z: torch.Tensor, value: torch.Tensor, task: torch.Tenso
             if i == j:
                 continue
             a, b = task == i, task == j
-            nn_idx = torch.cdist(zn[a], zn[b]).argmin(1)
-            error = float((v[a] - v[b][nn_idx]).abs().mean())
-            random_idx = torch.randint(0, int(b.sum()), (int(a.sum()),), generator=gen)
-            baseline = float((v[a] - v[b][random_idx]).abs().mean())
+            matched = v[b][torch.cdist(zn[a], zn[b]).argmin(1)]
+            error = float((v[a] - matched).abs().mean())
+            n = int(a.sum())
+            shuffled = torch.stack([matched[torch.randperm(n, generator=gen)] for _ in range(shuffles)])
+            baseline = float((v[a] - shuffled).abs().mean())
             ratio = error / baseline if baseline > 0 else math.nan
-            pairs[f"{i}->{j}"] = {"nn_value_error": error, "random_value_error": baseline, "ratio": ratio}
+            pairs[f"{i}->{j}"] = {"nn_value_error": error, "shuffled_value_error": baseline, "ratio": ratio}
             ratios.append(ratio)
     return {"pairs": pairs, "mean_ratio": float(sum(ratios) / len(ratios)) if ratios else math.nan}
 
@@ -111,7 +125,7 @@ def task_identifiability(
 ) -> dict[str, float]:
     """Held-out (whole episodes of every task) accuracy of a softmax classifier of the task,
     and chance (the most frequent task's share of the held-out frames)."""
-    held = _episode_split(episode, task, torch.Generator().manual_seed(seed))
+    held = split_episodes(episode, task, torch.Generator().manual_seed(seed))
     zn = _normalise(z).float()
     classes, y = torch.unique(task, return_inverse=True)
     torch.manual_seed(seed)
@@ -181,15 +195,29 @@ def embed_frames(encoder: nn.Module, dataset, *, frames_per_task: int = 2000, se
                 break
         chosen.append(torch.cat(picked))
     index = torch.cat(chosen)
+    z = embed_rows(encoder, data, index, batch=batch)
+    return {"z": z, "value": value[index].float(), "task": task[index], "episode": episode[index], "step": data["step"][index]}
+
+
+@torch.no_grad()
+def embed_rows(encoder: nn.Module, data, index: torch.Tensor, *, batch: int = 256) -> torch.Tensor:
+    """``[len(index), D]`` float embeddings of the dataset rows ``index`` (``data``: the flat
+    TensorDict), in eval mode (restored after). An encoder pretrained on frame stacks
+    (``in_channels`` a multiple k of the frames') embeds each frame with its episode's k - 1
+    previous ones, padded at the start as in training."""
     k = _frames_per_input(encoder, data["pixels"].shape[1])
-    starts = episode_starts(episode) if k > 1 else None
+    starts = episode_starts(data["episode"]) if k > 1 else None
+    was_training = encoder.training
     encoder.eval()
     z = []
-    for i in range(0, len(index), batch):
-        part = index[i : i + batch]
-        pixels = data["pixels"][stack_index(part, starts, k)].flatten(1, 2) if k > 1 else data["pixels"][part]
-        z.append(encoder(pixels))
-    return {"z": torch.cat(z).float(), "value": value[index].float(), "task": task[index], "episode": episode[index], "step": data["step"][index]}
+    try:
+        for i in range(0, len(index), batch):
+            part = index[i : i + batch]
+            pixels = data["pixels"][stack_index(part, starts, k)].flatten(1, 2) if k > 1 else data["pixels"][part]
+            z.append(encoder(pixels).float())
+    finally:
+        encoder.train(was_training)
+    return torch.cat(z) if z else torch.empty(0, int(getattr(encoder, "embed_dim", 0)))
 
 
 def diagnose(frames: dict[str, torch.Tensor], fit_tasks, *, seed: int = 0) -> dict[str, Any]:

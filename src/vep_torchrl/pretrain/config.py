@@ -8,7 +8,11 @@ from typing import Any
 from ..config import YamlConfig
 from ..runs import check_logger
 
-__all__ = ["PretrainConfig"]
+__all__ = ["PROBE_DEFAULTS", "PretrainConfig"]
+
+#: the online probe's settings: every N steps (0: off), the share of episodes held out,
+#: valued frames embedded per task, the split's seed, a dataset of unseen tasks ("": none)
+PROBE_DEFAULTS: dict[str, Any] = {"every": 0, "held_out": 0.1, "frames_per_task": 1000, "seed": 0, "unseen": ""}
 
 
 @dataclass
@@ -39,6 +43,12 @@ class PretrainConfig(YamlConfig):
     # frames stacked on channels per encoder input (ant maze: 3 steps, 27 channels)
     frame_stack: int = 1
     threads: int | None = None
+    # collapse detection (CollapseMonitor): the spread ratio to step 0 and its patience
+    on_collapse: str = "warn"
+    collapse_spread: float = 0.2
+    collapse_patience: int = 5
+    # online value probe (OnlineProbe); every=0 turns it off
+    probe: dict[str, Any] = field(default_factory=lambda: dict(PROBE_DEFAULTS))
 
     def validate(self) -> None:
         for name in ("steps", "batch_size", "checkpoint_every", "log_every", "keep_checkpoints", "frame_stack"):
@@ -48,6 +58,19 @@ class PretrainConfig(YamlConfig):
         if not isinstance(self.prefetch, int) or self.prefetch < 0:
             raise ValueError(f"prefetch must be an integer >= 0, got {self.prefetch!r}.")
         check_logger(self.logger)
-        for name in ("encoder", "sampler", "loss", "optimizer"):
+        for name in ("encoder", "sampler", "loss", "optimizer", "probe"):
             if not isinstance(getattr(self, name), dict):
                 raise ValueError(f"{name} must be a mapping, got {getattr(self, name)!r}.")
+        if self.on_collapse not in ("warn", "stop"):
+            raise ValueError(f"on_collapse must be 'warn' or 'stop', got {self.on_collapse!r}.")
+        unknown = sorted(set(self.probe) - set(PROBE_DEFAULTS))
+        if unknown:
+            raise ValueError(f"unknown probe setting(s) {unknown}; known: {sorted(PROBE_DEFAULTS)}.")
+        every = self.probe_settings["every"]
+        if not isinstance(every, int) or isinstance(every, bool) or every < 0:
+            raise ValueError(f"probe.every must be an integer >= 0 (0: no online probe), got {every!r}.")
+
+    @property
+    def probe_settings(self) -> dict[str, Any]:
+        """``probe`` over :data:`PROBE_DEFAULTS`."""
+        return {**PROBE_DEFAULTS, **self.probe}

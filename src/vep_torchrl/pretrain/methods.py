@@ -16,7 +16,7 @@ from torchrl.data import RandomSampler
 from torchrl.data.replay_buffers import Sampler
 from torchrl.objectives import LossModule
 
-from ..losses import ContrastiveLoss, TripletLoss, ValueRegressionLoss, VIPLoss
+from ..losses import ContrastiveLoss, InfoNCELoss, TripletLoss, ValueRegressionLoss, VIPLoss
 from ..models.encoders import ImageEncoder
 from ..samplers import (
     OccupancySampler,
@@ -78,6 +78,8 @@ for _method in (
     # v_thresh 0.1: the authors' Oct 2023 runs, inside the paper's ablation range 0.03-0.15
     Method("vep", ValueTripletSampler, TripletLoss, {"v_thresh": 0.1}, {"margin": 1.0}, True,
            "value-matched triplets across tasks + triplet loss (paper Sec. IV, Eq. 1)"),
+    Method("vep_infonce", ValueTripletSampler, InfoNCELoss, {"v_thresh": 0.1}, {"temperature": 0.1}, True,
+           "value-matched triplets across tasks + InfoNCE with in-batch negatives (paper Eq. 2)"),
     Method("vep_temporal", TemporalValueSampler, ContrastiveLoss, {"v_thresh": 0.1, "max_len": 1}, {}, True,
            "the authors' code: temporal value-matched tuples + margin pair loss"),
     Method("tcn", TimeContrastiveSampler, TripletLoss, {"d_thresh": 2}, {"margin": 1.0}, False,

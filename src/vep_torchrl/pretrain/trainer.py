@@ -17,6 +17,7 @@ import json
 import math
 import os
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +26,7 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from ..data.dataset import OfflineDataset
-from ..data.schema import package_versions, write_json_atomic
+from ..data.schema import PIXELS, package_versions, write_json_atomic
 from ..models.checkpoint import save_encoder
 from ..models.encoders import ImageEncoder, build_encoder
 from ..runs import (
@@ -37,8 +38,11 @@ from ..runs import (
     save_state,
 )
 from ..samplers.frame_stack import FrameStackSampler, StackFrames
+from ..samplers.subset import SubsetSampler
+from .collapse import CollapseMonitor, CollapseWarning
 from .config import PretrainConfig
 from .methods import get_method
+from .probe import OnlineProbe
 
 __all__ = ["Pretrainer"]
 
@@ -76,6 +80,14 @@ class Pretrainer:
         self.generator = torch.Generator().manual_seed(config.seed * 1_000_003 + self.rank)
         self.sampler = self.method.make_sampler(**config.sampler)
         drawing, transform = self.sampler, None
+        self.probe, self.probe_curve = None, []
+        probe = config.probe_settings
+        if probe["every"]:
+            unseen = OfflineDataset.load(probe["unseen"]) if probe["unseen"] else None
+            self.probe = OnlineProbe(self.dataset, held_out=probe["held_out"], frames_per_task=probe["frames_per_task"],
+                                     seed=probe["seed"], unseen=unseen)
+            drawing = SubsetSampler(drawing, self.probe.train_rows)  # held-out episodes are never drawn
+        self.monitor = CollapseMonitor(config.collapse_spread, config.collapse_patience)
         if config.frame_stack > 1:
             drawing, transform = FrameStackSampler(self.sampler, config.frame_stack), StackFrames(config.frame_stack)
         self.buffer = self.dataset.as_replay_buffer(
@@ -126,6 +138,8 @@ class Pretrainer:
             "sampler": self.sampler.state_dict(),
             "generator": self.generator.get_state(),
             "torch_rng": torch.get_rng_state(),
+            "collapse": self.monitor.state_dict(),
+            "probe_curve": list(self.probe_curve),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -135,6 +149,8 @@ class Pretrainer:
         self.generator.set_state(state["generator"])
         torch.set_rng_state(state["torch_rng"])
         self.step = int(state["step"])
+        self.monitor.load_state_dict(state.get("collapse", {}))  # checkpoints from before the monitor lack both
+        self.probe_curve = list(state.get("probe_curve", []))
 
     def checkpoints(self) -> list[Path]:
         """Complete checkpoints of this run, oldest first."""
@@ -149,7 +165,7 @@ class Pretrainer:
         if not file.exists():
             raise FileNotFoundError(f"{latest} has no state for rank {self.rank}: resume with the same number of processes.")
         saved = json.loads((latest / "config.json").read_text()).get("training", {})
-        for key in ("method", "seed", "batch_size", "encoder", "sampler", "loss", "optimizer"):
+        for key in ("method", "seed", "batch_size", "encoder", "sampler", "loss", "optimizer", "probe"):
             if key in saved and saved[key] != json.loads(json.dumps(getattr(self.config, key))):
                 raise ValueError(f"--resume: {key} was {saved[key]!r} in {latest}, now {getattr(self.config, key)!r}.")
         self.load_state_dict(load_state(file))
@@ -201,8 +217,31 @@ class Pretrainer:
         self.step += 1
         return {"loss": float(total.detach()), **{k: float(v.detach()) for k, v in out.items()}}
 
+    @torch.no_grad()
+    def _embed(self, batch) -> torch.Tensor:
+        return self.encoder(batch.get(PIXELS))
+
+    def _run_probe(self, bar) -> None:
+        figures = {"step": self.step, **self.probe(self.encoder)}
+        self.probe_curve.append(figures)
+        self._postfix.update({k.removeprefix("probe_"): f"{v:.3f}" for k, v in figures.items() if k != "step"})
+        bar.set_postfix(self._postfix)
+
+    def _probe_summary(self) -> dict[str, Any] | None:
+        if self.probe is None:
+            return None
+        scored = [p for p in self.probe_curve if math.isfinite(p.get("probe_r2", math.nan))]
+        best = max(scored, key=lambda p: p["probe_r2"]) if scored else None
+        return {**self.probe.config(), "every": self.config.probe_settings["every"], "curve": self.probe_curve,
+                "last": self.probe_curve[-1] if self.probe_curve else None, "best": best}
+
     def run(self) -> dict[str, Any]:
-        """Train to ``config.steps``; returns the summary also written to ``RUN/summary.json``."""
+        """Train to ``config.steps``; returns the summary also written to ``RUN/summary.json``.
+
+        Every logging step also measures the embeddings' spread (:class:`CollapseMonitor`):
+        a collapse warns once (:class:`CollapseWarning`) or, with ``on_collapse="stop"``,
+        ends the run there. With ``probe.every`` the :class:`OnlineProbe` measures the
+        encoder at step 0, every ``probe.every`` steps and at the end."""
         cfg = self.config
         finished = self.run_dir / "summary.json"
         if self.step >= cfg.steps and finished.exists():  # resuming a run that had ended
@@ -213,19 +252,43 @@ class Pretrainer:
         logger = self._logger()
         bar = tqdm(total=cfg.steps, initial=self.step, desc=f"pretrain {self.method.name}", disable=self.rank != 0)
         start, t0, metrics = self.step, time.perf_counter(), {}
+        probe_every = cfg.probe_settings["every"]
+        self._postfix: dict[str, str] = {}
         self.loss_module.train()
+        if self.rank == 0 and self.probe is not None and self.step == 0 and not self.probe_curve:
+            self._run_probe(bar)
+        stopped = None
         while self.step < cfg.steps:
-            metrics = self.train_step(self.buffer.sample())
+            batch = self.buffer.sample()
+            if self.monitor.reference is None:  # the spread before any update
+                self.monitor.set_reference(self._embed(batch))
+            metrics = self.train_step(batch)
             bar.update(1)
-            if self.step % cfg.log_every == 0 or self.step == cfg.steps:
+            logging = self.step % cfg.log_every == 0 or self.step == cfg.steps
+            if logging:
+                fired = self.monitor.collapsed
+                metrics.update(self.monitor.update(self.step, self._embed(batch)))
                 rate = (self.step - start) * cfg.batch_size * self.world / max(time.perf_counter() - t0, 1e-9)
-                bar.set_postfix(loss=f"{metrics['loss']:.4f}", samples_per_s=f"{rate:.0f}")
+                self._postfix.update(loss=f"{metrics['loss']:.4f}", spread=f"{metrics['spread_ratio']:.3f}", samples_per_s=f"{rate:.0f}")
+                bar.set_postfix(self._postfix)
                 if logger is not None:
                     for key, value in metrics.items():
                         logger.log_scalar(key, value, step=self.step)
                     logger.log_scalar("samples_per_s", rate, step=self.step)
-            if self.step % cfg.checkpoint_every == 0 or self.step == cfg.steps:
+                if self.monitor.collapsed and not fired and self.rank == 0:
+                    warnings.warn(self.monitor.message(metrics), CollapseWarning, stacklevel=2)
+                if self.monitor.collapsed and cfg.on_collapse == "stop":
+                    stopped = "collapse"
+            if self.rank == 0 and self.probe is not None and (self.step % probe_every == 0 or self.step == cfg.steps or stopped):
+                self._run_probe(bar)
+                if logger is not None:
+                    for key, value in self.probe_curve[-1].items():
+                        if key != "step":
+                            logger.log_scalar(key, value, step=self.step)
+            if self.step % cfg.checkpoint_every == 0 or self.step == cfg.steps or stopped:
                 self.save_checkpoint()
+            if stopped:
+                break
         bar.close()
         elapsed = time.perf_counter() - t0
         summary = {
@@ -234,6 +297,9 @@ class Pretrainer:
             "seconds": elapsed,
             "steps_per_s": (self.step - start) / elapsed if elapsed > 0 else math.nan,
             "encoder": str(self.run_dir / "encoder"),
+            "stopped": stopped,
+            "collapse": self.monitor.summary(),
+            "probe": self._probe_summary(),
         }
         if self.rank == 0:
             save_encoder(self.encoder, self.run_dir / "encoder", **self._provenance())

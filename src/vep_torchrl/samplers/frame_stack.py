@@ -11,8 +11,6 @@ way out. The wrapped sampler's draws, state and statistics are unchanged.
 
 from __future__ import annotations
 
-from typing import Any
-
 import torch
 from tensordict import TensorDictBase
 from torchrl.data.replay_buffers import Sampler
@@ -20,6 +18,7 @@ from torchrl.data.replay_buffers.storages import Storage
 from torchrl.envs.transforms import Transform
 
 from ..data.schema import PIXELS
+from .wrapper import SamplerWrapper
 
 __all__ = ["FrameStackSampler", "StackFrames", "episode_starts", "stack_index"]
 
@@ -39,19 +38,24 @@ def stack_index(index: torch.Tensor, starts: torch.Tensor, frames: int) -> torch
     return torch.maximum(index[..., None] + offsets, starts[index][..., None])
 
 
-class FrameStackSampler(Sampler):
+class FrameStackSampler(SamplerWrapper):
     """``sampler``'s draws, each index widened to the last ``frames`` frames of its episode.
 
     Reads the storage's ``"episode"`` ids (episodes stored contiguously, as
     :class:`OfflineDatasetWriter` writes them) once per storage length.
     """
 
+    _own = ("sampler", "frames", "_starts")
+
     def __init__(self, sampler: Sampler, frames: int):
         if int(frames) != frames or frames < 1:
             raise ValueError(f"frames must be an integer >= 1, got {frames!r}.")
-        super().__init__()
-        self.sampler, self.frames = sampler, int(frames)
+        super().__init__(sampler)
+        self.frames = int(frames)
         self._starts: tuple[int, torch.Tensor] | None = None
+
+    def _invalidate(self) -> None:
+        self._starts = None
 
     def _episode_starts(self, storage: Storage) -> torch.Tensor:
         if self._starts is None or self._starts[0] != len(storage):
@@ -62,44 +66,6 @@ class FrameStackSampler(Sampler):
         index, info = self.sampler.sample(storage, batch_size)
         index = torch.as_tensor(index)
         return stack_index(index, self._episode_starts(storage), self.frames), info
-
-    # the wrapped sampler keeps its own life cycle
-    def extend(self, index: torch.Tensor) -> None:
-        self._starts = None
-        self.sampler.extend(index)
-
-    def add(self, index: int) -> None:
-        self._starts = None
-        self.sampler.add(index)
-
-    def _empty(self) -> None:
-        self._starts = None
-        self.sampler._empty()
-
-    def state_dict(self) -> dict[str, Any]:
-        return self.sampler.state_dict()
-
-    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        self.sampler.load_state_dict(state_dict)
-
-    def dumps(self, path) -> None:
-        self.sampler.dumps(path)
-
-    def loads(self, path) -> None:
-        self.sampler.loads(path)
-
-    @property
-    def _rng(self):
-        return getattr(self.sampler, "_rng", None)
-
-    @_rng.setter
-    def _rng(self, value) -> None:  # the buffer hands its generator to the sampler that draws
-        self.sampler._rng = value
-
-    def __getattr__(self, name: str):  # the wrapped sampler's config, stats, ...
-        if name in ("sampler", "frames", "_starts"):
-            raise AttributeError(name)
-        return getattr(self.sampler, name)
 
 
 class StackFrames(Transform):

@@ -1,0 +1,107 @@
+"""Online linear evaluation: does the encoder's embedding carry value, while it trains?
+
+Self-supervised libraries fit a linear classifier on frozen features during pretraining;
+here the question is value (paper Eq. 3), so :class:`OnlineProbe` holds out whole
+episodes of the pretraining dataset (seeded, per task; the training sampler never draws
+them, see :class:`~vep_torchrl.samplers.SubsetSampler`) and, when called, embeds a fixed
+set of their valued frames and measures what ``vep evaluate`` measures offline:
+
+- ``probe_r2``: R² of the ridge value probe (:func:`~vep_torchrl.diagnostics.value_probe`),
+  fit on part of the held-out episodes and scored on the others;
+- ``probe_nn_ratio``: the cross-task nearest-neighbour value-error ratio
+  (:func:`~vep_torchrl.diagnostics.cross_task_alignment`; < 1 when equal values embed
+  together across tasks, about 1 when they do not);
+
+and, given a dataset of ``unseen`` tasks, the same on them (``probe_r2_unseen`` from the
+probe fit on the held-out source episodes, ``probe_nn_ratio_unseen`` among the unseen tasks).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch
+from torch import nn
+
+from ..data.dataset import OfflineDataset
+from ..diagnostics import cross_task_alignment, embed_rows, split_episodes, value_probe
+
+__all__ = ["OnlineProbe"]
+
+
+def _valued_frames(data, mask: torch.Tensor, per_task: int, generator: torch.Generator) -> torch.Tensor:
+    """Up to ``per_task`` rows per task among ``mask & (mc_value > 0)``, drawn without
+    replacement, in storage order."""
+    mask = mask & (data["mc_value"] > 0)
+    task = data["task"]
+    picked = []
+    for t in torch.unique(task[mask]).tolist():
+        rows = (mask & (task == t)).nonzero().squeeze(1)
+        picked.append(rows[torch.randperm(rows.numel(), generator=generator)[:per_task]])
+    return torch.sort(torch.cat(picked)).values if picked else torch.empty(0, dtype=torch.long)
+
+
+class OnlineProbe:
+    """Held-out episodes of ``dataset`` and the value measures of an encoder on them.
+
+    Args:
+        dataset: the pretraining dataset, with values.
+        held_out: the share of each task's episodes held out (at least two episodes of
+            every task with three or more, one of a task with two).
+        frames_per_task: valued frames embedded per task at each measurement.
+        seed: seeds the split and the frames (not the training seed: runs with different
+            seeds are measured on the same episodes).
+        unseen: an optional dataset (with values) of tasks the encoder is not trained on.
+    """
+
+    def __init__(self, dataset: OfflineDataset, *, held_out: float = 0.1, frames_per_task: int = 1000,
+                 seed: int = 0, unseen: OfflineDataset | None = None):
+        if not 0.0 < float(held_out) < 1.0:
+            raise ValueError(f"probe.held_out is the share of episodes held out, in (0, 1); got {held_out!r}.")
+        if int(frames_per_task) != frames_per_task or frames_per_task < 10:
+            raise ValueError(f"probe.frames_per_task must be an integer >= 10, got {frames_per_task!r}.")
+        for name, ds in (("the pretraining dataset", dataset), ("probe.unseen", unseen)):
+            if ds is not None and not ds.has_values:
+                raise ValueError(f"the online probe measures how embeddings carry mc_value, and {name} has none: "
+                                 "add values (`vep values PATH --gamma 0.95 --reset-on-reward`) or set probe.every=0.")
+        data = dataset.data
+        generator = torch.Generator().manual_seed(int(seed))
+        # two held-out episodes per task at least: the probe is fit on some and scored on others
+        held = split_episodes(data["episode"], data["task"], generator, float(held_out), minimum=2)
+        if not held.any():
+            raise ValueError("the online probe holds out whole episodes, and no task of the dataset has two or more: "
+                             "collect more episodes or set probe.every=0.")
+        self.dataset, self.unseen, self.seed = dataset, unseen, int(seed)
+        self.train_rows = (~held).nonzero().squeeze(1)
+        self.rows = _valued_frames(data, held, int(frames_per_task), generator)
+        self.unseen_rows = None
+        if unseen is not None:
+            everything = torch.ones(len(unseen), dtype=torch.bool)
+            self.unseen_rows = _valued_frames(unseen.data, everything, int(frames_per_task), generator)
+        self.held_out_episodes = int(torch.unique(data["episode"][held]).numel())
+
+    def config(self) -> dict[str, Any]:
+        return {"held_out_episodes": self.held_out_episodes, "frames": int(self.rows.numel()),
+                "unseen_frames": 0 if self.unseen_rows is None else int(self.unseen_rows.numel()), "seed": self.seed}
+
+    def __call__(self, encoder: nn.Module) -> dict[str, float]:
+        data = self.dataset.data
+        z = embed_rows(encoder, data, self.rows)
+        value, task, episode = data["mc_value"][self.rows].float(), data["task"][self.rows], data["episode"][self.rows]
+        sources = torch.unique(task).tolist()
+        out = {"probe_nn_ratio": cross_task_alignment(z, value, task, seed=self.seed)["mean_ratio"]}
+        if self.unseen_rows is not None:
+            u = self.unseen.data
+            zu = embed_rows(encoder, u, self.unseen_rows)
+            offset = int(task.max()) + 1  # unseen tasks and episodes get ids of their own
+            tu = u["task"][self.unseen_rows] + offset
+            eu = u["episode"][self.unseen_rows] + int(episode.max()) + 1
+            vu = u["mc_value"][self.unseen_rows].float()
+            out["probe_nn_ratio_unseen"] = cross_task_alignment(zu, vu, tu, seed=self.seed)["mean_ratio"]
+            z, value, task, episode = torch.cat([z, zu]), torch.cat([value, vu]), torch.cat([task, tu]), torch.cat([episode, eu])
+        probe = value_probe(z, value, task, episode, sources, seed=self.seed)
+        out["probe_r2"] = probe["r2_fit_tasks"]
+        if self.unseen_rows is not None:
+            out["probe_r2_unseen"] = probe["r2_unseen_tasks"]
+        return {k: float(v) if v is not None else math.nan for k, v in out.items()}
