@@ -135,6 +135,28 @@ def test_softmax_agent_collection_and_agent_errors(tmp_path, agent_run):
         make_policy({"kind": "softmax", "run": str(tmp_path)}, 1, np.random.default_rng(0))
 
 
+def test_agent_policies_pick_each_games_agent_and_snapshot(tmp_path, agent_run):
+    game_dir = tmp_path / "agents"
+    game_dir.mkdir()
+    (game_dir / "Phoenix").symlink_to(agent_run, target_is_directory=True)  # the layout `run: .../{task}` expects
+    spec = {"kind": "epsilon_greedy", "run": str(game_dir / "{task}"), "epsilon": 0.0, "checkpoint": 128}
+    direct = make_policy({**spec, "run": str(agent_run)}, 2, np.random.default_rng(0), "Phoenix")
+    templated = make_policy(spec, 2, np.random.default_rng(0), "Phoenix")
+    pixels = torch.randint(0, 255, (2, 1, 84, 84), dtype=torch.uint8, generator=torch.Generator().manual_seed(0))
+    for policy in (direct, templated):
+        policy.begin(np.ones(2, dtype=bool))
+    assert np.array_equal(direct.act(pixels), templated.act(pixels))
+    with pytest.raises(ValueError, match="was trained on Phoenix, not on SpaceInvaders: use that game's agent"):
+        make_policy({**spec, "run": str(agent_run)}, 1, np.random.default_rng(0), "SpaceInvaders")
+    with pytest.raises(FileNotFoundError, match=r"no checkpoint at 64 frames; it keeps \[128\]"):
+        make_policy({**spec, "checkpoint": 64}, 1, np.random.default_rng(0), "Phoenix")
+    with pytest.raises(ValueError, match="names {task}, but no game is being played"):
+        make_policy(spec, 1, np.random.default_rng(0))
+    with pytest.raises(FileNotFoundError):  # checked for every game before anything is written
+        collect_atari(str(tmp_path / "d"), ["Phoenix", "Assault"], 100, policy=spec, num_envs=2)
+    assert not (tmp_path / "d").exists()
+
+
 def test_sigkill_mid_collection_keeps_whole_episode_chunks_and_resume_completes(tmp_path):
     import signal
     import subprocess

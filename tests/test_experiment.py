@@ -94,6 +94,28 @@ def test_the_runner_skips_finished_steps_and_resumes_an_interrupted_one(tmp_path
     assert "was run with other settings (pretrain was" in capsys.readouterr().err
 
 
+def test_behaviour_agents_are_trained_per_game_and_play_the_data(tmp_path, capsys):
+    agent = "{ppo: {num_envs: 2, frames_per_batch: 64, total_frames: 128, minibatch: 32, collector_workers: 0}, checkpoint_every: 64, keep_checkpoints: 3, eval_episodes: 1, eval_max_steps: 50, encoder_arch: {class: ConvEncoder, embed_dim: 8}}"
+    policy = ("{kind: mixture, components: [{kind: epsilon_greedy, run: behaviour, epsilon: 0.05}, "
+              "{kind: epsilon_greedy, run: behaviour, checkpoint: 64, epsilon: 0.05}, {kind: random}], weights: [1, 1, 1]}")
+    args = ["experiment", "train_games=[SpaceInvaders]", "test_games=[Phoenix]", "methods=[random]", "seeds=[0]",
+            f"collect={{frames_per_game: 300, num_envs: 2, chunk_frames: 100, policy: {policy}}}", f"behaviour={agent}",
+            "train={ppo: {num_envs: 2, frames_per_batch: 64, total_frames: 64, minibatch: 32, collector_workers: 0}, eval_episodes: 1, eval_max_steps: 20}",
+            "diagnostics={}", f"run_dir={tmp_path}"]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "[behaviour] agent for SpaceInvaders" in out and "[behaviour] agent for Phoenix" not in out
+    agent_dir = tmp_path / "behaviour" / "SpaceInvaders"
+    assert json.loads((agent_dir / "config.json").read_text())["config"]["env"] == "atari:SpaceInvaders"
+    meta = json.loads((tmp_path / "data" / "metadata.json").read_text())
+    played = meta["extra"]["policy"]["components"]
+    assert played[0]["run"] == played[1]["run"] == str(tmp_path / "behaviour" / "{task}") and played[1]["checkpoint"] == 64
+    assert main(args) == 0 and "[behaviour] agent for SpaceInvaders -> " in (o := capsys.readouterr().out) and "done, skipped" in o
+    no_agents = [a for a in args if not a.startswith("behaviour=")] + [f"run_dir={tmp_path / 'x'}"]
+    assert main(no_agents) == 2
+    assert "a policy plays with `run: behaviour` but no behaviour agents are trained" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize(
     "override, message",
     [

@@ -17,6 +17,9 @@ Behaviour policies act on the six shared actions:
   trained ``vep train`` agent, a uniform one with probability epsilon;
 - ``{"kind": "softmax", "run": DIR, "temperature": 1.0}``: the agent's action
   distribution, its logits divided by the temperature;
+- both take ``"checkpoint": FRAMES`` (a kept snapshot of the run, e.g. a weaker early one;
+  default the newest), and ``{task}`` in ``DIR`` names the game being played, so that one
+  spec plays every game with that game's own agent (``runs/agents/{task}``);
 - ``{"kind": "mixture", "components": [spec, ...], "weights": [w, ...]}``: each episode
   is played by one component, drawn with those weights.
 
@@ -100,7 +103,8 @@ class _Mixture(BehaviourPolicy):
 class _Agent(BehaviourPolicy):
     """A trained ``vep train`` agent, epsilon-greedy (``temperature is None``) or softmax."""
 
-    def __init__(self, num_envs: int, rng: np.random.Generator, run: str, epsilon: float | None, temperature: float | None):
+    def __init__(self, num_envs: int, rng: np.random.Generator, run: str, epsilon: float | None, temperature: float | None,
+                 checkpoint: int | None = None, game: str | None = None):
         from .rl.train import load_trained
 
         super().__init__(num_envs, rng)
@@ -108,9 +112,17 @@ class _Agent(BehaviourPolicy):
             raise ValueError(f"epsilon is a probability in [0, 1], got {epsilon}.")
         if temperature is not None and temperature <= 0:
             raise ValueError(f"a softmax temperature must be > 0, got {temperature}.")
-        ppo, config = load_trained(run)
-        if config.env_family()[0] != "atari":
+        if "{task}" in run:
+            if game is None:
+                raise ValueError(f"the agent run {run!r} names {{task}}, but no game is being played here.")
+            run = run.replace("{task}", game)
+        ppo, config = load_trained(run, frames=checkpoint)
+        family, trained_on = config.env_family()
+        if family != "atari":
             raise ValueError(f"{run} was trained on {config.env}, not on an Atari shooter: its actions mean nothing here.")
+        if game is not None and shooter_game(trained_on).name != shooter_game(game).name:
+            raise ValueError(f"{run} was trained on {trained_on}, not on {game}: use that game's agent "
+                             "(a run path with {task} picks each game's own).")
         self.encoder, self.head = ppo.encoder.eval(), ppo.policy_head.eval()
         self.num_frames, self.epsilon, self.temperature = ppo.config.num_frames, epsilon, temperature
         self.stack: torch.Tensor | None = None
@@ -136,24 +148,25 @@ class _Agent(BehaviourPolicy):
         return np.minimum((cdf < u).sum(-1), len(SHOOTER_ACTIONS) - 1)
 
 
-def make_policy(spec: dict[str, Any], num_envs: int, rng: np.random.Generator) -> BehaviourPolicy:
-    """A behaviour policy from its spec (see the module docstring)."""
+def make_policy(spec: dict[str, Any], num_envs: int, rng: np.random.Generator, game: str | None = None) -> BehaviourPolicy:
+    """A behaviour policy from its spec (see the module docstring) for ``game`` (which an
+    agent spec's ``{task}`` names; ``None`` only checks a spec without ``{task}``)."""
     spec = dict(spec)
     kind = spec.pop("kind", None)
     if kind == "random" and not spec:
         return _Random(num_envs, rng)
     if kind == "sticky" and set(spec) <= {"repeat"}:
         return _Sticky(num_envs, rng, float(spec.get("repeat", 0.8)))
-    if kind == "epsilon_greedy" and "run" in spec and set(spec) <= {"run", "epsilon"}:
-        return _Agent(num_envs, rng, spec["run"], float(spec.get("epsilon", 0.1)), None)
-    if kind == "softmax" and "run" in spec and set(spec) <= {"run", "temperature"}:
-        return _Agent(num_envs, rng, spec["run"], None, float(spec.get("temperature", 1.0)))
+    if kind == "epsilon_greedy" and "run" in spec and set(spec) <= {"run", "epsilon", "checkpoint"}:
+        return _Agent(num_envs, rng, str(spec["run"]), float(spec.get("epsilon", 0.1)), None, spec.get("checkpoint"), game)
+    if kind == "softmax" and "run" in spec and set(spec) <= {"run", "temperature", "checkpoint"}:
+        return _Agent(num_envs, rng, str(spec["run"]), None, float(spec.get("temperature", 1.0)), spec.get("checkpoint"), game)
     if kind == "mixture" and set(spec) == {"components", "weights"}:
-        return _Mixture(num_envs, rng, [make_policy(c, num_envs, rng) for c in spec["components"]], spec["weights"])
+        return _Mixture(num_envs, rng, [make_policy(c, num_envs, rng, game) for c in spec["components"]], spec["weights"])
     raise ValueError(
         f"bad behaviour policy {dict(kind=kind, **spec)!r}: use {{kind: random}}, {{kind: sticky, repeat: 0.8}}, "
-        "{kind: epsilon_greedy, run: DIR, epsilon: 0.1}, {kind: softmax, run: DIR, temperature: 1.0} "
-        "or {kind: mixture, components: [...], weights: [...]}."
+        "{kind: epsilon_greedy, run: DIR, epsilon: 0.1, checkpoint: FRAMES}, {kind: softmax, run: DIR, temperature: 1.0} "
+        "or {kind: mixture, components: [...], weights: [...]}; DIR may hold {task}, the game played."
     )
 
 
@@ -171,7 +184,7 @@ def play_episodes(
     rng = np.random.default_rng(seed)
     env = AtariShooterEnv(game, num_envs, sticky_actions=sticky_actions, max_episode_frames=max_episode_frames)
     env.set_seed(int(rng.integers(2**31)))
-    actor = make_policy(policy, num_envs, rng)
+    actor = make_policy(policy, num_envs, rng, game)
     pixels: list[list[torch.Tensor]] = [[] for _ in range(num_envs)]
     rewards: list[list[float]] = [[] for _ in range(num_envs)]
     try:
@@ -291,7 +304,8 @@ def collect_atari(
         TaskInfo(name=n, env=f"AtariShooterEnv({n!r}, sticky_actions={sticky_actions})", behaviour_policy=repr(policy), seed=seed)
         for n in names
     ]
-    make_policy(policy, 1, np.random.default_rng(0))  # a bad spec fails before anything is written
+    for name in names:  # a bad spec (or a missing agent) fails before anything is written
+        make_policy(policy, 1, np.random.default_rng(0), name)
     writer = OfflineDatasetWriter(
         path, tasks, chunk_frames=chunk_frames, resume=resume,
         extra_metadata={"collector": "vep collect", "policy": policy, "frames_per_game": frames_per_game,

@@ -4,6 +4,11 @@ One YAML names the benchmark (``atari`` shooters or ``nav``, city navigation), t
 (train) games or cities, the target (test) ones, the methods, the seeds and the budgets.
 The runner then
 
+0. with ``behaviour`` (Atari), trains a PPO agent per game whose data an agent plays
+   (``vep train``, into ``RUN/behaviour/<game>``): policies in ``collect`` (and
+   ``diagnostics``) naming ``run: behaviour`` play with that game's agent, e.g. a mixture
+   of an epsilon-greedy final agent, an earlier snapshot (``checkpoint: FRAMES``) and
+   uniform-random play, the suboptimal demonstrations of agents that try the task;
 1. collects suboptimal data on the train games (``vep collect``) into ``RUN/data``;
 2. adds Monte Carlo values (paper Eq. 3; the authors' per-reward-segment Atari values);
 3. pretrains one encoder per pretraining method (``vep``, ``tcn``, ``vip``, ``som``,
@@ -100,8 +105,11 @@ class ExperimentConfig(YamlConfig):
     values: dict[str, Any] = field(default_factory=lambda: {"gamma": 0.95, "reset_on_reward": True})
     pretrain: dict[str, Any] = field(default_factory=lambda: {"steps": 300, "batch_size": 32, "checkpoint_every": 100, "optimizer": {"lr": 1e-3}})
     train: dict[str, Any] = field(default_factory=lambda: {"ppo": {"total_frames": 16_384}, "eval_episodes": 4, "eval_every": 8192})
-    # {} turns the encoder diagnostics off
+    # {} turns the encoder diagnostics off; "policy" plays their held-out data (default: collect's)
     diagnostics: dict[str, Any] = field(default_factory=lambda: {"frames_per_game": 3000, "frames_per_task": 600})
+    # {} trains no behaviour agents; else TrainConfig settings of one agent per game that
+    # a `run: behaviour` policy plays (env, run_dir and seed are set by the runner)
+    behaviour: dict[str, Any] = field(default_factory=dict)
 
     def validate(self) -> None:
         from .pretrain import METHODS
@@ -125,6 +133,31 @@ class ExperimentConfig(YamlConfig):
         for name in ("run_dir", "env", "encoder", "seed"):
             if name in self.train:
                 raise ValueError(f"train.{name} is set by the runner; remove it.")
+        for name in ("run_dir", "env", "seed"):
+            if name in self.behaviour:
+                raise ValueError(f"behaviour.{name} is set by the runner; remove it.")
+        uses = _uses_behaviour(self.collect_settings.get("policy")) or _uses_behaviour(self.diagnostics_policy)
+        if uses and not self.behaviour:
+            raise ValueError("a policy plays with `run: behaviour` but no behaviour agents are trained: add a behaviour "
+                             "section (e.g. behaviour: {ppo: {total_frames: 250000}, checkpoint_every: 125000}).")
+        if self.behaviour and self.benchmark != "atari":
+            raise ValueError(f"behaviour agents are trained for Atari; the {self.benchmark} benchmark has demonstrators "
+                             "of its own (collect.policy).")
+
+    @property
+    def diagnostics_policy(self) -> Any:
+        """The behaviour policy of the held-out diagnostics data."""
+        return self.diagnostics.get("policy", self.collect_settings.get("policy"))
+
+    def behaviour_games(self) -> list[str]:
+        """The games that need a behaviour agent: the train games if collection uses one,
+        every diagnosed game if the diagnostics do."""
+        games = []
+        if _uses_behaviour(self.collect_settings.get("policy")):
+            games += self.train_games
+        if self.diagnostics and _uses_behaviour(self.diagnostics_policy):
+            games += [*self.train_games, *self.test_games]
+        return list(dict.fromkeys(self.task_name(g) for g in games))
 
     @property
     def pretrain_methods(self) -> list[str]:
@@ -150,6 +183,34 @@ class ExperimentConfig(YamlConfig):
         return Path(self.run_dir) / "train" / method / game / f"seed_{seed}"
 
 
+def _uses_behaviour(policy: Any) -> bool:
+    if isinstance(policy, dict):
+        return policy.get("run") == "behaviour" or any(_uses_behaviour(c) for c in policy.get("components", []))
+    return False
+
+
+def _with_behaviour(policy: Any, root: Path) -> Any:
+    """``policy`` with ``run: behaviour`` pointing at each game's agent, ``RUN/behaviour/{task}``."""
+    if not isinstance(policy, dict):
+        return policy
+    out = {**policy, "components": [_with_behaviour(c, root) for c in policy["components"]]} if "components" in policy else dict(policy)
+    if out.get("run") == "behaviour":
+        out["run"] = str(root / "behaviour" / "{task}")
+    return out
+
+
+def _train_behaviour(config: ExperimentConfig, root: Path) -> None:
+    from .rl.train import TrainConfig, run_training
+
+    for game in config.behaviour_games():
+        run = root / "behaviour" / game
+        done, started = (run / "metrics.json").exists(), bool(complete_checkpoints(run))
+        print(f"[behaviour] agent for {game} -> {run}: {_status(done, started)}")
+        if not done:
+            spec = _merged(TrainConfig().to_dict(), {**config.behaviour, "env": f"atari:{game}", "run_dir": str(run), "seed": 0})
+            run_training(TrainConfig.from_dict(spec), resume=started)
+
+
 def _merged(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
     out = copy.deepcopy(base)
     for key, value in update.items():
@@ -158,7 +219,7 @@ def _merged(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
 
 
 #: what finished steps were made with: changing it would silently mix two experiments
-_FIXED = ("benchmark", "train_games", "collect", "values", "pretrain", "train", "diagnostics")
+_FIXED = ("benchmark", "train_games", "behaviour", "collect", "values", "pretrain", "train", "diagnostics")
 
 
 def _check_unchanged(root: Path, config: ExperimentConfig) -> None:
@@ -170,6 +231,7 @@ def _check_unchanged(root: Path, config: ExperimentConfig) -> None:
         return
     before, now = json.loads((root / "experiment.json").read_text())["config"], config.to_dict()
     before.setdefault("benchmark", "atari")  # runs from before navigation existed
+    before.setdefault("behaviour", {})  # and from before behaviour agents
     changed = [k for k in _FIXED if before.get(k) != now[k]]
     if changed:
         detail = "; ".join(f"{k} was {before.get(k)!r}, now {now[k]!r}" for k in changed)
@@ -192,11 +254,14 @@ def run_experiment(config: ExperimentConfig) -> dict[str, Any]:
     root.mkdir(parents=True, exist_ok=True)
     write_json_atomic(root / "experiment.json", {"config": config.to_dict(), "versions": package_versions()})
 
+    _train_behaviour(config, root)
     data = root / "data"
     done, started = (data / "metadata.json").exists(), (data / "chunks").exists()
     print(f"[collect] {', '.join(config.train_games)} -> {data}: {_status(done, started)}")
     if not done:
-        BENCHMARKS[config.benchmark].collect(str(data), config.train_games, resume=started, **config.collect_settings)
+        settings = config.collect_settings
+        settings["policy"] = _with_behaviour(settings.get("policy"), root)
+        BENCHMARKS[config.benchmark].collect(str(data), config.train_games, resume=started, **settings)
     dataset = OfflineDataset.load(data)
     wanted = {"binarize": True, "normalize": False, **config.values}
     from .pretrain import get_method
@@ -251,6 +316,8 @@ def _diagnose_encoders(config: ExperimentConfig, root: Path, architecture: dict[
     if not (data / "metadata.json").exists():
         bench = BENCHMARKS[config.benchmark]
         collect = {k: v for k, v in config.collect_settings.items() if k in bench.held_out_keys}
+        if "policy" in collect or "policy" in config.diagnostics:
+            collect["policy"] = _with_behaviour(config.diagnostics_policy, root)
         seed = int(config.collect.get("seed", 0)) + 1  # held out: other episodes than the pretraining data's
         bench.collect(str(data), games, config.diagnostics.get("frames_per_game", 3000), seed=seed,
                       resume=(data / "chunks").exists(), **collect)
