@@ -150,7 +150,7 @@ def test_agent_policies_pick_each_games_agent_and_snapshot(tmp_path, agent_run):
         make_policy({**spec, "run": str(agent_run)}, 1, np.random.default_rng(0), "SpaceInvaders")
     with pytest.raises(FileNotFoundError, match=r"no checkpoint at 64 frames; it keeps \[128\]"):
         make_policy({**spec, "checkpoint": 64}, 1, np.random.default_rng(0), "Phoenix")
-    with pytest.raises(ValueError, match="names {task}, but no game is being played"):
+    with pytest.raises(ValueError, match=r"names \{task\}, but no game is being played"):
         make_policy(spec, 1, np.random.default_rng(0))
     with pytest.raises(FileNotFoundError):  # checked for every game before anything is written
         collect_atari(str(tmp_path / "d"), ["Phoenix", "Assault"], 100, policy=spec, num_envs=2)
