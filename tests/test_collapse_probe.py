@@ -255,3 +255,20 @@ def test_pretraining_with_the_probe_logs_a_curve_and_never_trains_on_held_out_ep
     assert summary["probe"]["held_out_episodes"] == 4  # 30% of each task's 6 episodes, rounded: 2 + 2
     with pytest.raises(ValueError, match=r"unknown probe setting\(s\) \['evry'\]"):
         _config(toy.path, tmp_path / "r", "vep", probe={"evry": 5})
+
+
+# -- real frames -----------------------------------------------------------------------------
+def test_default_vep_on_real_atari_frames_does_not_collapse(tmp_path):
+    """A regression guard on real frames (the toy task's frames draw their progress, Atari's
+    do not): the default method, a short run on a few thousand frames of two shooters."""
+    from vep_torchrl.collect import collect_atari
+
+    collect_atari(str(tmp_path / "atari"), ["SpaceInvaders", "DemonAttack"], 2500, num_envs=4, seed=0)
+    OfflineDataset.load(tmp_path / "atari").add_values(gamma=0.95, reset_on_reward=True)
+    config = _config(tmp_path / "atari", tmp_path / "run", "vep", steps=200, encoder={"class": "ConvEncoder", "embed_dim": 64},
+                     optimizer={"name": "adam", "lr": 1e-3, "betas": [0.5, 0.999]})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", CollapseWarning)
+        summary = Pretrainer(config).run()
+    assert not summary["collapse"]["collapsed"]
+    assert summary["final"]["direction_ratio"] > 0.2 and summary["final"]["spread_ratio"] > 0.2

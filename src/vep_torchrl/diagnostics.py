@@ -174,7 +174,8 @@ def _frames_per_input(encoder: nn.Module, channels: int) -> int:
 @torch.no_grad()
 def embed_frames(encoder: nn.Module, dataset, *, frames_per_task: int = 2000, seed: int = 0, batch: int = 256) -> dict[str, torch.Tensor]:
     """Embeddings of up to ``frames_per_task`` valued frames (``mc_value > 0``) per task, drawn
-    as whole episodes in a seeded order, with their values, tasks, episodes and steps.
+    as whole episodes in a seeded order, with their values, tasks, episodes, steps and rows
+    (``index``).
 
     An encoder pretrained on frame stacks (``in_channels`` a multiple k of the frames') embeds
     each frame with its episode's k - 1 previous ones, padded at the start as in training."""
@@ -196,7 +197,8 @@ def embed_frames(encoder: nn.Module, dataset, *, frames_per_task: int = 2000, se
         chosen.append(torch.cat(picked))
     index = torch.cat(chosen)
     z = embed_rows(encoder, data, index, batch=batch)
-    return {"z": z, "value": value[index].float(), "task": task[index], "episode": episode[index], "step": data["step"][index]}
+    return {"z": z, "value": value[index].float(), "task": task[index], "episode": episode[index], "step": data["step"][index],
+            "index": index}
 
 
 @torch.no_grad()

@@ -78,6 +78,8 @@ for _method in (
     # v_thresh 0.1: the authors' Oct 2023 runs, inside the paper's ablation range 0.03-0.15
     Method("vep", ValueTripletSampler, TripletLoss, {"v_thresh": 0.1}, {"margin": 1.0}, True,
            "value-matched triplets across tasks + triplet loss (paper Sec. IV, Eq. 1)"),
+    Method("vep_eq1", ValueTripletSampler, TripletLoss, {"v_thresh": 0.1}, {"margin": 1.0}, True,
+           "paper Eq. 1 as written: value-matched triplets + squared-Euclidean triplet loss, margin 1"),
     Method("vep_infonce", ValueTripletSampler, InfoNCELoss, {"v_thresh": 0.1}, {"temperature": 0.1}, True,
            "value-matched triplets across tasks + InfoNCE with in-batch negatives (paper Eq. 2)"),
     Method("vep_temporal", TemporalValueSampler, ContrastiveLoss, {"v_thresh": 0.1, "max_len": 1}, {}, True,
