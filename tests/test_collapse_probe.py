@@ -132,7 +132,13 @@ def test_vep_on_frames_unrelated_to_values_collapses_and_is_told(unrelated, tmp_
     with pytest.warns(CollapseWarning):
         stopped = Pretrainer(_config(unrelated, tmp_path / "stop", "vep", on_collapse="stop", **LITERAL)).run()
     assert stopped["stopped"] == "collapse" and stopped["steps"] == collapse["step"]  # the same run, cut short
-    assert (tmp_path / "stop" / "encoder" / "encoder.safetensors").exists()
+    weights = (tmp_path / "stop" / "encoder" / "encoder.safetensors").read_bytes()
+    # resuming a run that stopped on its collapse does not train it further
+    again = Pretrainer(_config(unrelated, tmp_path / "stop", "vep", on_collapse="stop", **LITERAL), resume=True).run()
+    assert again == json.loads(json.dumps(stopped))
+    assert (tmp_path / "stop" / "encoder" / "encoder.safetensors").read_bytes() == weights
+    with pytest.raises(ValueError, match="--resume: on_collapse was 'stop'"):
+        Pretrainer(_config(unrelated, tmp_path / "stop", "vep", on_collapse="warn", **LITERAL), resume=True)
 
 
 def test_tcn_on_the_same_frames_is_healthy(unrelated, tmp_path):
@@ -243,10 +249,10 @@ def test_online_probe_errors(tmp_path):
 def test_pretraining_with_the_probe_logs_a_curve_and_never_trains_on_held_out_episodes(toy, tmp_path):
     config = _config(toy.path, tmp_path / "run", "vep", steps=40, log_every=10, optimizer={"lr": 1e-3},
                      probe={"every": 20, "held_out": 0.3})
-    trainer = Pretrainer(config)
-    held = ~torch.isin(torch.arange(len(toy)), trainer.probe.train_rows)
-    drawn = torch.cat([trainer.buffer.sample(return_info=True)[1]["index"].reshape(-1) for _ in range(50)])
-    assert not held[drawn].any()
+    for trainer in (Pretrainer(config), Pretrainer(_config(toy.path, tmp_path / "s", "vep", frame_stack=2, probe=config.probe))):
+        held = ~torch.isin(torch.arange(len(toy)), trainer.probe.train_rows)
+        drawn = torch.cat([trainer.buffer.sample(return_info=True)[1]["index"].reshape(-1) for _ in range(50)])
+        assert not held[drawn].any()  # frame stacks too: they never reach into a held-out episode
     summary = Pretrainer(_config(toy.path, tmp_path / "run2", "vep", steps=40, log_every=10, optimizer={"lr": 1e-3},
                                  probe={"every": 20, "held_out": 0.3})).run()
     curve = summary["probe"]["curve"]

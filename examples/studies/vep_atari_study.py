@@ -45,10 +45,11 @@ from vep_torchrl.rl.train import TrainConfig, run_training
 SOURCES = ["AirRaid", "Carnival", "DemonAttack", "NameThisGame", "SpaceInvaders"]
 UNSEEN = ["Assault", "BeamRider", "Phoenix", "Riverraid"]
 RANDOM_PLAY = {"kind": "mixture", "components": [{"kind": "random"}, {"kind": "sticky", "repeat": 0.8}], "weights": [1, 1]}
-# agents of two qualities (the final one and its half-way snapshot), epsilon-greedy, and random play
+# agents of two qualities (the final one and its half-way snapshot: checkpoints fall on whole
+# 4096-frame batches, 31 and 62 of them), epsilon-greedy, and random play
 AGENT_PLAY = {"kind": "mixture", "weights": [2, 1, 1], "components": [
     {"kind": "epsilon_greedy", "run": "{agents}/{task}", "epsilon": 0.05},
-    {"kind": "epsilon_greedy", "run": "{agents}/{task}", "epsilon": 0.05, "checkpoint": 125_000},
+    {"kind": "epsilon_greedy", "run": "{agents}/{task}", "epsilon": 0.05, "checkpoint": 126_976},
     RANDOM_PLAY]}
 AGENT_TRAINING = {"encoder": "random", "ppo": {"total_frames": 250_000}, "checkpoint_every": 125_000, "keep_checkpoints": 3,
                   "eval_episodes": 4}

@@ -55,6 +55,8 @@ class PretrainConfig(YamlConfig):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}.")
+        if self.batch_size < 2:
+            raise ValueError(f"batch_size must be >= 2 (the collapse monitor measures the spread of a batch), got {self.batch_size}.")
         if not isinstance(self.prefetch, int) or self.prefetch < 0:
             raise ValueError(f"prefetch must be an integer >= 0, got {self.prefetch!r}.")
         check_logger(self.logger)

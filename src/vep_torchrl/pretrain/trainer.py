@@ -40,7 +40,7 @@ from ..runs import (
 from ..samplers.frame_stack import FrameStackSampler, StackFrames
 from ..samplers.subset import SubsetSampler
 from .collapse import CollapseMonitor, CollapseWarning
-from .config import PretrainConfig
+from .config import PROBE_DEFAULTS, PretrainConfig
 from .methods import get_method
 from .probe import OnlineProbe
 
@@ -89,7 +89,7 @@ class Pretrainer:
             drawing = SubsetSampler(drawing, self.probe.train_rows)  # held-out episodes are never drawn
         self.monitor = CollapseMonitor(config.collapse_spread, config.collapse_patience)
         if config.frame_stack > 1:
-            drawing, transform = FrameStackSampler(self.sampler, config.frame_stack), StackFrames(config.frame_stack)
+            drawing, transform = FrameStackSampler(drawing, config.frame_stack), StackFrames(config.frame_stack)
         self.buffer = self.dataset.as_replay_buffer(
             drawing, batch_size=config.batch_size, generator=self.generator, prefetch=config.prefetch or None, transform=transform
         )
@@ -165,10 +165,23 @@ class Pretrainer:
         if not file.exists():
             raise FileNotFoundError(f"{latest} has no state for rank {self.rank}: resume with the same number of processes.")
         saved = json.loads((latest / "config.json").read_text()).get("training", {})
-        for key in ("method", "seed", "batch_size", "encoder", "sampler", "loss", "optimizer", "probe"):
-            if key in saved and saved[key] != json.loads(json.dumps(getattr(self.config, key))):
-                raise ValueError(f"--resume: {key} was {saved[key]!r} in {latest}, now {getattr(self.config, key)!r}.")
+        if "probe" in saved:  # checkpoints from before the probe had none: it was off
+            saved["probe"] = {**PROBE_DEFAULTS, **saved["probe"]}
+        saved.setdefault("probe", dict(PROBE_DEFAULTS))
+        now = {**self.config.to_dict(), "probe": self.config.probe_settings}
+        for key in ("method", "seed", "batch_size", "encoder", "sampler", "loss", "optimizer", "probe",
+                    "on_collapse", "collapse_spread", "collapse_patience"):
+            if key in saved and saved[key] != json.loads(json.dumps(now[key])):
+                raise ValueError(f"--resume: {key} was {saved[key]!r} in {latest}, now {now[key]!r}.")
         self.load_state_dict(load_state(file))
+
+    def _any_rank(self, flag: bool) -> bool:
+        """Whether ``flag`` holds on any rank (every rank must leave the loop together)."""
+        if self.world == 1:
+            return flag
+        t = torch.tensor([float(flag)])
+        dist.all_reduce(t, op=dist.ReduceOp.MAX)
+        return bool(t.item())
 
     def _barrier(self) -> None:
         if self.world > 1:
@@ -244,8 +257,10 @@ class Pretrainer:
         encoder at step 0, every ``probe.every`` steps and at the end."""
         cfg = self.config
         finished = self.run_dir / "summary.json"
-        if self.step >= cfg.steps and finished.exists():  # resuming a run that had ended
-            return json.loads(finished.read_text())
+        if finished.exists():  # resuming a run that had ended, at its last step or stopped on a collapse
+            summary = json.loads(finished.read_text())
+            if self.step >= cfg.steps or summary.get("stopped"):
+                return summary
         if self.rank == 0:
             self.run_dir.mkdir(parents=True, exist_ok=True)
             write_json_atomic(self.run_dir / "config.json", {"config": cfg.to_dict(), "versions": package_versions()})
@@ -277,7 +292,7 @@ class Pretrainer:
                     logger.log_scalar("samples_per_s", rate, step=self.step)
                 if self.monitor.collapsed and not fired and self.rank == 0:
                     warnings.warn(self.monitor.message(metrics), CollapseWarning, stacklevel=2)
-                if self.monitor.collapsed and cfg.on_collapse == "stop":
+                if cfg.on_collapse == "stop" and self._any_rank(self.monitor.collapsed):
                     stopped = "collapse"
             if self.rank == 0 and self.probe is not None and (self.step % probe_every == 0 or self.step == cfg.steps or stopped):
                 self._run_probe(bar)
