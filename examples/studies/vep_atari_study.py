@@ -101,6 +101,28 @@ def make_data(out: Path, behaviour: str, frames: int, heldout_frames: int) -> di
     return paths
 
 
+def behaviour_returns(out: Path, frames: int) -> dict:
+    """Episode returns of each component of the agent mixture and of uniform-random play,
+    per source game (``frames`` frames each, seed 2): what the agents add to the data."""
+    file = out / "behaviour.json"
+    if file.exists():
+        return json.loads(file.read_text())
+    policies = {"uniform random": {"kind": "random"}, "random/sticky mixture": RANDOM_PLAY,
+                "agent (final, eps 0.05)": AGENT_PLAY["components"][0], "agent (half-way, eps 0.05)": AGENT_PLAY["components"][1]}
+    table = {}
+    for label, policy in policies.items():
+        path = out / "behaviour_data" / f"policy_{len(table)}"
+        shutil.rmtree(path, ignore_errors=True)
+        t0 = time.perf_counter()
+        collect_atari(str(path), SOURCES, frames, policy=_resolve(policy, out / "agents"), num_envs=8, workers=2, seed=2)
+        summary = OfflineDataset.load(path).summary()
+        table[label] = {"frames_per_s": len(SOURCES) * frames / (time.perf_counter() - t0),
+                        **{t["task"]: t["episode_return_quantiles"]["median"] for t in summary["tasks"]}}
+        shutil.rmtree(path)
+    file.write_text(json.dumps(table, indent=1))
+    return table
+
+
 def with_values(path: Path, name: str) -> OfflineDataset:
     """``path``'s frames with the ``name`` values: a folder beside it whose frames are hard
     links (frames are never rewritten), so each value definition costs no copy."""
@@ -182,10 +204,14 @@ def main() -> None:
     p.add_argument("--frames", type=int, default=40_000, help="frames per source game")
     p.add_argument("--heldout-frames", type=int, default=6000, help="frames per game of the held-out data")
     p.add_argument("--frames-per-task", type=int, default=1000, help="frames per game the measures use")
+    p.add_argument("--behaviour-frames", type=int, default=0, help="with agents: frames per game and policy to measure each behaviour's returns")
     args = p.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     paths = make_data(out, args.behaviour, args.frames, args.heldout_frames)
+    if args.behaviour == "agents" and args.behaviour_frames:
+        for label, row in behaviour_returns(out, args.behaviour_frames).items():
+            print(f"{label:<28} " + "  ".join(f"{g} {row[g]:.0f}" for g in SOURCES) + f"  ({row['frames_per_s']:.0f} frames/s)")
     train = {v: with_values(paths["train"], v) for v in VALUES}
     heldout = {v: with_values(paths["heldout"], v) for v in VALUES}
     unseen = {v: with_values(paths["unseen"], v) for v in VALUES}
