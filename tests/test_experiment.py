@@ -79,6 +79,9 @@ def test_the_runner_skips_finished_steps_and_resumes_an_interrupted_one(tmp_path
     assert "[collect] SpaceInvaders, DemonAttack" in first and "[pretrain] vep" in first and "| vep |" in first
     assert (tmp_path / "pretrain" / "vep" / "encoder").exists() and not (tmp_path / "pretrain" / "random").exists()
     assert "## Encoder diagnostics (held-out data)" in first and "| random |" in first.split("Encoder diagnostics")[1]
+    health = first.split("## Pretraining health")[1].split("##")[0]
+    summary = json.loads((tmp_path / "pretrain" / "vep" / "summary.json").read_text())
+    assert f"| vep | {'yes' if summary['collapse']['collapsed'] else 'no'}" in health and "| off | off |" in health
     diagnostics = json.loads((tmp_path / "diagnostics" / "diagnostics.json").read_text())
     assert set(diagnostics["encoders"]) == {"vep", "random"} and diagnostics["fit_tasks"] == ["SpaceInvaders", "DemonAttack"]
     assert (tmp_path / "diagnostics" / "tsne.png").exists()

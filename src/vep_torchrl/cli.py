@@ -246,8 +246,21 @@ def _cmd_demo(args) -> int:
 
     started = time.perf_counter()
     print("vep demo: DemonAttack + SpaceInvaders -> Phoenix; VEP, TCN and a frozen random encoder; smoke scale")
-    _print_report(run_experiment(ExperimentConfig.load(None, [f"run_dir={args.run_dir}", *args.overrides])), started)
+    _print_report(run_experiment(ExperimentConfig.load(None, [f"run_dir={args.run_dir}", *DEMO, *args.overrides])), started)
     return 0
+
+
+#: the demo over the experiment defaults: a briefly trained agent per source game plays half
+#: of the data (its final and half-way snapshots), random play the rest; pretraining runs the
+#: online value probe on held-out episodes; the diagnostics' held-out data is random play
+#: (an agent for it would mean training one on the target game too)
+DEMO = (
+    "behaviour={encoder: random, ppo: {total_frames: 61440}, checkpoint_every: 30720, keep_checkpoints: 3, eval_episodes: 2}",
+    "collect.policy={kind: mixture, weights: [1, 1, 2], components: [{kind: epsilon_greedy, run: behaviour, epsilon: 0.05}, "
+    "{kind: epsilon_greedy, run: behaviour, epsilon: 0.05, checkpoint: 30720}, {kind: random}]}",
+    "diagnostics.policy={kind: random}",
+    "pretrain.probe={every: 100}",
+)
 
 
 def _cmd_report(args) -> int:

@@ -132,6 +132,14 @@ def make_report(run_dir: str | Path, *, fraction: float = 0.8, grid_points: int 
     report = {"run_dir": str(root), "scale": config.get("scale", "smoke"), "methods": methods, "games": games, "cells": cells, "curves": curves}
     if (root / "diagnostics" / "diagnostics.json").exists():
         report["diagnostics"] = json.loads((root / "diagnostics" / "diagnostics.json").read_text())
+    pretraining = {}
+    for summary_file in sorted((root / "pretrain").glob("*/summary.json")):
+        summary = json.loads(summary_file.read_text())
+        probe = summary.get("probe") or {}
+        pretraining[summary_file.parent.name] = {"collapse": summary.get("collapse"), "probe_last": probe.get("last"),
+                                                 "probe_first": (probe.get("curve") or [None])[0]}
+    if pretraining:
+        report["pretraining"] = pretraining
     markdown = _markdown(report, config, train_games)
     (out / "report.md").write_text(markdown)
     write_json_atomic(out / "report.json", report)
@@ -171,6 +179,21 @@ def _markdown(report: dict, config: dict, train_games: set[str]) -> str:
             lines.append(f"| {method} | " + " | ".join(row) + " |")
         lines += ["", f"(return ± CI (normalised score); env frames to reach {cells[next(iter(cells))]['frames_to_reach']['fraction']:.0%} "
                       "of the best method's final return)", ""]
+    pre = report.get("pretraining")
+    if pre:
+        lines += ["## Pretraining health", "",
+                  "Collapse monitor and online value probe (held-out episodes of the source games; docs/pretraining.md).", "",
+                  "| method | collapsed | probe R² (step 0 -> last) | probe NN ratio (step 0 -> last) |", "|---|---|---|---|"]
+        for name, r in pre.items():
+            c = r.get("collapse") or {}
+            collapsed = f"yes, at step {c['step']}" if c.get("collapsed") else ("no" if c else "not monitored")
+            first, last = r.get("probe_first") or {}, r.get("probe_last") or {}
+
+            def span(key, first=first, last=last):
+                return f"{first[key]:.3f} -> {last[key]:.3f}" if key in first and key in last else "off"
+
+            lines.append(f"| {name} | {collapsed} | {span('probe_r2')} | {span('probe_nn_ratio')} |")
+        lines.append("")
     diag = report.get("diagnostics")
     if diag:
         lines += ["## Encoder diagnostics (held-out data)", "",
