@@ -23,14 +23,6 @@ from vep_torchrl.samplers.subset import SubsetSampler
 SIZE = 36
 
 
-@pytest.fixture(autouse=True)
-def _restore_torch_state():
-    threads, rng = torch.get_num_threads(), torch.get_rng_state()
-    yield
-    torch.set_num_threads(threads)
-    torch.set_rng_state(rng)
-
-
 def _unrelated_frames(path, tasks: int = 2, episodes: int = 10, length: int = 60, seed: int = 0) -> OfflineDataset:
     """Frames whose content says nothing about their value: a square sweeping across the
     frame at a random phase (temporal structure for TCN), on a per-task background, with

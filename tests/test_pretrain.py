@@ -36,15 +36,6 @@ SIZE = 36  # the smallest frame the Nature-CNN ConvEncoder accepts
 
 
 # -- fixtures and helpers -----------------------------------------------------------------
-@pytest.fixture(autouse=True)
-def _restore_torch_state():
-    """In-process runs call torch.set_num_threads and torch.manual_seed; undo both after each test."""
-    threads, rng = torch.get_num_threads(), torch.get_rng_state()
-    yield
-    torch.set_num_threads(threads)
-    torch.set_rng_state(rng)
-
-
 def _toy(path: Path, *, values: bool, episodes: int = 4) -> Path:
     ds = make_toy_dataset(num_tasks=2, episodes_per_task=episodes, max_steps=40, track=8, size=SIZE, seed=0, path=path)
     if values:
