@@ -1,5 +1,8 @@
 """Which pretraining settings make VEP's embeddings carry value on real Atari frames?
 
+(``--benchmark nav`` runs the same measures on the navigation split: sources Wall Street and
+Union Square, unseen the other four cities, the authors' route demonstrations.)
+
 The study behind docs/study_atari.md. Sources: the paper's five shooters; held out: episodes
 of the sources from another collection seed, and the unseen Assault, BeamRider, Phoenix
 and Riverraid. Every variant is pretrained with several seeds and measured on the held-out
@@ -34,7 +37,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import torch
 
-from vep_torchrl.collect import collect_atari
+from vep_torchrl.collect import collect_atari, collect_street_nav
 from vep_torchrl.data import OfflineDataset
 from vep_torchrl.diagnostics import cross_task_alignment, embed_frames, value_probe
 from vep_torchrl.models import build_encoder, load_encoder
@@ -44,6 +47,9 @@ from vep_torchrl.rl.train import TrainConfig, run_training
 
 SOURCES = ["AirRaid", "Carnival", "DemonAttack", "NameThisGame", "SpaceInvaders"]
 UNSEEN = ["Assault", "BeamRider", "Phoenix", "Riverraid"]
+# --benchmark nav: the paper's navigation split, the authors' route demonstrations
+NAV_SOURCES, NAV_UNSEEN = ["WallStreet", "UnionSquare"], ["HudsonRiver", "CMU", "Allegheny", "SouthShore"]
+NAV_PLAY = {"kind": "route", "waypoints": 2, "length": [1, 400]}
 RANDOM_PLAY = {"kind": "mixture", "components": [{"kind": "random"}, {"kind": "sticky", "repeat": 0.8}], "weights": [1, 1]}
 # agents of two qualities (the final one and its half-way snapshot: checkpoints fall on whole
 # 4096-frame batches, 31 and 62 of them), epsilon-greedy, and random play
@@ -78,6 +84,18 @@ def _resolve(policy, agents: Path):
     if isinstance(policy, list):
         return [_resolve(v, agents) for v in policy]
     return policy.replace("{agents}", str(agents)) if isinstance(policy, str) else policy
+
+
+def make_nav_data(out: Path, frames: int, heldout_frames: int) -> dict[str, Path]:
+    """Route demonstrations in the two source cities, held-out ones (seed 1) there and in the
+    four unseen cities."""
+    paths = {"train": out / "data" / "train", "heldout": out / "data" / "heldout", "unseen": out / "data" / "unseen"}
+    jobs = {"train": (NAV_SOURCES, frames, 0), "heldout": (NAV_SOURCES, heldout_frames, 1), "unseen": (NAV_UNSEEN, heldout_frames, 1)}
+    for name, (cities, n, seed) in jobs.items():
+        if not (paths[name] / "metadata.json").exists():
+            shutil.rmtree(paths[name], ignore_errors=True)
+            collect_street_nav(str(paths[name]), cities, n, policy=NAV_PLAY, workers=2, seed=seed)
+    return paths
 
 
 def make_data(out: Path, behaviour: str, frames: int, heldout_frames: int) -> dict[str, Path]:
@@ -196,7 +214,8 @@ def summarise(results: dict, out: Path) -> dict:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="runs/study_atari")
-    p.add_argument("--behaviour", choices=["agents", "random"], default="agents")
+    p.add_argument("--benchmark", choices=["atari", "nav"], default="atari", help="nav: the navigation split (route data)")
+    p.add_argument("--behaviour", choices=["agents", "random"], default="agents", help="Atari: who plays the source games")
     p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     p.add_argument("--steps", type=int, default=2000)
@@ -208,8 +227,11 @@ def main() -> None:
     args = p.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    paths = make_data(out, args.behaviour, args.frames, args.heldout_frames)
-    if args.behaviour == "agents" and args.behaviour_frames:
+    if args.benchmark == "nav":
+        paths = make_nav_data(out, args.frames, args.heldout_frames)
+    else:
+        paths = make_data(out, args.behaviour, args.frames, args.heldout_frames)
+    if args.benchmark == "atari" and args.behaviour == "agents" and args.behaviour_frames:
         for label, row in behaviour_returns(out, args.behaviour_frames).items():
             print(f"{label:<28} " + "  ".join(f"{g} {row[g]:.0f}" for g in SOURCES) + f"  ({row['frames_per_s']:.0f} frames/s)")
     train = {v: with_values(paths["train"], v) for v in VALUES}
