@@ -153,3 +153,16 @@ def test_a_navigation_experiment_runs_end_to_end(tmp_path, capsys):
     assert [t["name"] for t in held_out["tasks"]] == ["WallStreet", "UnionSquare", "CMU"]
     assert main(["experiment", "benchmark=nav", "train_games=[Gotham]", f"run_dir={tmp_path / 'x'}"]) == 2
     assert "unknown city 'Gotham'" in capsys.readouterr().err
+
+
+def test_the_demo_config_is_valid_and_plays_a_snapshot_its_agents_keep():
+    from vep_torchrl.cli import DEMO
+    from vep_torchrl.rl.train import TrainConfig
+
+    config = ExperimentConfig.load(None, list(DEMO))
+    assert config.behaviour_games() == ["DemonAttack", "SpaceInvaders"]  # no agent for the target game
+    agent = TrainConfig.from_dict({**TrainConfig().to_dict(), **config.behaviour, "env": "atari:SpaceInvaders"})
+    batch, every = agent.ppo_config().frames_per_batch, agent.checkpoint_every
+    snapshots = [c["checkpoint"] for c in config.collect_settings["policy"]["components"] if "checkpoint" in c]
+    # checkpoints fall on whole batches: a snapshot is kept only where a multiple of checkpoint_every is one
+    assert snapshots and all(s % batch == 0 and s % every == 0 and s < agent.ppo_config().total_frames for s in snapshots)

@@ -255,9 +255,9 @@ def _cmd_demo(args) -> int:
 #: online value probe on held-out episodes; the diagnostics' held-out data is random play
 #: (an agent for it would mean training one on the target game too)
 DEMO = (
-    "behaviour={encoder: random, ppo: {total_frames: 61440}, checkpoint_every: 30720, keep_checkpoints: 3, eval_episodes: 2}",
+    "behaviour={encoder: random, ppo: {total_frames: 65536}, checkpoint_every: 32768, keep_checkpoints: 3, eval_episodes: 2}",
     "collect.policy={kind: mixture, weights: [1, 1, 2], components: [{kind: epsilon_greedy, run: behaviour, epsilon: 0.05}, "
-    "{kind: epsilon_greedy, run: behaviour, epsilon: 0.05, checkpoint: 30720}, {kind: random}]}",
+    "{kind: epsilon_greedy, run: behaviour, epsilon: 0.05, checkpoint: 32768}, {kind: random}]}",
     "diagnostics.policy={kind: random}",
     "pretrain.probe={every: 100}",
 )
