@@ -134,7 +134,7 @@ def test_vep_train_resume_refuses_a_changed_run(tmp_path, capsys):
     assert _train(tmp_path, "encoder=random", "ppo.total_frames=512", "ppo.lr=0.01", "--resume") == 2
     assert "--resume: ppo settings ['lr'] differ" in capsys.readouterr().err
     assert main(["train", "env=toy:2", f"run_dir={tmp_path / 'empty'}", "--resume"]) == 2
-    assert "holds no complete checkpoint" in capsys.readouterr().err
+    assert f"--resume: {tmp_path / 'empty'} holds no train run to continue; drop --resume to start one." in capsys.readouterr().err
 
 
 @pytest.mark.parametrize(

@@ -163,14 +163,14 @@ def test_config_file_must_hold_a_mapping(tmp_path):
     "override, message",
     [
         ("steps=0", "steps must be a positive integer, got 0."),
-        ("steps=abc", "steps must be a positive integer, got 'abc'."),
+        ("steps=abc", "steps must be an integer, got 'abc' (str)."),
         ("batch_size=-4", "batch_size must be a positive integer, got -4."),
-        ("checkpoint_every=1.5", "checkpoint_every must be a positive integer, got 1.5."),
+        ("checkpoint_every=1.5", "checkpoint_every must be an integer, got 1.5 (float)."),
         ("keep_checkpoints=0", "keep_checkpoints must be a positive integer, got 0."),
         ("log_every=0", "log_every must be a positive integer, got 0."),
         ("logger=foo", "logger must be 'csv', 'tensorboard' or 'none', got 'foo'."),
         ("prefetch=-1", "prefetch must be an integer >= 0, got -1."),
-        ("sampler=[1, 2]", "sampler must be a mapping, got [1, 2]."),
+        ("sampler=[1, 2]", "sampler must be a mapping, got [1, 2] (list)."),
     ],
 )
 def test_bad_values_are_rejected_with_a_message(override, message):
@@ -223,7 +223,7 @@ def test_list_shows_every_method_with_its_defaults(capsys):
         ("encoder.class=Nope", f"unknown encoder class 'Nope'; known: {sorted(ENCODERS)}."),
         ("encoder.image_size=84", f"encoder ConvEncoder is configured for 1x84x84 frames but the dataset has (1, {SIZE}, {SIZE})"),
         ("encoder.in_channels=3", f"encoder ConvEncoder is configured for 3x{SIZE}x{SIZE} frames but the dataset has (1, {SIZE}, {SIZE})"),
-        ("optimizer.name=sgd", "optimizer name must be one of ['adam', 'adamw'], got 'sgd'."),
+        ("optimizer.name=sgd", "optimizer.name must be one of ['adam', 'adamw'], got 'sgd'."),
         ("sampler.nope=1", "unexpected keyword argument 'nope'"),
         ("steps=0", "steps must be a positive integer, got 0."),
     ],
@@ -282,8 +282,8 @@ def test_run_dir_guards_and_resume_checks(valued_toy, tmp_path, capsys):
 
     # an existing run is never overwritten without --resume
     assert main(_argv(valued_toy, run_dir, steps=4, every=2)) == 2
-    assert f"{run_dir} already holds checkpoints: pass --resume" in capsys.readouterr().err
-    with pytest.raises(FileExistsError, match="pass --resume to continue that run, or choose another run_dir"):
+    assert f"{run_dir} holds a finished pretrain run: use --resume (it returns at once) or a new run_dir." in capsys.readouterr().err
+    with pytest.raises(FileExistsError, match="holds a finished pretrain run"):
         Pretrainer(PretrainConfig.load(None, _argv(valued_toy, run_dir)[1:]))
     assert {p.name: p.read_bytes() for p in (run_dir / "checkpoints" / "step_00000004").iterdir()} == before
 
@@ -313,8 +313,8 @@ def test_run_dir_guards_and_resume_checks(valued_toy, tmp_path, capsys):
     # --resume with nothing to resume from
     fresh = tmp_path / "fresh"
     assert main([*_argv(valued_toy, fresh), "--resume"]) == 2
-    assert f"--resume: {fresh / 'checkpoints'} holds no complete checkpoint." in capsys.readouterr().err
-    with pytest.raises(FileNotFoundError, match="holds no complete checkpoint"):
+    assert f"--resume: {fresh} holds no pretrain run to continue; drop --resume to start one." in capsys.readouterr().err
+    with pytest.raises(FileNotFoundError, match="holds no pretrain run to continue"):
         Pretrainer(PretrainConfig.load(None, _argv(valued_toy, fresh)[1:]), resume=True)
 
 
@@ -554,7 +554,7 @@ def test_ddp_two_ranks_on_cpu(valued_toy, tmp_path):
     before = {p.name: p.read_bytes() for p in last.iterdir()}
     again = torchrun_pretrain()
     assert again.returncode != 0
-    assert again.stderr.count(f"error: {run_dir} already holds checkpoints: pass --resume") == 2, again.stderr[-4000:]
+    assert again.stderr.count(f"error: {run_dir} holds a finished pretrain run: use --resume") == 2, again.stderr[-4000:]
     assert {p.name: p.read_bytes() for p in last.iterdir()} == before
 
 

@@ -8,7 +8,21 @@ import os
 import sys
 from pathlib import Path
 
-__all__ = ["main"]
+__all__ = ["build_parser", "main", "parse_args"]
+
+DEBUG_ENV = "VEP_DEBUG"
+
+
+class UsageError(Exception):
+    """A command line argparse refused (the ``vep`` command exits 2 with its one-line message)."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` whose errors raise :class:`UsageError` instead of printing the
+    usage and exiting, so that :func:`main` reports them on one line."""
+
+    def error(self, message: str):
+        raise UsageError(f"{self.prog}: {message} (see `{self.prog} --help`)")
 
 
 def _bar(count: int, peak: int, width: int = 30) -> str:
@@ -56,26 +70,23 @@ def _print_summary(summary: dict, value_config: dict | None, out) -> None:
 def _cmd_inspect(args) -> int:
     from .data import OfflineDataset
 
-    try:
-        ds = OfflineDataset.load(args.path)
-    except (FileNotFoundError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    summary = ds.summary(bins=args.bins)
+    ds = OfflineDataset.load(args.path)  # refuses unsafe entries and files of the wrong size
     problems = ds.validate()
+    files = ds.verify(checksums=args.verify)  # every file's size, and with --verify its SHA-256
+    summary = ds.summary(bins=args.bins)
     _print_summary(summary, ds.value_config, sys.stdout)
     if args.json:
         report = {"path": str(ds.path), "summary": summary, "values": ds.value_config,
-                  "problems": [{"key": p.key, "cause": p.cause} for p in problems]}
+                  "problems": [{"key": p.key, "cause": p.cause} for p in problems], "files": files}
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(report, indent=2))
         print(f"summary written to {args.json}")
-    if problems:
-        print(f"\n{len(problems)} problem(s):", file=sys.stderr)
-        for p in problems:
+    if problems or files:
+        print(f"\n{len(problems) + len(files)} problem(s):", file=sys.stderr)
+        for p in [*problems, *files]:
             print(f"  {p}", file=sys.stderr)
         return 1
-    print("valid: no problems found")
+    print("valid: no problems found" + (" (every file's SHA-256 verified)" if args.verify else ""))
     return 0
 
 
@@ -273,21 +284,27 @@ def _cmd_report(args) -> int:
 
 
 def _config_command(sub, name: str, help: str, description: str) -> argparse.ArgumentParser:
-    """A subcommand configured by a YAML file (--config) and key=value overrides."""
-    p = sub.add_parser(name, help=help, description=f"{description} Settings come from --config and key=value overrides.")
+    """A subcommand configured by a YAML file (--config) and key=value overrides; flags and
+    overrides mix in any order (:func:`parse_args`)."""
+    p = sub.add_parser(name, help=help, description=f"{description} Settings come from --config and key=value overrides, "
+                       "given in any order with the flags.")
     p.add_argument("overrides", nargs="*", help="key=value settings (dotted keys reach sections)")
     p.add_argument("--config", help="a YAML file of settings (overrides win)")
     return p
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="vep", description="Value Explicit Pretraining for TorchRL.")
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser = _Parser(prog="vep", description="Value Explicit Pretraining for TorchRL.",
+                     epilog=f"Errors are one line (exit 2: bad arguments or config; 1: a failure while running); "
+                            f"--debug (or {DEBUG_ENV}=1) shows the traceback.")
+    parser.add_argument("--debug", action="store_true", help="show the traceback of an error")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     p = sub.add_parser("inspect", help="summarise and validate a dataset (exit 1 on problems)")
     p.add_argument("path")
     p.add_argument("--bins", type=int, default=10, help="value histogram bins")
     p.add_argument("--json", help="also write the summary and problems to this JSON file")
+    p.add_argument("--verify", action="store_true", help="also check every file's SHA-256 against its manifest (reads everything)")
     p.set_defaults(func=_cmd_inspect)
 
     p = sub.add_parser("values", help="compute Monte Carlo values (paper Eq. 3) into a dataset")
@@ -395,16 +412,100 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("run_dir")
     p.add_argument("--fraction", type=float, default=0.8, help="sample efficiency: fraction of the best final return")
     p.set_defaults(func=_cmd_report)
+    for p in sub.choices.values():  # --debug after the subcommand too; SUPPRESS keeps one given before it
+        p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show the traceback of an error")
     return parser
 
 
+def _is_override(arg: str) -> bool:
+    return "=" in arg and not arg.startswith("-")
+
+
+def parse_args(argv: list[str] | None = None, parser: argparse.ArgumentParser | None = None) -> argparse.Namespace:
+    """The command line parsed, ``key=value`` overrides and flags in any order
+    (``vep pretrain steps=5 --resume dataset=X``): argparse's ``nargs="*"`` positional takes
+    only the first run of overrides, so the later ones (left over) join it, in order.
+    Raises :class:`UsageError` on anything else left over, or on what argparse refuses."""
+    parser = parser or build_parser()
+    args, extras = parser.parse_known_args(argv)
+    if hasattr(args, "overrides"):
+        args.overrides = [*args.overrides, *(a for a in extras if _is_override(a))]
+        extras = [a for a in extras if not _is_override(a)]
+    if extras:
+        prog = f"{parser.prog} {args.command}"
+        raise UsageError(f"{prog}: unrecognized arguments: {' '.join(extras)} (see `{prog} --help`)")
+    return args
+
+
+def _one_line(text: str) -> str:
+    """``text`` on one line: lines joined by a space after punctuation, else by "; "."""
+    out = ""
+    for line in (part.strip() for part in text.splitlines()):
+        if not line:
+            continue
+        out = line if not out else out + (" " if out[-1] in ".:;,!?" else "; ") + line
+    return out
+
+
+def _message(err: BaseException) -> str:
+    """What ``err`` says, on one line; a ``KeyError``'s own text, not its quoted ``repr``."""
+    if isinstance(err, KeyError) and len(err.args) == 1 and isinstance(err.args[0], str):
+        text = err.args[0]
+        if text and not any(c.isspace() for c in text):  # a bare key, not a sentence
+            text = f"missing key {text!r}"
+    else:
+        text = str(err)
+    return _one_line(text) or type(err).__name__
+
+
+def _debugging(argv: list[str]) -> bool:
+    return os.environ.get(DEBUG_ENV, "").strip().lower() in ("1", "true", "yes", "on") or "--debug" in argv
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    """Run the ``vep`` command; returns the exit status.
+
+    Every error is one line on stderr, ``error: <what is wrong and what to do>``: exit 2 for
+    bad arguments or config (argparse errors, ``ValueError``, ``KeyError``, ``TypeError``,
+    ``FileNotFoundError``, ``FileExistsError``, YAML errors), 1 for failures while running
+    (:mod:`vep_torchrl.errors`, other ``OSError`` and ``RuntimeError``, and anything
+    unexpected), 130 on Ctrl-C. ``--debug`` (before or after the subcommand) or
+    ``VEP_DEBUG=1`` re-raises instead, showing the traceback.
+    """
+    import yaml
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = _debugging(argv)
+    try:
+        args = parse_args(argv)
+    except UsageError as err:
+        print(f"error: {_message(err)}", file=sys.stderr)
+        return 2
+    debug = debug or bool(getattr(args, "debug", False))
     try:
         return args.func(args)
-    except (FileNotFoundError, FileExistsError, ValueError, KeyError, TypeError) as e:
-        print(f"error: {e}", file=sys.stderr)
+    except KeyboardInterrupt:
+        if debug:
+            raise
+        print("error: interrupted (Ctrl-C); what was committed is kept: pretrain, train and collect continue with "
+              "--resume, experiment by running it again", file=sys.stderr)
+        return 130
+    except (FileNotFoundError, FileExistsError, ValueError, KeyError, TypeError, yaml.YAMLError) as err:
+        if debug:
+            raise
+        print(f"error: {_message(err)}", file=sys.stderr)
         return 2
+    except (OSError, RuntimeError) as err:  # vep_torchrl.errors.*, a full disk, a lock held elsewhere...
+        if debug:
+            raise
+        print(f"error: {_message(err)}", file=sys.stderr)
+        return 1
+    except Exception as err:
+        if debug:
+            raise
+        print(f"error: unexpected {type(err).__name__}: {_message(err)} (rerun with --debug for the traceback)",
+              file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

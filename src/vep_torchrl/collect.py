@@ -4,8 +4,9 @@ in city navigation (:func:`collect_street_nav`, at the end of this module).
 Each game is a task. ``num_envs`` copies of it step together (``AtariShooterEnv``); every
 finished episode is written whole (pixels, unclipped rewards, terminated / truncated; no
 actions) through :class:`OfflineDatasetWriter`, whose chunks are committed atomically, so
-an interrupted run keeps every finished chunk and ``resume=True`` tops each game up to its
-frame budget. Episodes still running when a game's budget is reached are dropped: a
+an interrupted run keeps every finished chunk and ``resume=True`` redoes only the missing
+(or damaged) ones: a game is played in segments of ``chunk_frames`` frames, each from its
+own seed, so a resumed collection equals an uninterrupted one (with one worker). Episodes still running when a game's budget is reached are dropped: a
 dataset holds whole episodes only. ``workers > 1`` plays in several processes.
 
 Behaviour policies act on the six shared actions:
@@ -251,25 +252,41 @@ def _episodes_from_workers(produce, task: str, per_worker: list[dict[str, Any]])
             proc.join()
 
 
-def _fill(writer: OfflineDatasetWriter, frames_per_task: int, episodes) -> None:
-    """Write whole episodes of every task until it holds ``frames_per_task`` frames;
-    ``episodes(task, frames_written)`` gives a task's episodes, ``(pixels, rewards,
-    terminated)``. Tasks already full (a resumed run) are skipped."""
-    done_frames = writer.committed_frames_per_task()
-    n = len(done_frames)
-    bar = tqdm(total=frames_per_task * n, initial=sum(min(d, frames_per_task) for d in done_frames), desc="collect", unit="frame")
+#: the collectors commit their chunks themselves, one per segment (see :func:`_fill`)
+_BY_SEGMENT = 1 << 62
+
+
+def _fill(writer: OfflineDatasetWriter, frames_per_task: int, segment_frames: int, episodes) -> None:
+    """Write whole episodes of every task until it holds ``frames_per_task`` frames.
+
+    A task is written in segments of about ``segment_frames`` frames: segment ``j`` of task
+    ``t`` is the first episodes of ``episodes(t, j)`` (a fresh stream seeded by ``j``,
+    ``(pixels, rewards, terminated)``) that reach the segment's frames, committed as the
+    chunk keyed ``t<t>_s<j>``. A resumed run redoes exactly the segments that are not
+    committed (never written, or set aside as damaged), so with one worker the same seed
+    gives the same dataset, byte for byte, interrupted or not."""
+    done = writer.committed_keys()
+    n = len(writer.tasks)
+    bar = tqdm(total=frames_per_task * n, initial=min(sum(done.values()), frames_per_task * n), desc="collect", unit="frame")
     for task in range(n):
-        written = done_frames[task]
-        if written >= frames_per_task:
-            continue
-        source = episodes(task, written)
-        for pixels, rewards, terminated in source:
-            writer.add_episode(pixels, rewards, task=task, terminated=terminated)
-            written += len(rewards)
-            bar.update(len(rewards))
-            if written >= frames_per_task:
-                break
-        source.close()
+        written, segment = 0, 0
+        while written < frames_per_task:
+            key = f"t{task:04d}_s{segment:06d}"
+            if key in done:
+                written += done[key]
+            else:
+                want, got = min(segment_frames, frames_per_task - written), 0
+                source = episodes(task, segment)
+                for pixels, rewards, terminated in source:
+                    writer.add_episode(pixels, rewards, task=task, terminated=terminated)
+                    got += len(rewards)
+                    bar.update(len(rewards))
+                    if got >= want:
+                        break
+                source.close()
+                writer.flush(key=key)
+                written += got
+            segment += 1
     bar.close()
 
 
@@ -307,22 +324,21 @@ def collect_atari(
     for name in names:  # a bad spec (or a missing agent) fails before anything is written
         make_policy(policy, 1, np.random.default_rng(0), name)
     writer = OfflineDatasetWriter(
-        path, tasks, chunk_frames=chunk_frames, resume=resume,
+        path, tasks, chunk_frames=_BY_SEGMENT, resume=resume,
         extra_metadata={"collector": "vep collect", "policy": policy, "frames_per_game": frames_per_game,
-                        "num_envs": num_envs, "workers": workers, "seed": seed},
+                        "num_envs": num_envs, "workers": workers, "seed": seed, "chunk_frames": chunk_frames},
     )
 
-    def episodes(task: int, written: int) -> Iterator[tuple[torch.Tensor, torch.Tensor, bool]]:
-        # a resumed game continues from other seeds than the ones its finished chunks used
-        kwargs = {"game": names[task], "num_envs": num_envs, "policy": policy, "seed": [seed, task, written],
+    def episodes(task: int, segment: int) -> Iterator[tuple[torch.Tensor, torch.Tensor, bool]]:
+        kwargs = {"game": names[task], "num_envs": num_envs, "policy": policy, "seed": [seed, task, segment],
                   "sticky_actions": sticky_actions, "max_episode_frames": max_episode_frames}
         if workers == 1:
             return play_episodes(**kwargs)
         per = [{**kwargs, "num_envs": num_envs // workers, "seed": [*kwargs["seed"], k]} for k in range(workers)]
         return _episodes_from_workers(play_episodes, names[task], per)
 
-    _fill(writer, frames_per_game, episodes)
-    writer.close()
+    with writer:  # closed when full; on an error the lock is released and the committed chunks stay
+        _fill(writer, frames_per_game, chunk_frames, episodes)
     return writer
 
 
@@ -510,18 +526,17 @@ def _collect_tasks(path: str, names: list[str], frames_per_task: int, produce, *
     episodes (in ``workers`` processes, each from its own seed), and closed."""
     tasks = [TaskInfo(name=n, env=f"{env}({n!r}, **{env_kwargs!r})", behaviour_policy=repr(policy), seed=seed) for n in names]
     writer = OfflineDatasetWriter(
-        path, tasks, chunk_frames=chunk_frames, resume=resume,
+        path, tasks, chunk_frames=_BY_SEGMENT, resume=resume,
         extra_metadata={"collector": "vep collect", "benchmark": benchmark, "policy": policy, "env_kwargs": env_kwargs,
-                        "frames_per_task": frames_per_task, "workers": workers, "seed": seed},
+                        "frames_per_task": frames_per_task, "workers": workers, "seed": seed, "chunk_frames": chunk_frames},
     )
 
-    def episodes(task: int, written: int) -> Iterator[tuple[torch.Tensor, torch.Tensor, bool]]:
-        # a resumed task continues from other seeds than the ones its finished chunks used
-        kwargs = {"task": names[task], "policy": policy, "env_kwargs": env_kwargs, "seed": [seed, task, written]}
+    def episodes(task: int, segment: int) -> Iterator[tuple[torch.Tensor, torch.Tensor, bool]]:
+        kwargs = {"task": names[task], "policy": policy, "env_kwargs": env_kwargs, "seed": [seed, task, segment]}
         if workers == 1:
             return produce(**kwargs)
         return _episodes_from_workers(produce, names[task], [{**kwargs, "seed": [*kwargs["seed"], k]} for k in range(workers)])
 
-    _fill(writer, frames_per_task, episodes)
-    writer.close()
+    with writer:  # closed when full; on an error the lock is released and the committed chunks stay
+        _fill(writer, frames_per_task, chunk_frames, episodes)
     return writer

@@ -2,15 +2,19 @@
 
 from __future__ import annotations
 
+import collections.abc
 import copy
 import dataclasses
+import numbers
 import re
+import types
+import typing
 from pathlib import Path
 from typing import Any
 
 import yaml
 
-__all__ = ["YamlConfig"]
+__all__ = ["YamlConfig", "YamlSyntaxError", "check_fields", "check_like", "check_type"]
 
 
 class _Loader(yaml.SafeLoader):
@@ -25,8 +29,33 @@ _Loader.add_implicit_resolver(
 )
 
 
-def _parse(text: str) -> Any:
-    return yaml.load(text, Loader=_Loader)  # a SafeLoader subclass: no arbitrary objects
+class YamlSyntaxError(ValueError, yaml.YAMLError):
+    """Malformed YAML, reported as ``<source>:<line>:<column>: <problem>`` on one line
+    (a ``ValueError``: bad input; still a ``yaml.YAMLError`` for callers catching those)."""
+
+
+def _short(text: str, limit: int = 60) -> str:
+    one_line = " ".join(text.split())
+    return repr(one_line if len(one_line) <= limit else one_line[: limit - 3] + "...")
+
+
+def _parse(text: str, source: str | None = None) -> Any:
+    """``text`` read as YAML (a SafeLoader subclass: no arbitrary objects).
+
+    A syntax error raises :class:`YamlSyntaxError` naming ``source`` (a file name, or what
+    the text is; default: the text itself), the line and the column (1-based)."""
+    try:
+        return yaml.load(text, Loader=_Loader)
+    except yaml.YAMLError as err:
+        where = source if source is not None else f"YAML {_short(text)}"
+        mark = getattr(err, "problem_mark", None) or getattr(err, "context_mark", None)
+        if mark is not None:
+            where = f"{where}:{mark.line + 1}:{mark.column + 1}"
+        problem = " ".join(str(getattr(err, "problem", None) or err).split())
+        context = getattr(err, "context", None)
+        if context and getattr(err, "problem", None):
+            problem = f"{' '.join(str(context).split())}: {problem}"
+        raise YamlSyntaxError(f"{where}: {problem} (not valid YAML: fix the syntax there)") from None
 
 
 def _merge(into: dict[str, Any], update: dict[str, Any]) -> None:
@@ -39,9 +68,120 @@ def _merge(into: dict[str, Any], update: dict[str, Any]) -> None:
             into[key] = value
 
 
+# -- type checks ---------------------------------------------------------------------------
+
+
+def _describe(annotation: Any) -> str:
+    """``annotation`` in words: "an integer", "a number or null", ..."""
+    origin = typing.get_origin(annotation)
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_describe(a) for a in typing.get_args(annotation))
+    if origin is typing.Literal:
+        return f"one of {list(typing.get_args(annotation))}"
+    base = origin or annotation
+    names = {
+        type(None): "null",
+        bool: "true or false",
+        int: "an integer",
+        float: "a number",
+        str: "a string",
+        list: "a list",
+        tuple: "a list",
+        dict: "a mapping",
+    }
+    if base in names:
+        return names[base]
+    return f"a {getattr(base, '__name__', base)}"
+
+
+def _fits(value: Any, annotation: Any, key: str) -> bool:
+    """Whether ``value`` fits ``annotation``; element types of lists are checked too
+    (raising, with the element's key, where one does not fit)."""
+    if annotation is Any or annotation is object:
+        return True
+    origin = typing.get_origin(annotation)
+    args = typing.get_args(annotation)
+    if origin in (typing.Union, types.UnionType):
+        return any(_fits_quietly(value, a) for a in args)
+    if origin is typing.Literal:
+        return value in args
+    if annotation is type(None) or annotation is None:
+        return value is None
+    if annotation is bool:
+        return isinstance(value, bool)
+    if annotation is int:
+        return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+    if annotation is float:  # an integer is a fine float
+        return isinstance(value, numbers.Real) and not isinstance(value, bool)
+    if annotation is str:
+        return isinstance(value, str)
+    base = origin or annotation
+    if base in (list, tuple, collections.abc.Sequence):
+        if not isinstance(value, (list, tuple)):
+            return False
+        homogeneous = base is not tuple or (len(args) == 2 and args[1] is Ellipsis)
+        element = args[0] if args and homogeneous else Any
+        for i, item in enumerate(value):
+            check_type(f"{key}[{i}]", item, element)
+        return True
+    if base in (dict, collections.abc.Mapping):
+        return isinstance(value, dict)
+    if isinstance(base, type):
+        return isinstance(value, base)
+    return True  # an annotation this check does not know: left to the class's validate
+
+
+def _fits_quietly(value: Any, annotation: Any) -> bool:
+    try:
+        return _fits(value, annotation, "")
+    except ValueError:
+        return False
+
+
+def _refuse(key: str, value: Any, expected: str) -> ValueError:
+    return ValueError(f"{key} must be {expected}, got {value!r} ({type(value).__name__}).")
+
+
+def check_type(key: str, value: Any, annotation: Any) -> None:
+    """Raise ``ValueError("<key> must be <type>, got <value> (<type name>)")`` unless
+    ``value`` fits ``annotation`` (``int``, ``float`` (an int is fine), ``bool``, ``str``,
+    ``list[X]``, ``dict``, ``X | None``, ``Literal``...). ``True`` is not an integer."""
+    if not _fits(value, annotation, key):
+        raise _refuse(key, value, _describe(annotation))
+
+
+def check_like(key: str, value: Any, default: Any) -> None:
+    """Check a section's setting against its default: a number, string or boolean default
+    wants a value of that kind (an integer for an integer, a number for a float); a mapping
+    default wants a mapping, whose known settings are checked the same way."""
+    if isinstance(default, bool):
+        check_type(key, value, bool)
+    elif isinstance(default, numbers.Integral):
+        check_type(key, value, int)
+    elif isinstance(default, numbers.Real):
+        check_type(key, value, float)
+    elif isinstance(default, str):
+        check_type(key, value, str)
+    elif isinstance(default, dict) and default:
+        check_type(key, value, dict)
+        for sub, sub_default in default.items():
+            if sub in value:
+                check_like(f"{key}.{sub}", value[sub], sub_default)
+
+
+def check_fields(config: Any, prefix: str = "") -> None:
+    """Check every field of the dataclass instance ``config`` against its annotation
+    (``prefix`` starts each key in the messages, e.g. ``"ppo."``)."""
+    hints = typing.get_type_hints(type(config))
+    for f in dataclasses.fields(config):
+        if f.name in hints:
+            check_type(f"{prefix}{f.name}", getattr(config, f.name), hints[f.name])
+
+
 class YamlConfig:
     """Mixin for dataclass configs: ``load`` (YAML + overrides, merged into the defaults),
-    ``from_dict`` (unknown keys rejected), ``to_dict``; subclasses add ``validate``."""
+    ``from_dict`` (unknown keys rejected, values checked against the fields' types),
+    ``to_dict``; subclasses add ``validate``."""
 
     @classmethod
     def load(cls, path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> Any:
@@ -52,10 +192,18 @@ class YamlConfig:
         """
         data = copy.deepcopy(cls().to_dict())
         if path is not None:
-            loaded = _parse(Path(path).read_text()) or {}
+            file = Path(path)
+            if not file.is_file():
+                raise FileNotFoundError(
+                    f"config file {path} " + ("is a folder" if file.is_dir() else "does not exist")
+                    + ": give --config the path of a YAML file."
+                )
+            loaded = _parse(file.read_text(), source=str(path))
+            if loaded is None:
+                loaded = {}
             if not isinstance(loaded, dict):
                 raise ValueError(f"{path} must hold a mapping of config keys, got {type(loaded).__name__}.")
-            unknown = sorted(set(loaded) - set(data))
+            unknown = sorted(set(loaded) - set(data), key=str)
             if unknown:
                 raise ValueError(f"{path}: unknown config key(s) {unknown}; known keys: {sorted(data)}.")
             _merge(data, loaded)
@@ -69,18 +217,42 @@ class YamlConfig:
                 target = target.setdefault(part, {})
                 if not isinstance(target, dict):
                     raise ValueError(f"override {item!r}: {part!r} is not a section.")
-            target[leaf] = _parse(raw)
+            target[leaf] = _parse(raw, source=f"override {key}={_short(raw)}")
         return cls.from_dict(data)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Any:
+        if not isinstance(data, dict):
+            raise ValueError(f"a {cls.__name__} is read from a mapping of config keys, got {type(data).__name__}.")
         known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
+        unknown = sorted(set(data) - known, key=str)
         if unknown:
             raise ValueError(f"unknown config key(s) {unknown}; known keys: {sorted(known)}.")
+        cls.check_types(data)
         config = cls(**data)
         config.validate()
         return config
+
+    @classmethod
+    def check_types(cls, data: dict[str, Any]) -> None:
+        """Raise ``ValueError`` naming the key where a value does not fit its field's type,
+        or (in a section with defaults, such as ``optimizer``) its default's kind."""
+        hints = typing.get_type_hints(cls)
+        defaults = None
+        for f in dataclasses.fields(cls):
+            if f.name not in data:
+                continue
+            value = data[f.name]
+            if f.name in hints:
+                check_type(f.name, value, hints[f.name])
+            if isinstance(value, dict):
+                if defaults is None:
+                    defaults = cls()
+                default = getattr(defaults, f.name)
+                if isinstance(default, dict):
+                    for sub, sub_default in default.items():
+                        if sub in value:
+                            check_like(f"{f.name}.{sub}", value[sub], sub_default)
 
     def validate(self) -> None:
         """Raise ``ValueError`` on a bad value (subclasses check their fields)."""

@@ -39,7 +39,7 @@ from .config import YamlConfig
 from .data.schema import package_versions, write_json_atomic
 from .envs import shooter_game
 from .envs.street_nav import canonical_city
-from .runs import complete_checkpoints
+from .runs import open_run_dir
 
 __all__ = ["BASELINE_ENCODERS", "BENCHMARKS", "Benchmark", "ExperimentConfig", "run_experiment"]
 
@@ -58,9 +58,22 @@ class Benchmark:
     held_out_keys: tuple[str, ...]
 
     def collect(self, *args, **kwargs):
+        return self.collector_function()(*args, **kwargs)
+
+    def collector_function(self) -> Callable[..., Any]:
         from . import collect
 
-        return getattr(collect, self.collector)(*args, **kwargs)
+        return getattr(collect, self.collector)
+
+    def check_collect(self, settings: dict[str, Any], section: str) -> None:
+        """Raise unless every key of ``settings`` is a setting of the collector."""
+        import inspect
+
+        params = inspect.signature(self.collector_function()).parameters
+        takes = [n for n, p in params.items() if p.kind is p.KEYWORD_ONLY or n.startswith("frames_per_")]
+        unknown = sorted(set(settings) - set(takes))
+        if unknown:
+            raise ValueError(f"{section}: unknown setting(s) {unknown} of {self.collector}; it takes {takes}.")
 
 
 def _ant_maze_name(name: str) -> str:
@@ -199,16 +212,86 @@ def _with_behaviour(policy: Any, root: Path) -> Any:
     return out
 
 
+def _behaviour_config(config: ExperimentConfig, root: Path, game: str):
+    from .rl.train import TrainConfig
+
+    spec = {**config.behaviour, "env": f"atari:{game}", "run_dir": str(root / "behaviour" / game), "seed": 0}
+    return _step_config(TrainConfig, spec, f"behaviour (agent for {game})")
+
+
+def _pretrain_config(config: ExperimentConfig, root: Path, method: str):
+    from .pretrain import PretrainConfig
+
+    spec = {**config.pretrain, "dataset": str(root / "data"), "method": method, "run_dir": str(root / "pretrain" / method)}
+    return _step_config(PretrainConfig, spec, f"pretrain ({method})")
+
+
+def _train_config(config: ExperimentConfig, root: Path, architecture: dict[str, Any], method: str, game: str, seed: int):
+    from .rl.train import TrainConfig
+
+    encoder = method if method in BASELINE_ENCODERS else str(root / "pretrain" / method / "encoder")
+    spec = {"encoder_arch": architecture, **config.train, "env": f"{config.benchmark}:{game}", "encoder": encoder,
+            "seed": seed, "run_dir": str(config.train_dir(method, game, seed))}
+    return _step_config(TrainConfig, spec, f"train ({method} on {game}, seed {seed})")
+
+
+def _step_config(cls, spec: dict[str, Any], step: str):
+    """``cls`` from its defaults and ``spec``, an error naming the experiment's step."""
+    try:
+        return cls.from_dict(_merged(cls().to_dict(), spec))
+    except (ValueError, TypeError, KeyError) as err:
+        message = err.args[0] if isinstance(err, KeyError) and err.args else err
+        raise ValueError(f"{step}: {message}") from None
+
+
+def _architecture(config: ExperimentConfig) -> tuple[dict[str, Any], int]:
+    """The pretrained methods' encoder settings and frame stack (random and e2e build the
+    same architecture: the comparison is of weights)."""
+    from .pretrain import PretrainConfig
+
+    pretrain = _merged(dataclasses.asdict(PretrainConfig()), config.pretrain)
+    return pretrain["encoder"], int(pretrain["frame_stack"])
+
+
+_DIAGNOSTICS_KEYS = ("frames_per_game", "frames_per_task", "policy")
+
+
+def check_steps(config: ExperimentConfig, root: Path) -> None:
+    """Build every step's settings before the first one runs, so that a bad key or value
+    fails at once (naming the step), not after hours of collection."""
+    import inspect
+
+    from .data import OfflineDataset
+
+    bench = BENCHMARKS[config.benchmark]
+    bench.check_collect(config.collect_settings, "collect")
+    params = inspect.signature(OfflineDataset.add_values).parameters
+    unknown = sorted(set(config.values) - (set(params) - {"self"}))
+    if unknown:
+        raise ValueError(f"values: unknown setting(s) {unknown}; add_values takes {sorted(set(params) - {'self'})}.")
+    unknown = sorted(set(config.diagnostics) - set(_DIAGNOSTICS_KEYS))
+    if unknown:
+        raise ValueError(f"diagnostics: unknown setting(s) {unknown}; it takes {list(_DIAGNOSTICS_KEYS)}.")
+    for game in config.behaviour_games():
+        _behaviour_config(config, root, game)
+    for method in config.pretrain_methods:
+        _pretrain_config(config, root, method)
+    architecture, _ = _architecture(config)
+    for method in config.methods:
+        for game in config.rl_games:
+            for seed in config.seeds:
+                _train_config(config, root, architecture, method, game, seed)
+
+
 def _train_behaviour(config: ExperimentConfig, root: Path) -> None:
-    from .rl.train import TrainConfig, run_training
+    from .rl.train import run_training
 
     for game in config.behaviour_games():
         run = root / "behaviour" / game
-        done, started = (run / "metrics.json").exists(), bool(complete_checkpoints(run))
+        done, started = (run / "metrics.json").exists(), (run / "config.json").exists()
         print(f"[behaviour] agent for {game} -> {run}: {_status(done, started)}")
         if not done:
-            spec = _merged(TrainConfig().to_dict(), {**config.behaviour, "env": f"atari:{game}", "run_dir": str(run), "seed": 0})
-            run_training(TrainConfig.from_dict(spec), resume=started)
+            run_training(_behaviour_config(config, root, game), resume=started)
 
 
 def _merged(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
@@ -218,13 +301,27 @@ def _merged(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-#: what finished steps were made with: changing it would silently mix two experiments
-_FIXED = ("benchmark", "train_games", "behaviour", "collect", "values", "pretrain", "train", "diagnostics")
+def _started(root: Path) -> dict[str, bool]:
+    """Which of the settings' steps have begun in ``root`` (their outputs exist)."""
+    pretrained = any(root.glob("pretrain/*/config.json"))
+    diagnosed = (root / "eval_data").exists() or (root / "diagnostics").exists()
+    collected = (root / "data").exists()
+    return {
+        "benchmark": collected or any(root.glob("behaviour/*/config.json")),
+        "train_games": collected,
+        "behaviour": any(root.glob("behaviour/*/config.json")),
+        "collect": collected,
+        "values": pretrained or diagnosed,
+        "pretrain": pretrained,
+        "train": any(root.glob("train/*/*/seed_*/config.json")),
+        "diagnostics": diagnosed,
+    }
 
 
 def _check_unchanged(root: Path, config: ExperimentConfig) -> None:
-    """Refuse to continue a run with other data, pretraining or PPO settings (methods,
-    test games, seeds and ``rl_on_train_games`` may grow: their new steps just run)."""
+    """Refuse to continue a run with other settings for a step that has begun (methods,
+    test games, seeds and ``rl_on_train_games`` may grow: their new steps just run; a
+    section whose steps have not begun may change)."""
     import json
 
     if not (root / "experiment.json").exists():
@@ -232,10 +329,11 @@ def _check_unchanged(root: Path, config: ExperimentConfig) -> None:
     before, now = json.loads((root / "experiment.json").read_text())["config"], config.to_dict()
     before.setdefault("benchmark", "atari")  # runs from before navigation existed
     before.setdefault("behaviour", {})  # and from before behaviour agents
-    changed = [k for k in _FIXED if before.get(k) != now[k]]
+    changed = [k for k, begun in _started(root).items() if begun and before.get(k) != now[k]]
     if changed:
         detail = "; ".join(f"{k} was {before.get(k)!r}, now {now[k]!r}" for k in changed)
-        raise ValueError(f"{root} was run with other settings ({detail}): use a new run_dir, or restore them.")
+        raise ValueError(f"{root} was run with other settings ({detail}), and those steps have begun: use a new "
+                         "run_dir, or restore them.")
 
 
 def _status(done: bool, started: bool) -> str:
@@ -243,16 +341,23 @@ def _status(done: bool, started: bool) -> str:
 
 
 def run_experiment(config: ExperimentConfig) -> dict[str, Any]:
-    """Run (or finish) every step; returns the report (also in ``RUN/report``)."""
-    from .data import OfflineDataset
-    from .pretrain import PretrainConfig, Pretrainer
-    from .report import make_report
-    from .rl.train import TrainConfig, run_training
+    """Run (or finish) every step; returns the report (also in ``RUN/report``).
 
+    Every step's settings are checked first; ``run_dir`` is locked while it runs and must
+    be new, empty or an experiment's."""
     root = Path(config.run_dir)
-    _check_unchanged(root, config)
-    root.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(root / "experiment.json", {"config": config.to_dict(), "versions": package_versions()})
+    with open_run_dir(root, "experiment", resume=(root / "experiment.json").exists()):
+        check_steps(config, root)
+        _check_unchanged(root, config)
+        write_json_atomic(root / "experiment.json", {"config": config.to_dict(), "versions": package_versions()})
+        return _run_steps(config, root)
+
+
+def _run_steps(config: ExperimentConfig, root: Path) -> dict[str, Any]:
+    from .data import OfflineDataset
+    from .pretrain import Pretrainer, get_method
+    from .report import make_report
+    from .rl.train import run_training
 
     _train_behaviour(config, root)
     data = root / "data"
@@ -264,8 +369,6 @@ def run_experiment(config: ExperimentConfig) -> dict[str, Any]:
         BENCHMARKS[config.benchmark].collect(str(data), config.train_games, resume=started, **settings)
     dataset = OfflineDataset.load(data)
     wanted = {"binarize": True, "normalize": False, **config.values}
-    from .pretrain import get_method
-
     # values only where a method samples by them (the diagnostics probe them too)
     needed = bool(config.diagnostics) or any(get_method(m).needs_values for m in config.pretrain_methods)
     if needed and (not dataset.has_values or any(dataset.value_config.get(k) != v for k, v in wanted.items())):
@@ -274,28 +377,23 @@ def run_experiment(config: ExperimentConfig) -> dict[str, Any]:
 
     for method in config.pretrain_methods:
         run = root / "pretrain" / method
-        done, started = (run / "summary.json").exists(), bool(complete_checkpoints(run))
+        done, started = (run / "summary.json").exists(), (run / "config.json").exists()
         print(f"[pretrain] {method} -> {run}: {_status(done, started)}")
         if not done:
-            spec = _merged(dataclasses.asdict(PretrainConfig()), {**config.pretrain, "dataset": str(data), "method": method, "run_dir": str(run)})
-            Pretrainer(PretrainConfig.from_dict(spec), resume=started).run()
+            Pretrainer(_pretrain_config(config, root, method), resume=started).run()
 
-    # random and e2e build the pretrained methods' architecture: the comparison is of weights
-    pretrain = _merged(dataclasses.asdict(PretrainConfig()), config.pretrain)
-    architecture = pretrain["encoder"]
+    architecture, frame_stack = _architecture(config)
     if config.diagnostics:
-        _diagnose_encoders(config, root, architecture, int(pretrain["frame_stack"]))
+        _diagnose_encoders(config, root, architecture, frame_stack)
 
     for method in config.methods:
-        encoder = method if method in BASELINE_ENCODERS else str(root / "pretrain" / method / "encoder")
         for game in config.rl_games:
             for seed in config.seeds:
                 run = config.train_dir(method, game, seed)
-                done, started = (run / "metrics.json").exists(), bool(complete_checkpoints(run))
+                done, started = (run / "metrics.json").exists(), (run / "config.json").exists()
                 print(f"[train] {method} on {game}, seed {seed} -> {run}: {_status(done, started)}")
                 if not done:
-                    spec = {"encoder_arch": architecture, **config.train, "env": f"{config.benchmark}:{game}", "encoder": encoder, "seed": seed, "run_dir": str(run)}
-                    run_training(TrainConfig.from_dict(_merged(TrainConfig().to_dict(), spec)), resume=started)
+                    run_training(_train_config(config, root, architecture, method, game, seed), resume=started)
 
     return make_report(root)
 

@@ -1,6 +1,10 @@
-"""Checkpoint folders of a run directory, shared by ``vep pretrain`` and ``vep train``.
+"""Run directories and their checkpoints, shared by ``vep pretrain``, ``vep train`` and
+``vep experiment``.
 
-A checkpoint is a folder ``RUN/checkpoints/step_XXXXXXXX/``; its ``COMPLETE`` marker is
+A run directory is claimed with :func:`open_run_dir`: it is locked for as long as the run
+goes (a second process fails at once, naming the first one's pid), and it must be new or
+empty, or, with ``--resume``, hold a run of the same kind: a folder holding anything else
+is never written to. A checkpoint is a folder ``RUN/checkpoints/step_XXXXXXXX/``; its ``COMPLETE`` marker is
 written last, so a run killed while checkpointing resumes from the previous one. State
 files go through a temporary name and a rename, and are read back with
 ``weights_only=True`` (tensors and plain containers, never code).
@@ -8,16 +12,90 @@ files go through a temporary name and a rename, and are read back with
 
 from __future__ import annotations
 
+import io
+import json
 import os
+import pickle
 import shutil
 from pathlib import Path
 from typing import Any
 
 import torch
 
-__all__ = ["check_logger", "checkpoint_dir", "complete_checkpoints", "finish_checkpoint", "load_state", "make_logger", "save_state"]
+from .data.memmap_io import check_free_space
+from .errors import CheckpointError
+from .locks import LOCK_FILE, FolderLock
+
+__all__ = [
+    "check_logger",
+    "check_run_dir",
+    "checkpoint_dir",
+    "complete_checkpoints",
+    "finish_checkpoint",
+    "load_state",
+    "make_logger",
+    "open_run_dir",
+    "run_kind",
+    "save_state",
+]
 
 COMPLETE = "COMPLETE"
+#: the file that marks each kind of run finished
+FINISHED = {"pretrain": "summary.json", "train": "metrics.json", "experiment": "report"}
+
+
+def run_kind(run_dir: str | os.PathLike) -> str | None:
+    """The kind of run (``"pretrain"``, ``"train"``, ``"experiment"``) ``run_dir`` holds, or
+    ``None`` when it holds none."""
+    run_dir = Path(run_dir)
+    if (run_dir / "experiment.json").exists():
+        return "experiment"
+    try:
+        saved = json.loads((run_dir / "config.json").read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(saved, dict):
+        return None
+    if saved.get("kind") in FINISHED:
+        return saved["kind"]
+    config = saved.get("config") if isinstance(saved.get("config"), dict) else {}
+    # runs from before config.json named its kind
+    return "pretrain" if "method" in config else "train" if "ppo" in config else None
+
+
+def check_run_dir(run_dir: str | os.PathLike, kind: str, *, resume: bool) -> None:
+    """Raise unless ``run_dir`` may hold a ``kind`` run: without ``resume`` it must be new
+    or empty; with it, it must hold a ``kind`` run (one with no checkpoint yet starts
+    over). Reads only; :func:`open_run_dir` also takes the lock."""
+    run_dir = Path(run_dir)
+    if run_dir.exists() and not run_dir.is_dir():
+        raise FileExistsError(f"run_dir {run_dir} is a file; choose a folder.")
+    entries = sorted(p.name for p in run_dir.iterdir() if p.name != LOCK_FILE) if run_dir.exists() else []
+    held = run_kind(run_dir)
+    if (not entries and not resume) or (held == kind and resume):
+        return
+    if held == kind:
+        if (run_dir / FINISHED[kind]).exists():
+            raise FileExistsError(f"{run_dir} holds a finished {kind} run: use --resume (it returns at once) or a new run_dir.")
+        raise FileExistsError(f"{run_dir} holds an unfinished {kind} run: pass --resume to continue it, or choose a new run_dir.")
+    if not entries:
+        raise FileNotFoundError(f"--resume: {run_dir} holds no {kind} run to continue; drop --resume to start one.")
+    what = f"a {held} run" if held else f"other files ({', '.join(entries[:4])}{', ...' if len(entries) > 4 else ''})"
+    raise FileExistsError(f"{run_dir} holds {what}, not a {kind} run: choose a new or empty run_dir; nothing in it was changed.")
+
+
+def open_run_dir(run_dir: str | os.PathLike, kind: str, *, resume: bool) -> FolderLock:
+    """Lock ``run_dir`` (creating it) and check it with :func:`check_run_dir`; returns
+    the held lock (release it when the run ends). On an error nothing in the folder is
+    changed and the lock is released."""
+    check_run_dir(run_dir, kind, resume=resume)  # before the folder is created
+    lock = FolderLock(run_dir, "run_dir").acquire()
+    try:
+        check_run_dir(run_dir, kind, resume=resume)  # again, now that no one else can write it
+    except BaseException:
+        lock.release()
+        raise
+    return lock
 
 
 def checkpoint_dir(run_dir: str | os.PathLike, step: int) -> Path:
@@ -33,15 +111,39 @@ def complete_checkpoints(run_dir: str | os.PathLike) -> list[Path]:
 
 
 def save_state(state: dict[str, Any], path: str | os.PathLike) -> None:
+    """Write ``state`` with ``torch.save`` through a temporary file and a rename; its
+    size is known before the file is opened, so a full disk is a clear
+    :class:`~vep_torchrl.errors.NoSpaceError` and the previous checkpoint stays whole."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    check_free_space(path.parent, buffer.getbuffer().nbytes)
     tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(state, tmp)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(buffer.getbuffer())
+            f.flush()
+            os.fsync(f.fileno())
+    except OSError:
+        tmp.unlink(missing_ok=True)
+        raise
     tmp.rename(path)
 
 
 def load_state(path: str | os.PathLike) -> dict[str, Any]:
-    return torch.load(path, weights_only=True)
+    """Read a state written by :func:`save_state`: tensors and plain containers only
+    (``weights_only=True``), never code."""
+    try:
+        return torch.load(path, weights_only=True)
+    except FileNotFoundError:
+        raise
+    except (RuntimeError, pickle.UnpicklingError, EOFError, ValueError, OSError) as err:
+        # torch's own message advises weights_only=False, which would run the file's code
+        raise CheckpointError(
+            f"{path} is corrupt or not a vep-torchrl checkpoint ({type(err).__name__}); it holds more than tensors and "
+            "plain containers, or was cut short. Delete this checkpoint folder to resume from the one before it."
+        ) from None
 
 
 def finish_checkpoint(path: Path, step: int, keep: int) -> None:
@@ -56,6 +158,10 @@ def check_logger(kind: str) -> None:
     in ``validate``, so a bad name fails before anything runs)."""
     if kind not in ("csv", "tensorboard", "none"):
         raise ValueError(f"logger must be 'csv', 'tensorboard' or 'none', got {kind!r}.")
+    import importlib.util
+
+    if kind == "tensorboard" and importlib.util.find_spec("tensorboard") is None:
+        raise ValueError("logger=tensorboard needs the tensorboard package: pip install tensorboard, or use logger=csv.")
 
 
 def make_logger(kind: str, run_dir: str | os.PathLike):
@@ -66,10 +172,6 @@ def make_logger(kind: str, run_dir: str | os.PathLike):
     from torchrl.record.loggers import CSVLogger
 
     if kind == "tensorboard":
-        import importlib.util
-
-        if importlib.util.find_spec("tensorboard") is None:
-            raise ValueError("logger=tensorboard needs the tensorboard package: pip install tensorboard, or use logger=csv.")
         from torchrl.record.loggers import TensorboardLogger
 
         return TensorboardLogger(exp_name="logs", log_dir=str(run_dir))

@@ -30,6 +30,8 @@ from torchrl.data import (
     TensorStorage,
 )
 
+from ..errors import DatasetError
+from .memmap_io import check_inside, read_memmap, verify_manifest, write_memmap
 from .schema import EPISODE, METADATA_FILE, PIXELS, TASK, VALUE, DatasetMetadata, TaskInfo
 from .values import MonteCarloValue
 from .writer import CHUNKS_DIR, DATA_DIR, OfflineDatasetWriter, copy_into_memmap
@@ -85,11 +87,12 @@ class OfflineDataset:
         With ``path`` the dataset is written there and returned memory-mapped.
         """
         writer = OfflineDatasetWriter(path, tasks, chunk_frames=1 << 62)
-        writer.add_frames(
-            pixels, reward, done=done, terminated=terminated, truncated=truncated,
-            task=task, extra=extra, allow_open_end=allow_open_end,
-        )
-        return writer.close()
+        with writer:  # on an error the lock is released and the committed chunks stay
+            writer.add_frames(
+                pixels, reward, done=done, terminated=terminated, truncated=truncated,
+                task=task, extra=extra, allow_open_end=allow_open_end,
+            )
+            return writer.close()
 
     @classmethod
     def from_episodes(
@@ -107,22 +110,29 @@ class OfflineDataset:
         (bool, default ``True``; ``False`` marks a truncated episode) and ``"extra"``.
         """
         writer = OfflineDatasetWriter(path, tasks, chunk_frames=chunk_frames)
-        for i, ep in enumerate(episodes):
-            missing = {"pixels", "reward"} - set(ep)
-            if missing:
-                raise ValueError(f"episode {i} lacks {sorted(missing)}; it has {sorted(ep)}.")
-            writer.add_episode(
-                ep["pixels"],
-                ep["reward"],
-                task=ep.get("task", 0),
-                terminated=bool(ep.get("terminated", True)),
-                extra=ep.get("extra"),
-            )
-        return writer.close()
+        with writer:  # on an error the lock is released and the committed chunks stay
+            for i, ep in enumerate(episodes):
+                missing = {"pixels", "reward"} - set(ep)
+                if missing:
+                    raise ValueError(f"episode {i} lacks {sorted(missing)}; it has {sorted(ep)}.")
+                writer.add_episode(
+                    ep["pixels"],
+                    ep["reward"],
+                    task=ep.get("task", 0),
+                    terminated=bool(ep.get("terminated", True)),
+                    extra=ep.get("extra"),
+                )
+            return writer.close()
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> OfflineDataset:
-        """Open a dataset folder memory-mapped (pixels stay on disk until indexed)."""
+        """Open a dataset folder memory-mapped (pixels stay on disk until indexed).
+
+        Nothing in the folder is executed or written: entries that are not tensors, files
+        whose size differs from their metadata and links leaving the folder are refused
+        (:func:`~vep_torchrl.data.memmap_io.read_memmap`); :meth:`verify` also checks the
+        files' checksums.
+        """
         path = Path(path)
         if not path.exists():
             raise FileNotFoundError(f"no dataset at {path}.")
@@ -131,23 +141,35 @@ class OfflineDataset:
                 f"{path} is an unfinished dataset (chunks only). Finish it with "
                 f"OfflineDatasetWriter({str(path)!r}, tasks, resume=True).close()."
             )
+        check_inside(path / METADATA_FILE, path)
         metadata = DatasetMetadata.load(path)
         data_dir = path / DATA_DIR
         if not (data_dir / "meta.json").exists():
-            raise FileNotFoundError(f"{data_dir} is missing: the dataset's frames are gone.")
-        data = TensorDict.load_memmap(data_dir)
+            raise DatasetError(f"{data_dir} is missing: the dataset's frames are gone.")
+        data = read_memmap(data_dir, root=path)
+        if data.numel() != metadata.num_frames:
+            raise DatasetError(f"{data_dir} holds {data.numel()} frames where {path / METADATA_FILE} says "
+                               f"{metadata.num_frames}; the dataset is damaged.")
         value_config = None
         values_dir = path / VALUES_DIR
         if values_dir.exists():
-            values = TensorDict.load_memmap(values_dir)
+            values = read_memmap(values_dir, root=path)
             if values.batch_size != data.batch_size:
-                raise ValueError(
+                raise DatasetError(
                     f"{values_dir} holds {values.numel()} values for {data.numel()} frames; "
                     "recompute them with add_values()."
                 )
             data.update(values)
-            value_config = json.loads((values_dir / VALUES_CONFIG).read_text())
+            value_config = json.loads(check_inside(values_dir / VALUES_CONFIG, path).read_text())
         return cls(data, metadata, path=path, value_config=value_config)
+
+    def verify(self, *, checksums: bool = True) -> list[str]:
+        """Compare the dataset's files with the manifests written beside them: one line per
+        missing, resized or (with ``checksums``, reading every byte) altered file."""
+        if self.path is None:
+            return []
+        folders = [self.path / DATA_DIR] + ([self.path / VALUES_DIR] if (self.path / VALUES_DIR).exists() else [])
+        return [problem for folder in folders for problem in verify_manifest(folder, checksums=checksums)]
 
     def save(self, path: str | os.PathLike) -> OfflineDataset:
         """Write the dataset to a new folder and return it memory-mapped from there."""
@@ -254,17 +276,15 @@ class OfflineDataset:
 
     @staticmethod
     def _write_values(path: Path, values: torch.Tensor, config: Mapping[str, Any]) -> None:
-        target = path / VALUES_DIR
-        tmp = path / f".tmp_{VALUES_DIR}"
-        old = path / f".old_{VALUES_DIR}"
-        for stale in (tmp, old):
+        # the new values appear in one rename; the frames beside them are never touched
+        target, new, old = path / VALUES_DIR, path / f".new_{VALUES_DIR}", path / f".old_{VALUES_DIR}"
+        for stale in (new, old):
             if stale.exists():
                 shutil.rmtree(stale)
-        TensorDict({VALUE: values}, batch_size=values.shape).memmap(tmp, num_threads=0)
-        (tmp / VALUES_CONFIG).write_text(json.dumps(dict(config), indent=2, sort_keys=True))
+        write_memmap([TensorDict({VALUE: values}, batch_size=values.shape)], new, files={VALUES_CONFIG: dict(config)})
         if target.exists():
             os.rename(target, old)
-        os.rename(tmp, target)
+        os.rename(new, target)
         if old.exists():
             shutil.rmtree(old)
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import numbers
 import os
 import tempfile
 from dataclasses import dataclass, field
@@ -90,8 +91,28 @@ class TaskInfo:
         if isinstance(task, TaskInfo):
             return task
         if isinstance(task, str):
+            if not task:
+                raise ValueError("a task name must be a non-empty string, got ''.")
             return cls(name=task)
         if isinstance(task, dict):
+            known = [f.name for f in dataclasses.fields(cls)]
+            unknown = sorted(set(task) - set(known), key=str)
+            if unknown:
+                raise ValueError(
+                    f"task {task.get('name', task)!r} has unknown key(s) {unknown}; a task mapping takes {known} "
+                    "(put other information under 'notes')."
+                )
+            name = task.get("name")
+            if not isinstance(name, str) or not name:
+                raise ValueError(f"a task mapping needs a 'name' (a non-empty string), got {task!r}.")
+            for key in ("env", "behaviour_policy"):
+                if task.get(key) is not None and not isinstance(task[key], str):
+                    raise ValueError(f"task {name!r}: {key} must be a string or null, got {task[key]!r}.")
+            seed = task.get("seed")
+            if seed is not None and (not isinstance(seed, numbers.Integral) or isinstance(seed, bool)):
+                raise ValueError(f"task {name!r}: seed must be an integer or null, got {seed!r}.")
+            if not isinstance(task.get("notes", {}), dict):
+                raise ValueError(f"task {name!r}: notes must be a mapping, got {task['notes']!r}.")
             return cls(**task)
         raise TypeError(f"a task is a name, a dict or a TaskInfo, got {type(task).__name__}.")
 
@@ -120,19 +141,56 @@ class DatasetMetadata:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any], source: str = "metadata") -> DatasetMetadata:
+        """Read a ``metadata.json`` mapping; ``source`` (the file) starts every error message."""
+        corrupt = "the dataset metadata is corrupted (rewrite it, or re-create the dataset)"
+        if not isinstance(d, dict):
+            raise ValueError(f"{source} must hold a JSON object of metadata fields, got {type(d).__name__}; {corrupt}.")
         required = {"tasks", "frame_shape", "num_frames", "num_episodes"}
         missing = sorted(required - set(d))
         if missing:
             raise ValueError(f"{source} lacks the field(s) {missing}; it is not a vep-torchrl dataset.")
+
+        def bad(field_name: str, expected: str) -> ValueError:
+            value = d[field_name]
+            return ValueError(f"{source}: field {field_name!r} must be {expected}, got {value!r} ({type(value).__name__}); {corrupt}.")
+
+        def is_int(value: Any) -> bool:
+            return isinstance(value, int) and not isinstance(value, bool)
+
+        if "format_version" in d and not is_int(d["format_version"]):
+            raise bad("format_version", "an integer")
         if d.get("format_version", FORMAT_VERSION) > FORMAT_VERSION:
             raise ValueError(
                 f"{source} has format version {d['format_version']}, newer than this vep-torchrl "
                 f"reads ({FORMAT_VERSION}); upgrade vep-torchrl."
             )
+        tasks = d["tasks"]
+        if not isinstance(tasks, (list, tuple)):
+            raise bad("tasks", "a list of task names or mappings")
+        coerced = []
+        for i, task in enumerate(tasks):
+            if not isinstance(task, (str, dict, TaskInfo)):
+                raise ValueError(
+                    f"{source}: field 'tasks' must be a list of task names or mappings, and tasks[{i}] is "
+                    f"{task!r} ({type(task).__name__}); {corrupt}."
+                )
+            try:
+                coerced.append(TaskInfo.coerce(task))
+            except (TypeError, ValueError) as err:
+                raise ValueError(f"{source}: tasks[{i}]: {err}") from None
+        shape = d["frame_shape"]
+        if not isinstance(shape, (list, tuple)) or not all(is_int(n) and n >= 1 for n in shape):
+            raise bad("frame_shape", "a list of positive integers such as [3, 84, 84]")
+        for name in ("num_frames", "num_episodes"):
+            if not is_int(d[name]) or d[name] < 0:
+                raise bad(name, "an integer >= 0")
+        for name, kind, expected in (("versions", dict, "a mapping"), ("extra", dict, "a mapping"), ("created", str, "a string")):
+            if name in d and not isinstance(d[name], kind):
+                raise bad(name, expected)
         known = {f.name for f in dataclasses.fields(cls)}
         kwargs = {k: v for k, v in d.items() if k in known}
-        kwargs["tasks"] = [TaskInfo.coerce(t) for t in d["tasks"]]
-        kwargs["frame_shape"] = tuple(d["frame_shape"])
+        kwargs["tasks"] = coerced
+        kwargs["frame_shape"] = tuple(shape)
         return cls(**kwargs)
 
     def save(self, directory: str | os.PathLike) -> None:

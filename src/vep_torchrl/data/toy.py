@@ -72,24 +72,25 @@ def make_toy_dataset(
     writer = OfflineDatasetWriter(
         path, tasks, extra_metadata={"generator": "make_toy_dataset", "track": track, "max_steps": max_steps}
     )
-    for t in range(num_tasks):
-        p_up = 0.6 + 0.04 * (t % 3)
-        for _ in range(episodes_per_task):
-            moves = torch.where(torch.rand(max_steps, generator=gen) < p_up, 1, -1)
-            height = torch.cumsum(moves, 0).clamp(min=0)
-            height = torch.cat([torch.zeros(1, dtype=torch.long), height[:-1]])
-            reached = (height >= track - 1) & (moves == 1)
-            success = bool(reached.any())
-            length = int(reached.nonzero()[0]) + 1 if success else max_steps
-            height = height[:length].clamp(max=track)
-            reward = torch.zeros(length)
-            if success:
-                reward[-1] = 1.0
-            writer.add_episode(
-                render_toy_frames(height, t, size=size, track=track),
-                reward,
-                task=t,
-                terminated=success,
-                extra={"state": height.float().unsqueeze(-1)},
-            )
-    return writer.close()
+    with writer:  # on an error the lock is released
+        for t in range(num_tasks):
+            p_up = 0.6 + 0.04 * (t % 3)
+            for _ in range(episodes_per_task):
+                moves = torch.where(torch.rand(max_steps, generator=gen) < p_up, 1, -1)
+                height = torch.cumsum(moves, 0).clamp(min=0)
+                height = torch.cat([torch.zeros(1, dtype=torch.long), height[:-1]])
+                reached = (height >= track - 1) & (moves == 1)
+                success = bool(reached.any())
+                length = int(reached.nonzero()[0]) + 1 if success else max_steps
+                height = height[:length].clamp(max=track)
+                reward = torch.zeros(length)
+                if success:
+                    reward[-1] = 1.0
+                writer.add_episode(
+                    render_toy_frames(height, t, size=size, track=track),
+                    reward,
+                    task=t,
+                    terminated=success,
+                    extra={"state": height.float().unsqueeze(-1)},
+                )
+        return writer.close()

@@ -3,14 +3,18 @@
 On disk a dataset being written is a folder of chunks::
 
     PATH/chunks/chunk_000000/   a memmap TensorDict of whole episodes, plus chunk.json
-    PATH/chunks/chunk_000001/
+    PATH/chunks/chunk_000001/   and manifest.json (every file's size and SHA-256)
     ...
 
 A chunk is written to a hidden temporary folder and renamed into place, so a crash keeps
 every finished chunk and loses only the one being written; ``resume=True`` continues after
-the last finished chunk. ``close()`` consolidates the chunks into ``PATH/data/`` (one flat
-memmap TensorDict, copied chunk by chunk so memory stays bounded) and writes
-``metadata.json``; only then is the dataset loadable.
+the last finished chunk, after verifying every chunk against its manifest (a damaged one is
+set aside in ``PATH/damaged_chunks/`` and its frames are written again). A chunk may carry a
+key (``flush(key=...)``, e.g. a task and segment of a collection) so that a collector can
+tell which ones to redo. ``close()`` consolidates the chunks, in name order, into
+``PATH/data/`` (one flat memmap TensorDict, copied chunk by chunk so memory stays bounded;
+episode ids renumbered in that order) and writes ``metadata.json``; only then is the
+dataset loadable. The folder is locked while a writer has it open.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -26,6 +31,8 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
+from ..locks import LOCK_FILE, FolderLock
+from .memmap_io import check_key, read_memmap, verify_manifest, write_memmap
 from .schema import (
     DONE,
     EPISODE,
@@ -45,6 +52,7 @@ __all__ = ["OfflineDatasetWriter", "frames_to_tensordict"]
 CHUNKS_DIR = "chunks"
 DATA_DIR = "data"
 CHUNK_INFO = "chunk.json"
+DAMAGED_DIR = "damaged_chunks"
 
 
 def _as_tensor(name: str, x: Any) -> torch.Tensor:
@@ -151,6 +159,7 @@ def frames_to_tensordict(
         batch_size=[n],
     )
     for key, value in (extra or {}).items():
+        check_key(key)
         v = _as_tensor(key, value)
         if v.shape[:1] != (n,):
             raise ValueError(f"extra key {key!r} has shape {tuple(v.shape)}; it needs {n} rows.")
@@ -194,7 +203,7 @@ class OfflineDatasetWriter:
         self._pending_frames = 0
         self._memory_chunks: list[TensorDict] = []
         self._next_episode = 0
-        self._num_chunks = 0
+        self._info: dict[str, dict[str, Any]] = {}  # committed chunks on disk, by folder name
         self._frames = 0
         self._template: TensorDict | None = None
         self._closed = False
@@ -213,6 +222,14 @@ class OfflineDatasetWriter:
             raise FileExistsError(
                 f"{self.path} already holds a finished dataset; choose another path or delete it."
             )
+        self._lock = FolderLock(self.path, "dataset path").acquire()
+        try:
+            self._open_chunks(resume)
+        except BaseException:
+            self._lock.release()
+            raise
+
+    def _open_chunks(self, resume: bool) -> None:
         chunks = self._finished_chunks()
         if chunks and not resume:
             raise FileExistsError(
@@ -222,23 +239,53 @@ class OfflineDatasetWriter:
         self._chunk_root.mkdir(parents=True, exist_ok=True)
         for stale in self._chunk_root.glob(".tmp_*"):
             shutil.rmtree(stale)  # a chunk that was being written when the writer died
+        names = [t.name for t in self.tasks]
         for chunk in chunks:
             info = json.loads((chunk / CHUNK_INFO).read_text())
-            if info["tasks"] != [t.name for t in self.tasks]:
-                raise ValueError(
-                    f"{chunk} was written for tasks {info['tasks']}, not {[t.name for t in self.tasks]}."
-                )
+            if info["tasks"] != names:
+                raise ValueError(f"{chunk} was written for tasks {info['tasks']}, not {names}.")
+            before = info.get("extra_metadata", self.extra_metadata)
+            if not self.extra_metadata:  # finishing a dataset, e.g. OfflineDatasetWriter(path, tasks, resume=True).close()
+                self.extra_metadata = dict(before)
+            if before != self.extra_metadata:
+                changed = sorted(k for k in set(before) | set(self.extra_metadata) if before.get(k) != self.extra_metadata.get(k))
+                detail = "; ".join(f"{k} was {before.get(k)!r}, now {self.extra_metadata.get(k)!r}" for k in changed)
+                raise ValueError(f"{chunk} was written with other settings ({detail}): resume with the same ones, "
+                                 "or write a new dataset.")
+            damage = self._damage(chunk)
+            if damage:
+                aside = self.path / DAMAGED_DIR / chunk.name
+                aside.parent.mkdir(exist_ok=True)
+                shutil.rmtree(aside, ignore_errors=True)
+                os.rename(chunk, aside)
+                warnings.warn(f"{chunk} is damaged ({damage}); it is set aside in {aside} and its frames will be "
+                              "written again.", stacklevel=4)
+                continue
+            self._info[chunk.name] = info
             self._next_episode = max(self._next_episode, info["last_episode"] + 1)
             self._frames += info["frames"]
-        self._num_chunks = len(chunks)
-        if chunks:
-            self._template = TensorDict.load_memmap(chunks[0])[:0].clone()
+        if self._info:
+            self._template = read_memmap(self._chunk_root / min(self._info))[:0].clone()
+
+    @staticmethod
+    def _damage(chunk: Path) -> str | None:
+        """Why ``chunk`` cannot be used (a missing, resized or altered file), or ``None``."""
+        try:
+            read_memmap(chunk)
+        except (ValueError, RuntimeError) as err:
+            return str(err)
+        problems = verify_manifest(chunk)
+        return "; ".join(problems) if problems else None
 
     def _finished_chunks(self) -> list[Path]:
         root = self.path / CHUNKS_DIR if self.path is not None else None
         if root is None or not root.exists():
             return []
         return sorted(p for p in root.glob("chunk_*") if (p / CHUNK_INFO).exists())
+
+    def committed_keys(self) -> dict[str, int]:
+        """The keys of the committed chunks (see :meth:`flush`) and their frames."""
+        return {info["key"]: info["frames"] for info in self._info.values() if info.get("key") is not None}
 
     @property
     def num_frames(self) -> int:
@@ -252,8 +299,11 @@ class OfflineDatasetWriter:
     def committed_frames_per_task(self) -> list[int]:
         """Frames of each task in the committed chunks (what a resumed writer starts from)."""
         counts = torch.zeros(len(self.tasks), dtype=torch.int64)
-        for chunk in self._finished_chunks():
-            counts += torch.bincount(TensorDict.load_memmap(chunk)[TASK], minlength=len(self.tasks))
+        for name, info in self._info.items():
+            if "task_frames" in info:
+                counts += torch.tensor(info["task_frames"])
+            else:  # a chunk from before chunk.json counted them
+                counts += torch.bincount(read_memmap(self._chunk_root / name)[TASK], minlength=len(self.tasks))
         for td in self._memory_chunks:
             counts += torch.bincount(td[TASK], minlength=len(self.tasks))
         return counts.tolist()
@@ -354,29 +404,37 @@ class OfflineDatasetWriter:
                 f"(dataset vs new): {diff}."
             )
 
-    def flush(self) -> None:
-        """Commit the pending episodes as one chunk."""
+    def flush(self, key: str | None = None) -> None:
+        """Commit the pending episodes as one chunk.
+
+        ``key`` names the chunk (``chunks/chunk_<key>``, consolidated in name order) for a
+        writer whose caller regenerates chunks by key on resume; see :meth:`committed_keys`.
+        """
         if not self._pending:
             return
         td = torch.cat(self._pending) if len(self._pending) > 1 else self._pending[0]
         if self.path is None:
             self._memory_chunks.append(td)
         else:
-            name = f"chunk_{self._num_chunks:06d}"
-            tmp = self._chunk_root / f".tmp_{name}"
-            if tmp.exists():
-                shutil.rmtree(tmp)
-            # copy_existing: frames may still be views of a source memmap (importers)
-            td.memmap(tmp, num_threads=0, copy_existing=True)
+            if key is not None:
+                name = f"chunk_{check_key(key)}"
+                if name in self._info:
+                    raise FileExistsError(f"{self._chunk_root / name} is already committed.")
+            else:
+                name = f"chunk_{len(self._info):06d}"
+                while name in self._info or (self._chunk_root / name).exists():
+                    name = f"chunk_{int(name[6:]) + 1:06d}"
             info = {
                 "frames": td.numel(),
                 "first_episode": int(td[EPISODE][0]),
                 "last_episode": int(td[EPISODE][-1]),
                 "tasks": [t.name for t in self.tasks],
+                "task_frames": torch.bincount(td[TASK], minlength=len(self.tasks)).tolist(),
+                "key": key,
+                "extra_metadata": self.extra_metadata,
             }
-            (tmp / CHUNK_INFO).write_text(json.dumps(info))
-            os.rename(tmp, self._chunk_root / name)
-        self._num_chunks += 1
+            write_memmap([td], self._chunk_root / name, files={CHUNK_INFO: info})
+            self._info[name] = info
         self._frames += td.numel()
         self._pending = []
         self._pending_frames = 0
@@ -395,22 +453,29 @@ class OfflineDatasetWriter:
         if self._template is None:
             raise ValueError("no frames were written; a dataset needs at least one episode.")
         frame_shape = tuple(self._template[PIXELS].shape[1:])
-        metadata = DatasetMetadata(
-            tasks=self.tasks,
-            frame_shape=frame_shape,
-            num_frames=self._frames,
-            num_episodes=self._next_episode,
-            extra=self.extra_metadata,
-        )
-        self._closed = True
         if self.path is None:
+            self._closed = True
             data = torch.cat(self._memory_chunks) if len(self._memory_chunks) > 1 else self._memory_chunks[0]
-            return OfflineDataset(data, metadata)
-        chunks = self._finished_chunks()
-        data_dir = self.path / DATA_DIR
-        copy_into_memmap([TensorDict.load_memmap(c) for c in chunks], data_dir)
-        metadata.save(self.path)
+            return OfflineDataset(data, _metadata(self, frame_shape, self._next_episode))
+        names = sorted(self._info)
+        firsts, offsets = [self._info[n]["first_episode"] for n in names], [0]
+        for n in names:
+            offsets.append(offsets[-1] + self._info[n]["last_episode"] - self._info[n]["first_episode"] + 1)
+
+        def renumber(i: int, part: TensorDict) -> TensorDict:
+            # chunks redone on resume were numbered after the others: number them in order
+            if firsts[i] == offsets[i]:
+                return part
+            part = part.clone(recurse=False)
+            part.set(EPISODE, part.get(EPISODE) - firsts[i] + offsets[i])
+            return part
+
+        write_memmap([read_memmap(self._chunk_root / n) for n in names], self.path / DATA_DIR, adjust=renumber)
+        _metadata(self, frame_shape, offsets[-1]).save(self.path)
+        self._closed = True
         shutil.rmtree(self._chunk_root)
+        self._lock.release()
+        (self.path / LOCK_FILE).unlink(missing_ok=True)
         return OfflineDataset.load(self.path)
 
     def __enter__(self) -> OfflineDatasetWriter:
@@ -422,24 +487,22 @@ class OfflineDatasetWriter:
             self.close()
         elif exc_type is not None:
             self._pending = []
+            if self.path is not None:
+                self._lock.release()
+
+
+def _metadata(writer: OfflineDatasetWriter, frame_shape: tuple[int, ...], num_episodes: int) -> DatasetMetadata:
+    return DatasetMetadata(
+        tasks=writer.tasks,
+        frame_shape=frame_shape,
+        num_frames=writer._frames,
+        num_episodes=num_episodes,
+        extra=writer.extra_metadata,
+    )
 
 
 def copy_into_memmap(parts: Sequence[TensorDict], directory: Path) -> TensorDict:
-    """Concatenate ``parts`` into one memmap TensorDict at ``directory``, part by part.
-
-    Written to a temporary sibling and renamed, so ``directory`` appears complete or not at all.
-    """
-    if directory.exists():
-        raise FileExistsError(f"{directory} already exists.")
-    tmp = directory.with_name(f".tmp_{directory.name}")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    total = sum(p.numel() for p in parts)
-    out = parts[0][:1].expand(total).memmap_like(tmp, num_threads=0)
-    start = 0
-    for p in parts:
-        out[start : start + p.numel()] = p
-        start += p.numel()
-    del out
-    os.rename(tmp, directory)
-    return TensorDict.load_memmap(directory)
+    """Concatenate ``parts`` into a new memmap folder ``directory`` (see :func:`write_memmap`)
+    and return it mapped."""
+    write_memmap(parts, directory)
+    return read_memmap(directory)

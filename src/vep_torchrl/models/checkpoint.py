@@ -13,6 +13,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
@@ -107,6 +108,12 @@ def load_encoder(
         state = load_file(str(Path(path) / WEIGHTS_FILE), device=map_location)
     except (SafetensorError, OSError) as err:
         raise ValueError(f"{Path(path) / WEIGHTS_FILE} is corrupted ({err}); re-export the checkpoint.") from err
+    for key, tensor in state.items():
+        if (tensor.is_floating_point() or tensor.is_complex()) and not bool(torch.isfinite(tensor).all()):
+            raise ValueError(
+                f"{Path(path) / WEIGHTS_FILE}: weight {key} holds NaN/inf values; the checkpoint is corrupt "
+                "(re-export it, or retrain)"
+            )
     try:
         missing, unexpected = encoder.load_state_dict(state, strict=False)
     except RuntimeError as err:  # shape mismatches

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+import numbers
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -71,8 +73,92 @@ class PretrainConfig(YamlConfig):
         every = self.probe_settings["every"]
         if not isinstance(every, int) or isinstance(every, bool) or every < 0:
             raise ValueError(f"probe.every must be an integer >= 0 (0: no online probe), got {every!r}.")
+        if self.threads is not None and (not _is_int(self.threads) or self.threads < 1):
+            raise ValueError(f"threads must be an integer >= 1, or null (torch's default), got {self.threads!r}.")
+        if not _is_number(self.collapse_spread) or not 0.0 < self.collapse_spread < 1.0:
+            raise ValueError(f"collapse_spread must be in (0, 1) (a ratio to the starting spread), got {self.collapse_spread!r}.")
+        if not _is_int(self.collapse_patience) or self.collapse_patience < 1:
+            raise ValueError(f"collapse_patience must be an integer >= 1, got {self.collapse_patience!r}.")
+        self._validate_probe()
+        self._validate_optimizer()
+        embed_dim = self.encoder.get("embed_dim")
+        if embed_dim is not None and (not _is_int(embed_dim) or embed_dim < 1):
+            raise ValueError(f"encoder.embed_dim must be an integer >= 1, got {embed_dim!r}.")
+        self._validate_v_thresh()
+
+    def _validate_probe(self) -> None:
+        probe = self.probe_settings
+        if not probe["every"]:
+            return  # the probe is off: its other settings are unused
+        held_out, frames, seed, unseen = probe["held_out"], probe["frames_per_task"], probe["seed"], probe["unseen"]
+        if not _is_number(held_out) or not 0.0 < held_out < 1.0:
+            raise ValueError(f"probe.held_out is the share of episodes held out, in (0, 1); got {held_out!r}.")
+        if not _is_int(frames) or frames < 10:
+            raise ValueError(f"probe.frames_per_task must be an integer >= 10, got {frames!r}.")
+        if not _is_int(seed):
+            raise ValueError(f"probe.seed must be an integer, got {seed!r}.")
+        if not isinstance(unseen, str):
+            raise ValueError(f"probe.unseen is a dataset folder of unseen tasks ('': none), got {unseen!r}.")
+
+    def _validate_optimizer(self) -> None:
+        import inspect
+
+        import torch
+
+        spec = self.optimizer
+        classes = {"adam": torch.optim.Adam, "adamw": torch.optim.AdamW}
+        name = spec.get("name", "adam")
+        if not isinstance(name, str) or name.lower() not in classes:
+            raise ValueError(f"optimizer.name must be one of {sorted(classes)}, got {name!r}.")
+        known = set(inspect.signature(classes[name.lower()]).parameters) - {"self", "params"}
+        unknown = sorted(set(spec) - known - {"name"}, key=str)
+        if unknown:
+            raise ValueError(f"unknown optimizer setting(s) {unknown} for {name}; known: {sorted(known | {'name'})}.")
+        lr = spec.get("lr", 1e-3)
+        if not _is_number(lr) or not 0.0 < lr < math.inf:
+            raise ValueError(f"optimizer.lr must be a finite number > 0, got {lr!r}.")
+        if "betas" in spec:
+            betas = spec["betas"]
+            if (not isinstance(betas, (list, tuple)) or len(betas) != 2
+                    or not all(_is_number(b) and 0.0 <= b < 1.0 for b in betas)):
+                raise ValueError(f"optimizer.betas must be two numbers in [0, 1), e.g. [0.5, 0.999], got {betas!r}.")
+        for key in ("weight_decay", "eps"):
+            value = spec.get(key, 0.0)
+            if not _is_number(value) or not 0.0 <= value < math.inf:
+                raise ValueError(f"optimizer.{key} must be a finite number >= 0, got {value!r}.")
+
+    def _validate_v_thresh(self) -> None:
+        """``sampler.v_thresh`` against the method's sampler (a method registered after the
+        config is read is checked by its sampler when the run builds it)."""
+        from ..samplers import TemporalValueSampler, ValueTripletSampler
+        from .methods import METHODS
+
+        method = METHODS.get(self.method)
+        if method is None:
+            return
+        settings = {**method.sampler_kwargs, **self.sampler}
+        if "v_thresh" not in settings:
+            return
+        v = settings["v_thresh"]
+        sampler = method.sampler if isinstance(method.sampler, type) else None
+        if sampler is not None and issubclass(sampler, ValueTripletSampler) and not (_is_number(v) and 0.0 < v < 1.0):
+            raise ValueError(
+                f"sampler.v_thresh must be in (0, 1) for method {self.method!r} (values lie in (0, 1]; "
+                f"the paper uses 0.03 to 0.15), got {v!r}."
+            )
+        if (sampler is not None and issubclass(sampler, TemporalValueSampler) and v is not None
+                and not (_is_number(v) and 0.0 < v < math.inf)):
+            raise ValueError(f"sampler.v_thresh must be a number > 0, or null (unbounded), for method {self.method!r}, got {v!r}.")
 
     @property
     def probe_settings(self) -> dict[str, Any]:
         """``probe`` over :data:`PROBE_DEFAULTS`."""
         return {**PROBE_DEFAULTS, **self.probe}
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)

@@ -30,11 +30,13 @@ from ..data.schema import PIXELS, package_versions, write_json_atomic
 from ..models.checkpoint import save_encoder
 from ..models.encoders import ImageEncoder, build_encoder
 from ..runs import (
+    check_run_dir,
     checkpoint_dir,
     complete_checkpoints,
     finish_checkpoint,
     load_state,
     make_logger,
+    open_run_dir,
     save_state,
 )
 from ..samplers.frame_stack import FrameStackSampler, StackFrames
@@ -69,6 +71,23 @@ class Pretrainer:
             torch.set_num_threads(int(config.threads))
         self.run_dir = Path(config.run_dir)
         self.method = get_method(config.method)
+        # every rank refuses a folder holding another run (so every rank exits with the
+        # message), before anything is built; rank 0 then owns it, locked until run() ends
+        check_run_dir(self.run_dir, "pretrain", resume=resume)
+        self._lock = None
+        self._setup()
+        if self.rank == 0:
+            self._lock = open_run_dir(self.run_dir, "pretrain", resume=resume)
+        self.step = 0
+        if resume:
+            try:
+                self._resume()
+            except BaseException:
+                self._release()
+                raise
+
+    def _setup(self) -> None:
+        config = self.config
         self.dataset = self._load_dataset()
         torch.manual_seed(config.seed)  # the same initial weights on every rank
         self.encoder = self._build_encoder()
@@ -93,14 +112,10 @@ class Pretrainer:
         self.buffer = self.dataset.as_replay_buffer(
             drawing, batch_size=config.batch_size, generator=self.generator, prefetch=config.prefetch or None, transform=transform
         )
-        self.step = 0
-        if resume:
-            self._resume()
-        elif (self.run_dir / "checkpoints").exists():
-            raise FileExistsError(
-                f"{self.run_dir} already holds checkpoints: pass --resume to continue that run, "
-                "or choose another run_dir."
-            )
+
+    def _release(self) -> None:
+        if self._lock is not None:
+            self._lock.release()
 
     # -- construction -----------------------------------------------------------------
     def _load_dataset(self) -> OfflineDataset:
@@ -158,8 +173,8 @@ class Pretrainer:
 
     def _resume(self) -> None:
         found = self.checkpoints()
-        if not found:
-            raise FileNotFoundError(f"--resume: {self.run_dir / 'checkpoints'} holds no complete checkpoint.")
+        if not found:  # killed before its first checkpoint: it starts over
+            return
         latest = found[-1]
         file = latest / f"trainer_rank{self.rank}.pt"
         if not file.exists():
@@ -254,7 +269,14 @@ class Pretrainer:
         Every logging step also measures the embeddings' spread (:class:`CollapseMonitor`):
         a collapse warns once (:class:`CollapseWarning`) or, with ``on_collapse="stop"``,
         ends the run there. With ``probe.every`` the :class:`OnlineProbe` measures the
-        encoder at step 0, every ``probe.every`` steps and at the end."""
+        encoder at step 0, every ``probe.every`` steps and at the end. The run folder's lock
+        is released when it returns."""
+        try:
+            return self._run()
+        finally:
+            self._release()
+
+    def _run(self) -> dict[str, Any]:
         cfg = self.config
         finished = self.run_dir / "summary.json"
         if finished.exists():  # resuming a run that had ended, at its last step or stopped on a collapse
@@ -263,7 +285,7 @@ class Pretrainer:
                 return summary
         if self.rank == 0:
             self.run_dir.mkdir(parents=True, exist_ok=True)
-            write_json_atomic(self.run_dir / "config.json", {"config": cfg.to_dict(), "versions": package_versions()})
+            write_json_atomic(self.run_dir / "config.json", {"kind": "pretrain", "config": cfg.to_dict(), "versions": package_versions()})
         logger = self._logger()
         bar = tqdm(total=cfg.steps, initial=self.step, desc=f"pretrain {self.method.name}", disable=self.rank != 0)
         start, t0, metrics = self.step, time.perf_counter(), {}

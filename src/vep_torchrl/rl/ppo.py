@@ -82,18 +82,34 @@ class PPOConfig:
     seed: int = 0
 
     def validate(self) -> None:
+        """Raise ``ValueError`` naming the setting (``ppo.<name>``) on a value of the wrong
+        type or out of range; runs when a :class:`TrainConfig` is validated."""
+        from ..config import check_fields
+
+        check_fields(self, prefix="ppo.")  # types first: the range checks compare numbers
         for name in ("num_envs", "frames_per_batch", "total_frames", "epochs", "minibatch", "num_frames", "frame_stack"):
-            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+            if getattr(self, name) < 1:
                 raise ValueError(f"ppo.{name} must be an integer >= 1, got {getattr(self, name)!r}.")
+        if self.hidden < 0:
+            raise ValueError(f"ppo.hidden must be an integer >= 0 (0: one linear layer per head), got {self.hidden!r}.")
+        for name in ("gamma", "lmbda"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"ppo.{name} must be in [0, 1], got {getattr(self, name)!r}.")
+        for name in ("lr", "clip_epsilon", "max_grad_norm"):
+            if not 0.0 < getattr(self, name) < math.inf:
+                raise ValueError(f"ppo.{name} must be a finite number > 0, got {getattr(self, name)!r}.")
+        for name in ("entropy_coeff", "critic_coeff"):
+            if not 0.0 <= getattr(self, name) < math.inf:
+                raise ValueError(f"ppo.{name} must be a finite number >= 0, got {getattr(self, name)!r}.")
+        if self.clip_value is not None and not 0.0 < self.clip_value < math.inf:
+            raise ValueError(f"ppo.clip_value must be a finite number > 0, or null (no value clipping), got {self.clip_value!r}.")
         if self.frames_per_batch % self.num_envs:
             raise ValueError(
                 f"ppo.frames_per_batch ({self.frames_per_batch}) must be a multiple of ppo.num_envs ({self.num_envs})."
             )
         workers = self.collector_workers
-        if not isinstance(workers, int) or workers < 0 or (workers and self.num_envs % workers):
+        if workers < 0 or (workers and self.num_envs % workers):
             raise ValueError(f"ppo.collector_workers must be 0 or divide ppo.num_envs ({self.num_envs}), got {workers!r}.")
-        if not isinstance(self.extra_keys, (list, tuple)) or not all(isinstance(k, str) for k in self.extra_keys):
-            raise ValueError(f"ppo.extra_keys is a list of observation names, got {self.extra_keys!r}.")
 
 
 class FrameStackEncoder(nn.Module):

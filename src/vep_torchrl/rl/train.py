@@ -40,6 +40,7 @@ from ..runs import (
     finish_checkpoint,
     load_state,
     make_logger,
+    open_run_dir,
     save_state,
 )
 from .ppo import PPO, PPOConfig, serial_envs
@@ -250,7 +251,15 @@ def _plot(metrics: dict, path: Path) -> None:
 
 
 def run_training(config: TrainConfig, *, resume: bool = False) -> dict[str, Any]:
-    """Train, evaluate and write the run directory; returns what ``metrics.json`` holds."""
+    """Train, evaluate and write the run directory; returns what ``metrics.json`` holds.
+
+    The run directory must be new or empty (or, with ``resume``, hold this run); it is
+    locked while the run goes."""
+    with open_run_dir(config.run_dir, "train", resume=resume):
+        return _run_training(config, resume)
+
+
+def _run_training(config: TrainConfig, resume: bool) -> dict[str, Any]:
     if config.threads:
         torch.set_num_threads(config.threads)
     run_dir = Path(config.run_dir)
@@ -265,6 +274,7 @@ def run_training(config: TrainConfig, *, resume: bool = False) -> dict[str, Any]
     write_json_atomic(
         run_dir / "config.json",
         {
+            "kind": "train",
             "config": config.to_dict(),
             "resolved": {"env_kwargs": env_kwargs, "ppo": dataclasses.asdict(ppo.config)},
             "versions": package_versions(),
@@ -356,8 +366,8 @@ def _read_json(path: Path) -> dict:
 
 def _resume(config: TrainConfig, ppo: PPO) -> dict[str, Any]:
     found = complete_checkpoints(config.run_dir)
-    if not found:
-        raise FileNotFoundError(f"--resume: {Path(config.run_dir) / 'checkpoints'} holds no complete checkpoint.")
+    if not found:  # killed before its first checkpoint: it starts over
+        return {"curve": [], "evaluations": [], "seconds": 0.0}
     state = load_state(found[-1] / "state.pt")
     saved = TrainConfig.from_dict(state["config"])
     for key in ("env", "encoder", "encoder_arch", "seed"):

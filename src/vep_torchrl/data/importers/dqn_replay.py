@@ -223,12 +223,13 @@ def import_dqn_replay(
         info.env = "DQN Replay Dataset"
     info.notes.setdefault("files", [str(f["observation"]) for f in all_files])
     writer = OfflineDatasetWriter(path, [info], chunk_frames=block_frames, extra_metadata={"importer": "dqn_replay"})
-    read = 0
-    with tqdm(desc=f"import {info.name}", unit="frame") as progress:
-        for files in all_files:
-            read += _import_checkpoint(writer, files, 0, drop_padding, block_frames, progress)
-    writer.extra_metadata.update(frames_read=read, padding_frames_dropped=read - writer.num_frames)
-    return writer.close()
+    with writer:  # on an error the lock is released and the committed chunks stay
+        read = 0
+        with tqdm(desc=f"import {info.name}", unit="frame") as progress:
+            for files in all_files:
+                read += _import_checkpoint(writer, files, 0, drop_padding, block_frames, progress)
+        writer.extra_metadata.update(frames_read=read, padding_frames_dropped=read - writer.num_frames)
+        return writer.close()
 
 
 def _ckpt_number(files: dict[str, Path]) -> int | None:

@@ -15,10 +15,10 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import torch
-from tensordict import TensorDict
 from tqdm.auto import tqdm
 
 from ..dataset import OfflineDataset
+from ..memmap_io import read_memmap
 from ..schema import TaskInfo
 from ..writer import OfflineDatasetWriter
 
@@ -67,7 +67,7 @@ def import_torchrl_dataset(
             f"{root} is not a TorchRL memmap dataset (no meta.json). For MinariExperienceReplay "
             "and D4RLExperienceReplay, pass <root>/<dataset_id>."
         )
-    src = TensorDict.load_memmap(root)
+    src = read_memmap(root)  # tensors only: nothing in the folder is unpickled or written
     keys = set(src.keys(include_nested=True, leaves_only=True))
     if pixels_key is None:
         pixels_key = next((k for k in ("pixels", "observation") if k in keys), None)
@@ -104,24 +104,25 @@ def import_torchrl_dataset(
     writer = OfflineDatasetWriter(
         path, [info], chunk_frames=block_frames, extra_metadata={"importer": "torchrl_memmap", "source": str(root)}
     )
-    ends = done.nonzero().squeeze(-1).tolist()
-    if not ends or ends[-1] != n - 1:
-        ends.append(n - 1)
-    start = 0
-    with tqdm(total=n, desc=f"import {info.name}", unit="frame") as progress:
-        for e in ends:
-            stop = e + 1
-            if stop - start < block_frames and stop != n:
-                continue
-            block = src[start:stop]
-            writer.add_frames(
-                _to_nchw(block.get(pixels_key), channels_last, pixels_key).contiguous(),
-                block.get(("next", "reward")).reshape(-1),
-                terminated=term[start:stop],
-                truncated=trunc[start:stop],
-                extra={k: block.get(k) for k in extra_keys},
-                allow_open_end=True,  # a dataset that stops mid-episode: truncate it there
-            )
-            progress.update(stop - start)
-            start = stop
-    return writer.close()
+    with writer:  # on an error the lock is released and the committed chunks stay
+        ends = done.nonzero().squeeze(-1).tolist()
+        if not ends or ends[-1] != n - 1:
+            ends.append(n - 1)
+        start = 0
+        with tqdm(total=n, desc=f"import {info.name}", unit="frame") as progress:
+            for e in ends:
+                stop = e + 1
+                if stop - start < block_frames and stop != n:
+                    continue
+                block = src[start:stop]
+                writer.add_frames(
+                    _to_nchw(block.get(pixels_key), channels_last, pixels_key).contiguous(),
+                    block.get(("next", "reward")).reshape(-1),
+                    terminated=term[start:stop],
+                    truncated=trunc[start:stop],
+                    extra={k: block.get(k) for k in extra_keys},
+                    allow_open_end=True,  # a dataset that stops mid-episode: truncate it there
+                )
+                progress.update(stop - start)
+                start = stop
+        return writer.close()

@@ -1,0 +1,115 @@
+"""Exclusive locks on run and dataset folders, so two processes never write one folder.
+
+The lock is ``FOLDER/.lock``, held with ``flock`` for as long as the writer runs and
+holding the holder's pid, host and start time for the message a second process gets. The
+kernel drops a ``flock`` when its process dies, so the lock of a killed process is stale by
+construction and is simply taken over. Where ``flock`` is not supported (some network file
+systems) the pid decides: a lock whose process no longer runs on this host is taken over.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import json
+import os
+import socket
+import time
+from pathlib import Path
+
+from .errors import RunLockedError
+
+try:
+    import fcntl
+except ImportError:  # Windows: the pid rule alone
+    fcntl = None
+
+__all__ = ["LOCK_FILE", "FolderLock"]
+
+LOCK_FILE = ".lock"
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # it exists, under another user
+        return True
+    return True
+
+
+class FolderLock:
+    """An exclusive lock on ``folder`` (created if missing); a context manager.
+
+    Args:
+        folder: the run or dataset folder.
+        what: what the folder is, for the message (``"run_dir"``, ``"dataset"``).
+    """
+
+    def __init__(self, folder: str | os.PathLike, what: str = "run_dir"):
+        self.folder = Path(folder)
+        self.what = what
+        self._fd: int | None = None
+
+    @property
+    def held(self) -> bool:
+        return self._fd is not None
+
+    def _holder(self) -> dict:
+        try:
+            holder = json.loads((self.folder / LOCK_FILE).read_text() or "{}")
+        except (OSError, ValueError):
+            return {}
+        return holder if isinstance(holder, dict) else {}
+
+    def _refuse(self, holder: dict) -> RunLockedError:
+        since = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(holder.get("started", 0))) if holder.get("started") else "?"
+        return RunLockedError(
+            f"{self.folder} is in use by process {holder.get('pid', '?')} on {holder.get('host', '?')} (since {since}): "
+            f"wait for it to finish, or choose another {self.what}."
+        )
+
+    def acquire(self) -> FolderLock:
+        if self.held:
+            return self
+        self.folder.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.folder / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            locked = False
+            if fcntl is not None:
+                try:
+                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    locked = True
+                except OSError as err:
+                    if err.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                        raise self._refuse(self._holder()) from None
+                    # flock unsupported here: fall back to the pid rule below
+            if not locked:
+                holder = self._holder()
+                if holder.get("host") == socket.gethostname() and holder.get("pid") not in (None, os.getpid()) and _alive(int(holder["pid"])):
+                    raise self._refuse(holder)
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "started": time.time()}).encode(), 0)
+        except BaseException:
+            os.close(fd)
+            raise
+        self._fd = fd
+        return self
+
+    def release(self) -> None:
+        if self._fd is None:
+            return
+        fd, self._fd = self._fd, None
+        with contextlib.suppress(OSError):
+            os.ftruncate(fd, 0)  # no holder named: a reader of the file sees it free
+        os.close(fd)  # closing the descriptor drops the flock
+
+    def __enter__(self) -> FolderLock:
+        return self.acquire()
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+    def __del__(self) -> None:
+        self.release()
