@@ -39,8 +39,9 @@ What is asserted (against the reference):
   toy task's [0, 1]): no tolerance on the resumed returns themselves, the envs restart
   their episodes; the evaluations fall at the same frames and ``curve.png`` is written.
 
-A property the code does not meet today is reported with ``pytest.xfail`` naming it (after
-every other assertion passed); anything else failing fails the test. ``pytest -s`` prints
+The properties checked last (the summary's final metrics, the evaluation frames,
+``curve.png``) are collected and reported together, naming each; any of them failing fails
+the test. ``pytest -s`` prints
 a table: trial, stage, the planned kill, what the poll saw when it fired, what the kill left
 on disk, and the outcome.
 """
@@ -196,13 +197,6 @@ def _first_difference(a: torch.Tensor, b: torch.Tensor) -> str:
 
 
 def _check_collect(ref: Path, out: Path, rc: int, err: str, kill: Kill) -> list[str]:
-    if rc != 0 and "already holds a finished dataset" in err and kill.mode == "finish":
-        # the writer refuses a folder holding metadata.json, --resume or not
-        ds = OfflineDataset.load(out)
-        message = err.strip().splitlines()[-1].replace(str(out), "OUT")
-        return [f"`vep collect --resume` exits {rc} ({message!r}) after a kill once metadata.json was written; the dataset "
-                f"stays {'with' if ds.has_values else 'without'} values, without collect_summary.json, "
-                f"holding {sorted(p.name for p in out.iterdir())}"]
     assert rc == 0, err[-3000:]
     ds, reference = OfflineDataset.load(out), OfflineDataset.load(ref)
     assert ds.validate() == []
@@ -516,5 +510,4 @@ def test_sigkill_then_resume_matches_the_uninterrupted_run(stage, trial, spares,
             "ppo": f"faithful continuation from {kill.resumed_from} frames"}[stage.name]
     finally:
         ROWS.append((str(trial), stage.name, f"{kill.mode}: {kill.planned()}", kill.seen or "-", kill.interrupted, outcome))
-    if defects:
-        pytest.xfail("; ".join(defects))
+    assert not defects, "; ".join(defects)

@@ -265,6 +265,8 @@ def _fill(writer: OfflineDatasetWriter, frames_per_task: int, segment_frames: in
     chunk keyed ``t<t>_s<j>``. A resumed run redoes exactly the segments that are not
     committed (never written, or set aside as damaged), so with one worker the same seed
     gives the same dataset, byte for byte, interrupted or not."""
+    if writer.finished:  # resumed after the dataset was closed: nothing left to collect
+        return
     done = writer.committed_keys()
     n = len(writer.tasks)
     bar = tqdm(total=frames_per_task * n, initial=min(sum(done.values()), frames_per_task * n), desc="collect", unit="frame")

@@ -151,6 +151,9 @@ def finish_checkpoint(path: Path, step: int, keep: int) -> None:
     (path / COMPLETE).write_text(str(int(step)))
     for old in complete_checkpoints(path.parent.parent)[:-keep]:
         shutil.rmtree(old, ignore_errors=True)
+    # hidden folders of writes a killed process left (the run's lock says none is going on)
+    for stale in path.parent.glob(".step_*"):
+        shutil.rmtree(stale, ignore_errors=True)
 
 
 def check_logger(kind: str) -> None:

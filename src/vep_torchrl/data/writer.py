@@ -207,6 +207,7 @@ class OfflineDatasetWriter:
         self._frames = 0
         self._template: TensorDict | None = None
         self._closed = False
+        self.finished = False  # True when resume=True found the dataset already finished
         if self.path is not None:
             self._open_folder(resume)
 
@@ -218,12 +219,17 @@ class OfflineDatasetWriter:
 
     def _open_folder(self, resume: bool) -> None:
         assert self.path is not None
-        if (self.path / METADATA_FILE).exists():
+        finished = (self.path / METADATA_FILE).exists()
+        if finished and not resume:
             raise FileExistsError(
                 f"{self.path} already holds a finished dataset; choose another path or delete it."
             )
         self._lock = FolderLock(self.path, "dataset path").acquire()
         try:
+            if finished:  # resumed after close() wrote the metadata: only the chunks' removal was left
+                self.finished = True
+                shutil.rmtree(self._chunk_root, ignore_errors=True)
+                return
             self._open_chunks(resume)
         except BaseException:
             self._lock.release()
@@ -341,6 +347,8 @@ class OfflineDatasetWriter:
         ``task`` is a task id or name for the whole block, or an ``[N]`` array of ids.
         """
         self._check_open()
+        if self.finished:
+            raise FileExistsError(f"{self.path} already holds a finished dataset; write a new one to add frames.")
         td = frames_to_tensordict(
             pixels,
             reward,
@@ -449,6 +457,11 @@ class OfflineDatasetWriter:
         from .dataset import OfflineDataset
 
         self._check_open()
+        if self.finished:
+            self._closed = True
+            self._lock.release()
+            (self.path / LOCK_FILE).unlink(missing_ok=True)
+            return OfflineDataset.load(self.path)
         self.flush()
         if self._template is None:
             raise ValueError("no frames were written; a dataset needs at least one episode.")

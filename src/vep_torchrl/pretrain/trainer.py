@@ -78,7 +78,7 @@ class Pretrainer:
         self._setup()
         if self.rank == 0:
             self._lock = open_run_dir(self.run_dir, "pretrain", resume=resume)
-        self.step = 0
+        self.step, self.metrics = 0, {}
         if resume:
             try:
                 self._resume()
@@ -155,6 +155,7 @@ class Pretrainer:
             "torch_rng": torch.get_rng_state(),
             "collapse": self.monitor.state_dict(),
             "probe_curve": list(self.probe_curve),
+            "metrics": dict(self.metrics),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -166,6 +167,7 @@ class Pretrainer:
         self.step = int(state["step"])
         self.monitor.load_state_dict(state.get("collapse", {}))  # checkpoints from before the monitor lack both
         self.probe_curve = list(state.get("probe_curve", []))
+        self.metrics = dict(state.get("metrics", {}))
 
     def checkpoints(self) -> list[Path]:
         """Complete checkpoints of this run, oldest first."""
@@ -288,14 +290,15 @@ class Pretrainer:
             write_json_atomic(self.run_dir / "config.json", {"kind": "pretrain", "config": cfg.to_dict(), "versions": package_versions()})
         logger = self._logger()
         bar = tqdm(total=cfg.steps, initial=self.step, desc=f"pretrain {self.method.name}", disable=self.rank != 0)
-        start, t0, metrics = self.step, time.perf_counter(), {}
+        start, t0 = self.step, time.perf_counter()
         probe_every = cfg.probe_settings["every"]
         self._postfix: dict[str, str] = {}
         self.loss_module.train()
         if self.rank == 0 and self.probe is not None and self.step == 0 and not self.probe_curve:
             self._run_probe(bar)
-        stopped = None
-        while self.step < cfg.steps:
+        # a run killed after stopping on a collapse, before its summary, stays stopped
+        stopped = "collapse" if cfg.on_collapse == "stop" and self.monitor.collapsed else None
+        while self.step < cfg.steps and not stopped:
             batch = self.buffer.sample()
             if self.monitor.reference is None:  # the spread before any update
                 self.monitor.set_reference(self._embed(batch))
@@ -316,6 +319,7 @@ class Pretrainer:
                     warnings.warn(self.monitor.message(metrics), CollapseWarning, stacklevel=2)
                 if cfg.on_collapse == "stop" and self._any_rank(self.monitor.collapsed):
                     stopped = "collapse"
+            self.metrics = metrics  # the summary's "final", kept in checkpoints for a resume at the end
             if self.rank == 0 and self.probe is not None and (self.step % probe_every == 0 or self.step == cfg.steps or stopped):
                 self._run_probe(bar)
                 if logger is not None:
@@ -330,9 +334,9 @@ class Pretrainer:
         elapsed = time.perf_counter() - t0
         summary = {
             "steps": self.step,
-            "final": metrics,
-            "seconds": elapsed,
-            "steps_per_s": (self.step - start) / elapsed if elapsed > 0 else math.nan,
+            "final": self.metrics,
+            "seconds": elapsed,  # of this process; steps_per_s is None when it trained no step
+            "steps_per_s": (self.step - start) / elapsed if self.step > start else None,
             "encoder": str(self.run_dir / "encoder"),
             "stopped": stopped,
             "collapse": self.monitor.summary(),

@@ -269,7 +269,10 @@ def _run_training(config: TrainConfig, resume: bool) -> dict[str, Any]:
     if resume:
         history = _resume(config, ppo)
         if ppo.frames >= total and (run_dir / "metrics.json").exists():
-            return _read_json(run_dir / "metrics.json")
+            metrics = _read_json(run_dir / "metrics.json")
+            if not (run_dir / "curve.png").exists():  # killed between the two
+                _plot(metrics, run_dir / "curve.png")
+            return metrics
     run_dir.mkdir(parents=True, exist_ok=True)
     write_json_atomic(
         run_dir / "config.json",
@@ -283,7 +286,8 @@ def _run_training(config: TrainConfig, resume: bool) -> dict[str, Any]:
     logger = make_logger(config.logger, run_dir)
     bar = tqdm(total=total, initial=ppo.frames, desc=f"ppo {config.env}", unit="frame")
     clock = {"t0": time.perf_counter(), "frames0": ppo.frames, "seconds0": history["seconds"]}
-    last = {"eval": ppo.frames, "checkpoint": ppo.frames}
+    # a resumed run keeps the uninterrupted run's evaluation frames
+    last = {"eval": history["evaluations"][-1]["frames"] if history["evaluations"] else 0, "checkpoint": ppo.frames}
 
     def evaluate() -> dict:
         result = {"frames": ppo.frames, **ppo.evaluate(config.eval_episodes, deterministic=config.eval_deterministic, max_steps=config.eval_max_steps)}
