@@ -253,7 +253,7 @@ def test_a_full_disk_before_writing_is_one_line_and_leaves_nothing(tmp_path, mon
     _no_space(monkeypatch)
     assert main(["toy", str(tmp_path / "toy")]) == 1
     err = _one_line_error(capsys)
-    assert "no space left on" in err and "needed" in err and "free 1 MB" in err and "rerun with --resume" in err
+    assert "no space left on" in err and "needed" in err and "free 1 MB" in err and "run it again" in err
     assert not list((tmp_path / "toy").glob("**/*.memmap"))
 
 

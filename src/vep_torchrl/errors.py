@@ -30,3 +30,6 @@ class RunLockedError(RuntimeError):
 
 class NoSpaceError(OSError):
     """The file system lacks the space a write needs; nothing committed was lost."""
+
+    def __str__(self) -> str:  # the message alone, without OSError's "[Errno 28]"
+        return str(self.strerror)

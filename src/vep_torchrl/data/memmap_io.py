@@ -57,7 +57,7 @@ _KEY_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123
 #: the entries of a meta.json that describe the folder, not a key
 _RESERVED = frozenset(("_type", "_class", "_format_version", "_names", "shape", "device"))
 #: room left free beyond what a write needs, for the metadata files around it
-_MARGIN = 16 << 20
+_MARGIN = 4 << 20
 
 
 def check_key(key: str) -> str:
@@ -221,7 +221,7 @@ def check_free_space(directory: str | os.PathLike, needed: int) -> None:
         raise NoSpaceError(
             errno.ENOSPC,
             f"no space left on {_mount_point(probe)}: needed {math.ceil((needed + _MARGIN) / 2**20)} MB, free "
-            f"{free // 2**20} MB; nothing committed was lost: free some space, then rerun with --resume",
+            f"{free // 2**20} MB; nothing committed was lost: free some space and run it again (--resume continues a collection or a run)",
         )
 
 
@@ -285,7 +285,7 @@ def write_memmap(
             raise NoSpaceError(
                 errno.ENOSPC,
                 f"no space left on {_mount_point(directory.parent)} while writing {directory}: nothing committed was "
-                "lost; free some space, then rerun with --resume",
+                "lost: free some space and run it again (--resume continues a collection or a run)",
             ) from err
         raise
     os.rename(tmp, directory)
