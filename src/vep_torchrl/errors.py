@@ -32,4 +32,4 @@ class NoSpaceError(OSError):
     """The file system lacks the space a write needs; nothing committed was lost."""
 
     def __str__(self) -> str:  # the message alone, without OSError's "[Errno 28]"
-        return str(self.strerror)
+        return str(self.strerror) if self.strerror is not None else super().__str__()
