@@ -11,3 +11,22 @@ def _restore_torch_state():
     yield
     torch.set_num_threads(threads)
     torch.set_rng_state(rng)
+
+
+@pytest.fixture
+def crash_on_game(monkeypatch):
+    """``crash_on_game("Phoenix")`` makes creating that Atari game's env raise
+    ``OSError("killed")`` (a collection dying there); ``crash_on_game(None)`` undoes it."""
+    from vep_torchrl.envs import atari
+
+    original = atari.AtariShooterEnv.__init__
+
+    def crash(game_to_crash):
+        def init(self, game, *args, **kwargs):
+            if game == game_to_crash:
+                raise OSError("killed")
+            original(self, game, *args, **kwargs)
+
+        monkeypatch.setattr(atari.AtariShooterEnv, "__init__", init if game_to_crash else original)
+
+    return crash

@@ -10,7 +10,6 @@ import torch
 from vep_torchrl.cli import main
 from vep_torchrl.collect import collect_atari, make_policy
 from vep_torchrl.data import OfflineDataset, OfflineDatasetWriter
-from vep_torchrl.envs import atari
 
 
 def test_sticky_repeats_and_mixture_weights_over_many_draws():
@@ -48,21 +47,14 @@ def test_each_policy_writes_a_valid_dataset_of_whole_episodes(tmp_path, policy):
     assert bool(td["next", "done"][-1]) and td["next", "reward"].max() > 1  # unclipped scores
 
 
-def test_an_interrupted_collection_keeps_its_chunks_and_resume_finishes_it(tmp_path, monkeypatch):
+def test_an_interrupted_collection_keeps_its_chunks_and_resume_finishes_it(tmp_path, crash_on_game):
     path = str(tmp_path / "d")
-    original = atari.AtariShooterEnv.__init__
-
-    def crash_on_phoenix(self, game, *args, **kwargs):
-        if game == "Phoenix":
-            raise OSError("killed")
-        original(self, game, *args, **kwargs)
-
-    monkeypatch.setattr(atari.AtariShooterEnv, "__init__", crash_on_phoenix)
+    crash_on_game("Phoenix")
     with pytest.raises(OSError, match="killed"):
         collect_atari(path, ["SpaceInvaders", "Phoenix"], 300, num_envs=2, chunk_frames=50)
     with pytest.raises(ValueError, match="is an unfinished dataset"):
         OfflineDataset.load(path)  # not finished: not loadable, but its chunks are on disk
-    monkeypatch.setattr(atari.AtariShooterEnv, "__init__", original)
+    crash_on_game(None)
     with pytest.raises(FileExistsError, match="resume=True"):
         collect_atari(path, ["SpaceInvaders", "Phoenix"], 300, num_envs=2, chunk_frames=50)
     kept = sorted((tmp_path / "d" / "chunks").glob("chunk_*"))

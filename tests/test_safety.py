@@ -21,7 +21,6 @@ from vep_torchrl import OfflineDataset, OfflineDatasetWriter, make_toy_dataset
 from vep_torchrl.cli import main
 from vep_torchrl.collect import collect_atari
 from vep_torchrl.data import import_torchrl_dataset, memmap_io
-from vep_torchrl.envs import atari
 from vep_torchrl.errors import CheckpointError, DatasetError, NoSpaceError, RunLockedError, UnsafeFileError
 from vep_torchrl.experiment import ExperimentConfig, _check_unchanged
 from vep_torchrl.locks import LOCK_FILE, FolderLock
@@ -178,19 +177,12 @@ GAMES = ["SpaceInvaders", "Phoenix"]
 COLLECT = {"num_envs": 2, "chunk_frames": 100, "max_episode_frames": 120}  # several short segments per game
 
 
-def _interrupted_collection(path: Path, monkeypatch) -> None:
+def _interrupted_collection(path: Path, crash_on_game) -> None:
     """Collect the first game, then die as the second starts."""
-    original = atari.AtariShooterEnv.__init__
-
-    def crash_on_phoenix(self, game, *args, **kwargs):
-        if game == "Phoenix":
-            raise OSError("killed")
-        original(self, game, *args, **kwargs)
-
-    monkeypatch.setattr(atari.AtariShooterEnv, "__init__", crash_on_phoenix)
+    crash_on_game("Phoenix")
     with pytest.raises(OSError, match="killed"):
         collect_atari(str(path), GAMES, 300, **COLLECT)
-    monkeypatch.setattr(atari.AtariShooterEnv, "__init__", original)
+    crash_on_game(None)
 
 
 @pytest.fixture(scope="module")
@@ -210,10 +202,10 @@ def _assert_same_data(a: OfflineDataset, b: OfflineDataset) -> None:
 
 @pytest.mark.parametrize("damage", ["file", "folder", "byte"])
 def test_resume_redoes_a_damaged_or_missing_chunk_and_equals_the_uninterrupted_run(
-    tmp_path, monkeypatch, reference_collection, damage
+    tmp_path, crash_on_game, reference_collection, damage
 ):
     path = tmp_path / "d"
-    _interrupted_collection(path, monkeypatch)
+    _interrupted_collection(path, crash_on_game)
     chunks = sorted((path / "chunks").glob("chunk_*"))
     assert len(chunks) >= 3
     victim = chunks[1]
@@ -236,9 +228,9 @@ def test_resume_redoes_a_damaged_or_missing_chunk_and_equals_the_uninterrupted_r
     _assert_same_data(resumed, reference_collection)
 
 
-def test_resume_with_other_collection_settings_is_refused(tmp_path, monkeypatch):
+def test_resume_with_other_collection_settings_is_refused(tmp_path, crash_on_game):
     path = tmp_path / "d"
-    _interrupted_collection(path, monkeypatch)
+    _interrupted_collection(path, crash_on_game)
     with pytest.raises(ValueError, match=r"was written with other settings \(seed was 0, now 1\)"):
         collect_atari(str(path), GAMES, 300, resume=True, seed=1, **COLLECT)
 
