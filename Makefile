@@ -32,7 +32,11 @@ demo-toy: $(BIN)/.installed
 	$(BIN)/vep train env=toy:2 encoder=$(DEMO_DIR)_toy/pretrain_vep/encoder ppo.total_frames=4096 \
 		eval_episodes=5 run_dir=$(DEMO_DIR)_toy/ppo_toy
 
+# the layered imports (pyproject.toml, [tool.importlinter]), the docs site with --strict,
+# then the whole test suite
 test: $(BIN)/.installed
+	$(BIN)/lint-imports --no-cache
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --quiet
 	$(BIN)/python -m pytest -q
 
 lint: $(BIN)/.installed
@@ -47,3 +51,15 @@ bench: $(BIN)/.installed
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache
+
+# the documentation site (mkdocs.yml): `make docs` builds it into site/ and fails on any
+# warning (a broken link or anchor, a missing page, an unresolved API reference);
+# `make docs-serve` serves it with live reload at http://127.0.0.1:8000 (NO_MKDOCS_2_WARNING
+# silences mkdocs-material's end-of-life banner, which is not a build warning)
+.PHONY: docs docs-serve
+
+docs: $(BIN)/.installed
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict
+
+docs-serve: $(BIN)/.installed
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs serve

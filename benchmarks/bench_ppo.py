@@ -1,10 +1,10 @@
 """PPO throughput with a frozen encoder against TorchRL's canonical PPO Atari setup.
 
-DESIGN.md section 9 targets, in agent steps per second (one step = 4 emulator frames),
+The targets of docs/design.md (Performance targets), in agent steps per second (one step = 4 emulator frames),
 all with the same game and the same number of envs, measured in this process:
 
 - ``vep train`` with a frozen encoder (collection *and* PPO updates) runs >= 10x TorchRL's
-  canonical PPO Atari setup (REFERENCE.md section 7: end-to-end Nature CNN on four stacked
+  canonical PPO Atari setup (docs/reference.md, TorchRL 0.15 notes: end-to-end Nature CNN on four stacked
   frames, 1024 agent steps per batch, 3 epochs of 4 minibatches, Adam 2.5e-4), built here
   from TorchRL components;
 - and >= 0.8x of stepping the envs plus the encoder forward alone (a bare loop over

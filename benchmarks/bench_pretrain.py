@@ -1,6 +1,6 @@
 """Pretraining step throughput from a memory-mapped dataset, and peak memory against dataset size.
 
-DESIGN.md section 9 targets:
+The targets of docs/design.md (Performance targets):
 
 - the full step (sample from a memmap ``OfflineDataset``, gather the frames, encode, loss,
   update) runs at >= 85% of the same step on a batch already in memory;

@@ -1,4 +1,4 @@
-"""monte_carlo_values against TorchRL's reward2go on the same flat buffer (DESIGN.md section 9).
+"""monte_carlo_values against TorchRL's reward2go on the same flat buffer (docs/design.md, Performance targets).
 
 Prints, for both modes, the best-of-k time of each, the speed-up ratio (measured in this
 process, alternating the two), the largest difference between their values, and the peak
@@ -28,8 +28,8 @@ from vep_torchrl.data.schema import package_versions
 
 def make_buffer(frames: int, seed: int, layout: str = "geometric") -> tuple[torch.Tensor, torch.Tensor]:
     """~2% of frames rewarded; episode ends either with probability 1/1000 per frame
-    ("geometric": mean length 1000 with a long tail, the layout behind DESIGN.md's ~14 s
-    reward2go figure) or every 500-3000 frames ("uniform": reward2go pads less here)."""
+    ("geometric": mean length 1000 with a long tail, the layout behind the ~14 s reward2go
+    figure of docs/design.md) or every 500-3000 frames ("uniform": reward2go pads less here)."""
     gen = torch.Generator().manual_seed(seed)
     reward = (torch.rand(frames, 1, generator=gen) < 0.02).float()
     if layout == "geometric":

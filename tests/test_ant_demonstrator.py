@@ -1,7 +1,7 @@
 """The ant maze demonstrator: the trot walks where it is told, the steered trot reaches goals,
 the suboptimality dials lower its success, it is deterministic per generator, input errors.
 
-Thresholds are set from measurements (examples/tune_ant_trot.py's defaults, seed 0 placements):
+Thresholds are set from measurements (examples/studies/tune_ant_trot.py's defaults, seed 0 placements):
 see the comments at each one."""
 
 from __future__ import annotations
@@ -16,8 +16,9 @@ import itertools
 import numpy as np
 import pytest
 
-from vep_torchrl.envs.ant_demonstrator import TrotDemonstrator, TrotParams, success_rate, trot_action, walk
+from vep_torchrl.envs.ant_demonstrator import TrotDemonstrator, TrotParams, trot_action, walk
 from vep_torchrl.envs.ant_maze import MAZES, AntMaze, Placement, cell_to_world, free_cells, world_to_cell
+from vep_torchrl.envs.ant_success import success_rate
 
 
 @pytest.fixture(scope="module")

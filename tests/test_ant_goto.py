@@ -7,12 +7,12 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
+from vep_torchrl.collect.ant import GoToPolicy
 from vep_torchrl.envs.ant_goto import (
     GOTO_OBS_SIZE,
     TARGET_HORIZON,
     AntGoToEnv,
     FollowerDemonstrator,
-    GoToPolicy,
     goto_observation,
 )
 from vep_torchrl.envs.ant_maze import AntMaze, Placement, wall_clearance
@@ -123,7 +123,7 @@ def test_train_a_go_to_policy_and_follow_waypoints_with_its_checkpoints(tmp_path
 
     assert main(["collect", str(tmp_path / "d"), "--benchmark", "ant", "--mazes", "empty7x7", "--frames", "40",
                  "--policy", f"{{kind: follower, run: {run}, checkpoint: 256, detour: 0.1}}", "--env-kwargs", "{max_steps: 20}"]) == 0
-    assert "empty7x7: success 0/2 episodes" in capsys.readouterr().out
+    assert "empty7x7: 0/2 episodes terminated" in capsys.readouterr().out
     assert OfflineDataset.load(tmp_path / "d").validate() == []
     assert main(["collect", str(tmp_path / "e"), "--benchmark", "ant", "--policy", f"{{kind: follower, run: {run}, checkpoint: 7}}"]) == 2
     assert "no checkpoint at 7 frames" in capsys.readouterr().err and not (tmp_path / "e").exists()

@@ -66,7 +66,7 @@ def test_ant_collection_and_a_tiny_ant_experiment(tmp_path, capsys):
     assert main(["collect", str(tmp_path / "d"), "--benchmark", "ant", "--mazes", "empty7x7", "--frames", "60",
                  "--policy", "{kind: random}", "--env-kwargs", "{max_steps: 30, style: [2, 3]}"]) == 0
     out = capsys.readouterr().out
-    assert "empty7x7: success 0/2 episodes (0%), mean length 30 steps" in out
+    assert "empty7x7: 0/2 episodes terminated (0%), mean length 30 steps" in out
     ds = OfflineDataset.load(tmp_path / "d")
     assert ds.validate() == [] and ds.data["pixels"].shape[1:] == (9, 64, 64) and float(ds.data["next", "reward"].sum()) == 0.0
     assert main(["collect", str(tmp_path / "e"), "--benchmark", "ant", "--policy", "{kind: moonwalk}"]) == 2

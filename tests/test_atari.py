@@ -19,7 +19,7 @@ def test_the_six_shared_actions_name_the_same_moves_in_every_game(name):
     ale.loadROM(ale_py.roms.get_rom_path(game.rom))
     minimal = [a.name for a in ale.getMinimalActionSet()]
     expected = list(SHOOTER_ACTIONS)
-    if name == "Assault":  # shoots with UP (REFERENCE.md section 4)
+    if name == "Assault":  # shoots with UP (docs/reference.md, Atari)
         expected[1] = "UP"
     assert [minimal[i] for i in game.actions] == expected
 

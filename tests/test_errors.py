@@ -281,7 +281,7 @@ def _failing(monkeypatch, err: BaseException) -> None:
     def command(args):
         raise err
 
-    monkeypatch.setattr("vep_torchrl.cli._cmd_report", command)
+    monkeypatch.setattr("vep_torchrl.cli.commands.cmd_report", command)
 
 
 @pytest.mark.parametrize(

@@ -29,11 +29,11 @@ def test_ppo_example_trains_on_a_shooter():
 def test_navigation_data_quality_study_runs_and_plots(tmp_path):
     import json
 
-    tiny = ["seeds=[0]", "test_games=[CMU]", "rl_on_train_games=false", "collect.frames_per_city=200", "collect.chunk_frames=100",
+    tiny = ["seeds=[0]", "test_games=[CMU]", "rl_on_train_games=false", "collect.frames_per_task=200", "collect.chunk_frames=100",
             "pretrain.steps=2", "pretrain.batch_size=8", "pretrain.checkpoint_every=2",
             "train.ppo={num_envs: 2, frames_per_batch: 64, total_frames: 64, collector_workers: 0}", "train.eval_episodes=1",
             "train.eval_max_steps=10", f"run_dir={tmp_path}"]
-    out = _run("nav_data_quality.py", "--datasets", "length < 400", "10% of the route", "--set", *tiny)
+    out = _run("studies/nav_data_quality.py", "--datasets", "length < 400", "10% of the route", "--set", *tiny)
     assert "dataset 2/2: 10% of the route" in out
     study = json.loads((tmp_path / "data_quality.json").read_text())
     assert set(study["results"]) == {"length < 400", "10% of the route"} and "CMU" in study["results"]["length < 400"]
@@ -52,7 +52,7 @@ def test_follower_checkpoint_study_measures_every_kept_checkpoint(tmp_path):
     assert main(["train", "env=antgoto:empty7x7", "encoder=none", f"run_dir={run}", "checkpoint_every=128", "keep_checkpoints=3",
                  "ppo={num_envs: 2, frames_per_batch: 128, minibatch: 64, total_frames: 256, epochs: 1, collector_workers: 0}",
                  "eval_episodes=1", "eval_max_steps=10"]) == 0
-    out = _run("ant_follower_checkpoints.py", str(run), "--mazes", "empty7x7", "--episodes", "2", "--max-steps", "15",
+    out = _run("studies/ant_follower_checkpoints.py", str(run), "--mazes", "empty7x7", "--episodes", "2", "--max-steps", "15",
                "--out", str(tmp_path / "study"))
     assert "follower @ 128" in out and "follower @ 256" in out and "trot" in out
     study = json.loads((tmp_path / "study" / "follower_checkpoints.json").read_text())
@@ -60,6 +60,6 @@ def test_follower_checkpoint_study_measures_every_kept_checkpoint(tmp_path):
     assert all(study["follower"][f]["empty7x7"]["episodes"] == 2 for f in study["follower"])
     assert 0.0 <= study["trot"]["empty7x7"]["success"] <= 1.0
     assert (tmp_path / "study" / "follower_checkpoints.png").read_bytes()[:4] == b"\x89PNG"
-    _run("ant_follower_checkpoints.py", str(run), "--mazes", "empty7x7", "--episodes", "1", "--max-steps", "5", "--checkpoints", "256",
+    _run("studies/ant_follower_checkpoints.py", str(run), "--mazes", "empty7x7", "--episodes", "1", "--max-steps", "5", "--checkpoints", "256",
          "--out", str(tmp_path / "one"))
     assert set(json.loads((tmp_path / "one" / "follower_checkpoints.json").read_text())["follower"]) == {"256"}

@@ -27,7 +27,7 @@ def toy_env(task=0):
 
 
 def toy_env_with_encoder(task=0):
-    return TransformedEnv(ToyClimbEnv(task, size=SIZE), FrozenEncoder(encoder()))
+    return TransformedEnv(ToyClimbEnv(task, size=SIZE), FrozenEncoder(encoder(), del_keys=False))
 
 
 def expected_embedding(pixels):
@@ -36,7 +36,7 @@ def expected_embedding(pixels):
 
 
 def test_single_env_embeds_every_reset_and_step():
-    env = TransformedEnv(toy_env(), FrozenEncoder(encoder()))
+    env = TransformedEnv(toy_env(), FrozenEncoder(encoder(), del_keys=False))
     check_env_specs(env)
     td = env.rollout(12)
     assert td["embedding"].shape == (12, DIM) and td["next", "embedding"].shape == (12, DIM)
@@ -61,7 +61,7 @@ def test_the_encoder_stays_frozen_in_training_mode():
 @pytest.mark.parametrize("where", ["outside", "inside"])
 def test_serial_env(where):
     if where == "outside":
-        env = TransformedEnv(SerialEnv(2, toy_env), FrozenEncoder(encoder()))
+        env = TransformedEnv(SerialEnv(2, toy_env), FrozenEncoder(encoder(), del_keys=False))
     else:
         env = SerialEnv(2, toy_env_with_encoder)
     check_env_specs(env)
@@ -75,7 +75,7 @@ def test_serial_env(where):
 def test_parallel_env(where):
     make = functools.partial(ToyClimbEnv, 1, size=SIZE)
     if where == "outside":
-        env = TransformedEnv(ParallelEnv(2, make, mp_start_method="spawn"), FrozenEncoder(encoder()))
+        env = TransformedEnv(ParallelEnv(2, make, mp_start_method="spawn"), FrozenEncoder(encoder(), del_keys=False))
     else:
         env = ParallelEnv(2, toy_env_with_encoder, mp_start_method="spawn")
     try:
@@ -109,6 +109,23 @@ def test_del_keys_drops_pixels_from_data_and_spec():
     assert td["embedding_stack"].shape == (3, 4 * DIM)
 
 
+@pytest.mark.parametrize("make", [lambda: FrozenEncoder(encoder()), lambda: encoder_transforms(encoder())],
+                         ids=["FrozenEncoder", "encoder_transforms"])
+def test_both_default_to_dropping_the_pixels(make):
+    env = TransformedEnv(toy_env(), make())
+    check_env_specs(env)
+    assert "pixels" not in env.observation_spec.keys()
+    td = env.rollout(3)
+    assert "pixels" not in td.keys() and "pixels" not in td["next"].keys()
+
+
+@pytest.mark.parametrize("del_keys", [True, False])
+def test_an_embedding_written_over_its_image_is_kept(del_keys):
+    env = TransformedEnv(toy_env(), FrozenEncoder(encoder(), out_keys=["pixels"], del_keys=del_keys))
+    check_env_specs(env)
+    assert env.observation_spec["pixels"].shape == (DIM,) and env.rollout(2)["pixels"].shape == (2, DIM)
+
+
 def test_replay_buffer_samples_are_embedded():
     env = toy_env()
     data = env.rollout(20, break_when_any_done=False)
@@ -127,7 +144,7 @@ def test_replay_buffer_samples_are_embedded():
 
 def test_loads_a_checkpoint_path(tmp_path):
     path = save_encoder(encoder(), tmp_path / "enc")
-    env = TransformedEnv(toy_env(), FrozenEncoder(path))
+    env = TransformedEnv(toy_env(), FrozenEncoder(path, del_keys=False))
     check_env_specs(env)
     td = env.rollout(4)
     assert torch.allclose(td["embedding"], expected_embedding(td["pixels"]), atol=1e-6)

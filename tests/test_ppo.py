@@ -141,7 +141,7 @@ def test_vep_train_resume_refuses_a_changed_run(tmp_path, capsys):
     "overrides, message",
     [
         (["env=atari:Pong"], "'Pong' is not in the Atari shooter suite; the games are AirRaid, Carnival"),
-        (["env=gym:CartPole"], "unknown env 'gym:CartPole'; available: atari:<Game>"),
+        (["env=gym:CartPole"], "unknown env 'gym:CartPole'; give <suite>:<task> with a suite of"),
         (["ppo.learning_rate=0.1"], "unknown ppo setting(s) ['learning_rate']"),
         (["env=toy:1", "env_kwargs.speed=2"], "unknown env_kwargs ['speed'] for toy envs"),
         (["env=toy:1", "eval_every=-1"], "eval_every must be an integer >= 0"),

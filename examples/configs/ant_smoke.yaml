@@ -10,7 +10,7 @@ test_games: [easy7x7a]
 methods: [vep, tcn, random]
 seeds: [0]
 collect:
-  frames_per_maze: 6000
+  frames_per_task: 6000
   chunk_frames: 6000
   workers: 2
   policy: {kind: trot, detour: 0.02, noise: 0.2}

@@ -9,7 +9,7 @@ test_games: [empty7x7, medium7x7a]
 methods: [vep, tcn, vip, som, vr, random, e2e]
 seeds: [0, 1, 2]
 collect:
-  frames_per_maze: 1000000
+  frames_per_task: 1000000
   chunk_frames: 24000
   workers: 2
   policy: {kind: trot, detour: 0.02, noise: 0.2}

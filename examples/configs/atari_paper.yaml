@@ -1,4 +1,4 @@
-# The paper's Atari transfer experiment at the authors' budgets (REFERENCE.md sections 1, 4):
+# The paper's Atari transfer experiment at the authors' budgets (docs/reference.md, The authors' code and Atari):
 # pretrain on five shooters, transfer to four unseen ones, every method, three seeds.
 # A GPU-machine budget: each PPO run is 25M agent steps (~7 h at ~1000 steps/s on a 2-core
 # CPU; frozen-encoder PPO is env-bound, so more CPU cores matter more than a GPU here).
@@ -11,7 +11,7 @@ methods: [vep, tcn, vip, som, vr, random, e2e]
 seeds: [0, 1, 2]
 rl_on_train_games: true          # in-distribution curves too, as in the paper's figures
 collect:
-  frames_per_game: 1000000       # the authors' files hold 1M frames each
+  frames_per_task: 1000000       # the authors' files hold 1M frames each
   num_envs: 16
   chunk_frames: 50000
   # suboptimal, unlabeled: half the episodes uniform random, half sticky-random play

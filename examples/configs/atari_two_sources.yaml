@@ -9,7 +9,7 @@ test_games: [Assault, BeamRider, Phoenix, Riverraid]
 methods: [vep, tcn, vip, random]
 seeds: [0, 1, 2]
 collect:
-  frames_per_game: 500000
+  frames_per_task: 500000
   num_envs: 16
   policy: {kind: mixture, components: [{kind: random}, {kind: sticky, repeat: 0.8}], weights: [1, 1]}
 pretrain:

@@ -1,5 +1,5 @@
 # The paper's data-quality study (Sec. V, Fig. 7), the base experiment: VEP pretrained on
-# one kind of suboptimal data, PPO in every city. examples/nav_data_quality.py runs it once
+# one kind of suboptimal data, PPO in every city. examples/studies/nav_data_quality.py runs it once
 # per dataset (length bands < 400, 500-800, 1000-1400 steps with returns 12-15; episodes
 # completing 10% of the route; 3- and 4-city data) and plots the cities side by side.
 benchmark: nav
@@ -11,7 +11,7 @@ rl_on_train_games: true
 methods: [vep]
 seeds: [0, 1, 2]
 collect:
-  frames_per_city: 500000
+  frames_per_task: 500000
   chunk_frames: 50000
   policy: {kind: route, waypoints: 2}
 values: {gamma: 0.95, reset_on_reward: true}

@@ -9,7 +9,7 @@ test_games: [CMU]
 methods: [vep, random]
 seeds: [0, 1]
 collect:
-  frames_per_city: 20000
+  frames_per_task: 20000
   policy: {kind: route, waypoints: 2, length: [1, 400]}
 values: {gamma: 0.95, reset_on_reward: true}
 pretrain:

@@ -1,7 +1,7 @@
 # The paper's navigation transfer (Sec. V, Fig. 3 right) at the authors' budgets: pretrain on
 # Wall Street + Union Square demonstrations, train PPO on all six cities (in-distribution and
 # the four unseen ones), every method, three seeds. The cities are procedural stand-ins for
-# the StreetLearn imagery (REFERENCE.md section 6); the MDP is the authors'.
+# the StreetLearn imagery (docs/reference.md, City navigation); the MDP is the authors'.
 # A long-running budget: each PPO run is 20M agent steps.
 #   vep experiment --config examples/configs/nav_transfer.yaml
 benchmark: nav
@@ -13,7 +13,7 @@ rl_on_train_games: true
 methods: [vep, tcn, vip, som, vr, random, e2e]
 seeds: [0, 1, 2]
 collect:
-  frames_per_city: 1000000
+  frames_per_task: 1000000
   chunk_frames: 50000
   # the authors' generator: shortest paths through two random waypoints from starts within
   # r = 5 hops of the source

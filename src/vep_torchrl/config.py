@@ -2,19 +2,19 @@
 
 from __future__ import annotations
 
-import collections.abc
 import copy
 import dataclasses
-import numbers
 import re
-import types
 import typing
 from pathlib import Path
 from typing import Any
 
 import yaml
 
-__all__ = ["YamlConfig", "YamlSyntaxError", "check_fields", "check_like", "check_type"]
+from .config_checks import check_fields, check_like, check_type
+from .config_help import HELP_TITLE, config_help, config_help_text, merge_sections
+
+__all__ = ["YamlConfig", "YamlSyntaxError", "check_fields", "check_like", "check_type", "config_help", "config_help_text"]
 
 
 class _Loader(yaml.SafeLoader):
@@ -58,130 +58,17 @@ def _parse(text: str, source: str | None = None) -> Any:
         raise YamlSyntaxError(f"{where}: {problem} (not valid YAML: fix the syntax there)") from None
 
 
-def _merge(into: dict[str, Any], update: dict[str, Any]) -> None:
-    """Deep-merge ``update`` into ``into``: a section given in part keeps its other defaults;
-    an empty section (``diagnostics: {}``) empties it."""
-    for key, value in update.items():
-        if isinstance(value, dict) and value and isinstance(into.get(key), dict):
-            _merge(into[key], value)
-        else:
-            into[key] = value
-
-
-# -- type checks ---------------------------------------------------------------------------
-
-
-def _describe(annotation: Any) -> str:
-    """``annotation`` in words: "an integer", "a number or null", ..."""
-    origin = typing.get_origin(annotation)
-    if origin in (typing.Union, types.UnionType):
-        return " or ".join(_describe(a) for a in typing.get_args(annotation))
-    if origin is typing.Literal:
-        return f"one of {list(typing.get_args(annotation))}"
-    base = origin or annotation
-    names = {
-        type(None): "null",
-        bool: "true or false",
-        int: "an integer",
-        float: "a number",
-        str: "a string",
-        list: "a list",
-        tuple: "a list",
-        dict: "a mapping",
-    }
-    if base in names:
-        return names[base]
-    return f"a {getattr(base, '__name__', base)}"
-
-
-def _fits(value: Any, annotation: Any, key: str) -> bool:
-    """Whether ``value`` fits ``annotation``; element types of lists are checked too
-    (raising, with the element's key, where one does not fit)."""
-    if annotation is Any or annotation is object:
-        return True
-    origin = typing.get_origin(annotation)
-    args = typing.get_args(annotation)
-    if origin in (typing.Union, types.UnionType):
-        return any(_fits_quietly(value, a) for a in args)
-    if origin is typing.Literal:
-        return value in args
-    if annotation is type(None) or annotation is None:
-        return value is None
-    if annotation is bool:
-        return isinstance(value, bool)
-    if annotation is int:
-        return isinstance(value, numbers.Integral) and not isinstance(value, bool)
-    if annotation is float:  # an integer is a fine float
-        return isinstance(value, numbers.Real) and not isinstance(value, bool)
-    if annotation is str:
-        return isinstance(value, str)
-    base = origin or annotation
-    if base in (list, tuple, collections.abc.Sequence):
-        if not isinstance(value, (list, tuple)):
-            return False
-        homogeneous = base is not tuple or (len(args) == 2 and args[1] is Ellipsis)
-        element = args[0] if args and homogeneous else Any
-        for i, item in enumerate(value):
-            check_type(f"{key}[{i}]", item, element)
-        return True
-    if base in (dict, collections.abc.Mapping):
-        return isinstance(value, dict)
-    if isinstance(base, type):
-        return isinstance(value, base)
-    return True  # an annotation this check does not know: left to the class's validate
-
-
-def _fits_quietly(value: Any, annotation: Any) -> bool:
-    try:
-        return _fits(value, annotation, "")
-    except ValueError:
-        return False
-
-
-def _refuse(key: str, value: Any, expected: str) -> ValueError:
-    return ValueError(f"{key} must be {expected}, got {value!r} ({type(value).__name__}).")
-
-
-def check_type(key: str, value: Any, annotation: Any) -> None:
-    """Raise ``ValueError("<key> must be <type>, got <value> (<type name>)")`` unless
-    ``value`` fits ``annotation`` (``int``, ``float`` (an int is fine), ``bool``, ``str``,
-    ``list[X]``, ``dict``, ``X | None``, ``Literal``...). ``True`` is not an integer."""
-    if not _fits(value, annotation, key):
-        raise _refuse(key, value, _describe(annotation))
-
-
-def check_like(key: str, value: Any, default: Any) -> None:
-    """Check a section's setting against its default: a number, string or boolean default
-    wants a value of that kind (an integer for an integer, a number for a float); a mapping
-    default wants a mapping, whose known settings are checked the same way."""
-    if isinstance(default, bool):
-        check_type(key, value, bool)
-    elif isinstance(default, numbers.Integral):
-        check_type(key, value, int)
-    elif isinstance(default, numbers.Real):
-        check_type(key, value, float)
-    elif isinstance(default, str):
-        check_type(key, value, str)
-    elif isinstance(default, dict) and default:
-        check_type(key, value, dict)
-        for sub, sub_default in default.items():
-            if sub in value:
-                check_like(f"{key}.{sub}", value[sub], sub_default)
-
-
-def check_fields(config: Any, prefix: str = "") -> None:
-    """Check every field of the dataclass instance ``config`` against its annotation
-    (``prefix`` starts each key in the messages, e.g. ``"ppo."``)."""
-    hints = typing.get_type_hints(type(config))
-    for f in dataclasses.fields(config):
-        if f.name in hints:
-            check_type(f"{prefix}{f.name}", getattr(config, f.name), hints[f.name])
-
-
 class YamlConfig:
     """Mixin for dataclass configs: ``load`` (YAML + overrides, merged into the defaults),
     ``from_dict`` (unknown keys rejected, values checked against the fields' types),
-    ``to_dict``; subclasses add ``validate``."""
+    ``to_dict``, ``help_text`` (every key with its default and meaning); subclasses add
+    ``validate``."""
+
+    @classmethod
+    def help_text(cls, *, title: str | None = HELP_TITLE) -> str:
+        """One line per config key: dotted name, default, meaning (see :func:`config_help`),
+        for ``vep <command> --help``."""
+        return config_help_text(cls, title=title)
 
     @classmethod
     def load(cls, path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> Any:
@@ -206,7 +93,7 @@ class YamlConfig:
             unknown = sorted(set(loaded) - set(data), key=str)
             if unknown:
                 raise ValueError(f"{path}: unknown config key(s) {unknown}; known keys: {sorted(data)}.")
-            _merge(data, loaded)
+            merge_sections(data, loaded)
         for item in overrides:
             key, sep, raw = item.partition("=")
             if not sep or not key:

@@ -30,69 +30,19 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from .config import YamlConfig
 from .data.schema import package_versions, write_json_atomic
-from .envs import shooter_game
-from .envs.street_nav import canonical_city
 from .runs import open_run_dir
+from .suite import Suite, get_suite, suite_names
 
-__all__ = ["BASELINE_ENCODERS", "BENCHMARKS", "Benchmark", "ExperimentConfig", "run_experiment"]
+__all__ = ["BASELINE_ENCODERS", "ExperimentConfig", "check_steps", "run_experiment"]
 
 #: methods that need no pretraining: ``vep train``'s own encoder options
 BASELINE_ENCODERS = ("random", "e2e")
-
-@dataclass(frozen=True)
-class Benchmark:
-    """What the runner needs to know of a benchmark: its tasks' canonical names, its
-    collector and that collector's defaults, and the collect settings the held-out
-    diagnostics data shares with the pretraining data."""
-
-    task_name: Callable[[str], str]
-    collector: str
-    collect_defaults: dict[str, Any]
-    held_out_keys: tuple[str, ...]
-
-    def collect(self, *args, **kwargs):
-        return self.collector_function()(*args, **kwargs)
-
-    def collector_function(self) -> Callable[..., Any]:
-        from . import collect
-
-        return getattr(collect, self.collector)
-
-    def check_collect(self, settings: dict[str, Any], section: str) -> None:
-        """Raise unless every key of ``settings`` is a setting of the collector."""
-        import inspect
-
-        params = inspect.signature(self.collector_function()).parameters
-        takes = [n for n, p in params.items() if p.kind is p.KEYWORD_ONLY or n.startswith("frames_per_")]
-        unknown = sorted(set(settings) - set(takes))
-        if unknown:
-            raise ValueError(f"{section}: unknown setting(s) {unknown} of {self.collector}; it takes {takes}.")
-
-
-def _ant_maze_name(name: str) -> str:
-    from .envs.ant_maze import maze_name  # MuJoCo loads only when an ant maze is asked for
-
-    return maze_name(name)
-
-
-BENCHMARKS = {
-    "atari": Benchmark(lambda name: shooter_game(name).name, "collect_atari",
-                       {"frames_per_game": 10_000, "policy": {"kind": "random"}, "num_envs": 8},
-                       ("policy", "num_envs", "sticky_actions")),
-    "nav": Benchmark(canonical_city, "collect_street_nav",
-                     {"frames_per_city": 10_000, "policy": {"kind": "route"}}, ("policy", "env_kwargs", "workers")),
-    "ant": Benchmark(_ant_maze_name, "collect_ant_maze",
-                     {"frames_per_maze": 12_000, "policy": {"kind": "trot"}}, ("policy", "env_kwargs", "workers")),
-}
-
-
 
 @dataclass
 class ExperimentConfig(YamlConfig):
@@ -106,22 +56,33 @@ class ExperimentConfig(YamlConfig):
     ``rl_on_train_games`` PPO also runs on the source games (in-distribution).
     """
 
+    #: the experiment folder: new, empty or this experiment's (it always continues)
     run_dir: str = "runs/experiment"
+    #: a suite with a collector: atari, nav, ant or a registered one
     benchmark: str = "atari"
+    #: smoke or paper, printed on the report
     scale: str = "smoke"  # "smoke" or "paper": printed on the report
+    #: the source tasks: collected, pretrained on
     train_games: list[str] = field(default_factory=lambda: ["DemonAttack", "SpaceInvaders"])
+    #: the target tasks PPO transfers to
     test_games: list[str] = field(default_factory=lambda: ["Phoenix"])
+    #: pretraining methods (vep pretrain --list) and random / e2e
     methods: list[str] = field(default_factory=lambda: ["vep", "tcn", "random"])
+    #: PPO seeds per (method, task)
     seeds: list[int] = field(default_factory=lambda: [0])
+    #: also train PPO on the source tasks (in-distribution)
     rl_on_train_games: bool = False
+    #: the suite's collector settings over its defaults (frames_per_task, policy, ...)
     collect: dict[str, Any] = field(default_factory=dict)  # over the benchmark's collect_defaults
+    #: Monte Carlo value settings (OfflineDataset.add_values: gamma, reset_on_reward, ...)
     values: dict[str, Any] = field(default_factory=lambda: {"gamma": 0.95, "reset_on_reward": True})
+    #: PretrainConfig settings for every method (dataset, method, run_dir and seed are set)
     pretrain: dict[str, Any] = field(default_factory=lambda: {"steps": 300, "batch_size": 32, "checkpoint_every": 100, "optimizer": {"lr": 1e-3}})
+    #: TrainConfig settings for every PPO run (env, encoder, run_dir and seed are set)
     train: dict[str, Any] = field(default_factory=lambda: {"ppo": {"total_frames": 16_384}, "eval_episodes": 4, "eval_every": 8192})
-    # {} turns the encoder diagnostics off; "policy" plays their held-out data (default: collect's)
+    #: held-out encoder diagnostics: frames_per_game, frames_per_task, policy; {} turns them off
     diagnostics: dict[str, Any] = field(default_factory=lambda: {"frames_per_game": 3000, "frames_per_task": 600})
-    # {} trains no behaviour agents; else TrainConfig settings of one agent per game that
-    # a `run: behaviour` policy plays (env, run_dir and seed are set by the runner)
+    #: TrainConfig settings of one PPO agent per game that `run: behaviour` policies play ({}: none)
     behaviour: dict[str, Any] = field(default_factory=dict)
 
     def validate(self) -> None:
@@ -130,8 +91,9 @@ class ExperimentConfig(YamlConfig):
         for name in ("train_games", "test_games", "methods", "seeds"):
             if not isinstance(getattr(self, name), list) or not getattr(self, name):
                 raise ValueError(f"{name} must be a non-empty list, got {getattr(self, name)!r}.")
-        if self.benchmark not in BENCHMARKS:
-            raise ValueError(f"benchmark must be one of {sorted(BENCHMARKS)}, got {self.benchmark!r}.")
+        collecting = [n for n in suite_names() if get_suite(n).collect is not None]
+        if self.benchmark not in collecting:
+            raise ValueError(f"benchmark must be a suite with a collector, one of {collecting}, got {self.benchmark!r}.")
         for game in (*self.train_games, *self.test_games):
             self.task_name(game)
         known = sorted(METHODS) + list(BASELINE_ENCODERS)
@@ -176,14 +138,19 @@ class ExperimentConfig(YamlConfig):
     def pretrain_methods(self) -> list[str]:
         return [m for m in self.methods if m not in BASELINE_ENCODERS]
 
+    @property
+    def suite(self) -> Suite:
+        return get_suite(self.benchmark)
+
     def task_name(self, name: str) -> str:
-        """The canonical name of a game (Atari) or city (nav); raises for unknown ones."""
-        return BENCHMARKS[self.benchmark].task_name(name)
+        """The canonical name of a task of the benchmark; raises for unknown ones."""
+        return self.suite.task_name(name)
 
     @property
     def collect_settings(self) -> dict[str, Any]:
-        """``collect`` over the benchmark's defaults."""
-        return _merged(BENCHMARKS[self.benchmark].collect_defaults, self.collect)
+        """``collect`` over the suite's collect defaults (``frames_per_game``,
+        ``frames_per_city`` and ``frames_per_maze`` are read as ``frames_per_task``)."""
+        return _merged(dict(self.suite.collect_defaults), _renamed_budget(self.collect))
 
     @property
     def rl_games(self) -> list[str]:
@@ -194,6 +161,22 @@ class ExperimentConfig(YamlConfig):
 
     def train_dir(self, method: str, game: str, seed: int) -> Path:
         return Path(self.run_dir) / "train" / method / game / f"seed_{seed}"
+
+
+#: the collectors' budget names before they shared ``frames_per_task``
+_OLD_BUDGETS = ("frames_per_game", "frames_per_city", "frames_per_maze")
+
+
+def _renamed_budget(collect: dict[str, Any]) -> dict[str, Any]:
+    old = [k for k in _OLD_BUDGETS if k in collect]
+    if not old:
+        return collect
+    if len(old) > 1 or "frames_per_task" in collect:
+        raise ValueError(f"collect sets the frame budget twice ({old + [k for k in ('frames_per_task',) if k in collect]}); "
+                         "keep frames_per_task.")
+    out = {k: v for k, v in collect.items() if k != old[0]}
+    out["frames_per_task"] = collect[old[0]]
+    return out
 
 
 def _uses_behaviour(policy: Any) -> bool:
@@ -263,8 +246,7 @@ def check_steps(config: ExperimentConfig, root: Path) -> None:
 
     from .data import OfflineDataset
 
-    bench = BENCHMARKS[config.benchmark]
-    bench.check_collect(config.collect_settings, "collect")
+    config.suite.check_collect(config.collect_settings, "collect")
     params = inspect.signature(OfflineDataset.add_values).parameters
     unknown = sorted(set(config.values) - (set(params) - {"self"}))
     if unknown:
@@ -366,7 +348,8 @@ def _run_steps(config: ExperimentConfig, root: Path) -> dict[str, Any]:
     if not done:
         settings = config.collect_settings
         settings["policy"] = _with_behaviour(settings.get("policy"), root)
-        BENCHMARKS[config.benchmark].collect(str(data), config.train_games, resume=started, **settings)
+        frames = settings.pop("frames_per_task")
+        config.suite.collect(str(data), config.train_games, frames, resume=started, **settings)
     dataset = OfflineDataset.load(data)
     wanted = {"binarize": True, "normalize": False, **config.values}
     # values only where a method samples by them (the diagnostics probe them too)
@@ -412,12 +395,11 @@ def _diagnose_encoders(config: ExperimentConfig, root: Path, architecture: dict[
         return
     games = list(dict.fromkeys(config.task_name(g) for g in (*config.train_games, *config.test_games)))
     if not (data / "metadata.json").exists():
-        bench = BENCHMARKS[config.benchmark]
-        collect = {k: v for k, v in config.collect_settings.items() if k in bench.held_out_keys}
+        collect = {k: v for k, v in config.collect_settings.items() if k in config.suite.held_out_keys}
         if "policy" in collect or "policy" in config.diagnostics:
             collect["policy"] = _with_behaviour(config.diagnostics_policy, root)
         seed = int(config.collect.get("seed", 0)) + 1  # held out: other episodes than the pretraining data's
-        bench.collect(str(data), games, config.diagnostics.get("frames_per_game", 3000), seed=seed,
+        config.suite.collect(str(data), games, config.diagnostics.get("frames_per_game", 3000), seed=seed,
                       resume=(data / "chunks").exists(), **collect)
     dataset = OfflineDataset.load(data)
     if not dataset.has_values:

@@ -4,7 +4,7 @@ From ``RUN/experiment.json`` and every ``RUN/train/<method>/<game>/seed_<s>/metr
 
 - the final return per (method, game): mean over seeds with a 95% confidence interval
   (Student t, ``n - 1`` degrees of freedom; one seed gives no interval), and the score
-  normalised by the game's reference score (REFERENCE.md section 1);
+  normalised by the game's reference score (docs/reference.md, Reference scores);
 - learning curves (mean return of the last 20 training episodes against env frames),
   interpolated onto one frame grid per game, mean and 95% band over seeds;
 - sample efficiency: the env frames each seed needs before its curve first reaches
@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from .data.schema import write_json_atomic
-from .envs import SHOOTER_GAMES
+from .suite import get_suite
 
 __all__ = ["confidence_interval", "make_report", "t_quantile_975"]
 
@@ -90,9 +90,8 @@ def make_report(run_dir: str | Path, *, fraction: float = 0.8, grid_points: int 
     if not (root / "experiment.json").exists():
         raise FileNotFoundError(f"{root} is not an experiment run: it has no experiment.json (run vep experiment first).")
     config = json.loads((root / "experiment.json").read_text())["config"]
-    from .experiment import BENCHMARKS
-
-    canonical = BENCHMARKS[config.get("benchmark", "atari")].task_name
+    suite = get_suite(config.get("benchmark", "atari"))
+    canonical = suite.task_name
     train_games = {canonical(g) for g in config["train_games"]}
     runs: dict[tuple[str, str], list[dict]] = {}
     for path in sorted((root / "train").glob("*/*/seed_*/metrics.json")):
@@ -107,7 +106,7 @@ def make_report(run_dir: str | Path, *, fraction: float = 0.8, grid_points: int 
     for (method, game), group in runs.items():
         finals = [_final(m) for m in group]
         mean, half, n = confidence_interval(finals)
-        reference = SHOOTER_GAMES[game].reference_score if game in SHOOTER_GAMES else None
+        reference = suite.reference_score(game)
         cells[f"{method}/{game}"] = {
             "method": method, "game": game, "split": "in-distribution" if game in train_games else "out-of-distribution",
             "seeds": n, "finals": finals, "mean": mean, "ci95": half,

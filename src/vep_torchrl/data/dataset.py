@@ -1,4 +1,4 @@
-"""The offline dataset VEP pretrains from (DESIGN.md section 2).
+"""The offline dataset VEP pretrains from (docs/design.md, The dataset contract).
 
 One flat, time-ordered TensorDict, one row per frame, stored with ``TensorDict.memmap`` and
 read through a TorchRL ``TensorStorage``. On disk::
@@ -361,3 +361,6 @@ class OfflineDataset:
             f"tasks={self.task_names}, frame_shape={self.frame_shape}, values="
             f"{self.value_config if self.has_values else None}, at={where})"
         )
+
+
+OfflineDatasetWriter.dataset_type = OfflineDataset

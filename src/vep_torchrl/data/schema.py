@@ -1,4 +1,4 @@
-"""Keys and metadata of the offline dataset contract (DESIGN.md section 2)."""
+"""Keys and metadata of the offline dataset contract (docs/design.md, The dataset contract)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Checks of the dataset contract (DESIGN.md section 2) and the summary ``vep inspect`` prints."""
+"""Checks of the dataset contract (docs/design.md, The dataset contract) and the summary ``vep inspect`` prints."""
 
 from __future__ import annotations
 

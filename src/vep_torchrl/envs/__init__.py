@@ -1,10 +1,61 @@
-"""Environments: one module per benchmark suite."""
+"""Environments: one module per benchmark suite.
 
-from .atari import SHOOTER_ACTIONS, SHOOTER_GAMES, AtariShooterEnv, ShooterGame, shooter_game
-from .street_nav import CITY_STYLES, StreetNavEnv, StreetNavGymEnv, make_city
-from .toy import ToyClimbEnv
+The names below are imported on first use (a module-level ``__getattr__``), so that
+``import vep_torchrl.envs`` (and the gymnasium registration in :mod:`.registration`) loads
+no env: the Atari suite needs ale-py, the ant maze MuJoCo and dm_control.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+from .registration import register_envs
+
+if TYPE_CHECKING:
+    from .ant_goto import AntGoToEnv
+    from .ant_maze import AntMazeEnv, AntMazeGymEnv
+    from .atari import SHOOTER_ACTIONS, SHOOTER_GAMES, AtariShooterEnv, ShooterGame, shooter_game
+    from .street_nav import CITY_STYLES, StreetNavEnv, StreetNavGymEnv, make_city
+    from .toy import ToyClimbEnv
+
+# public name -> the submodule that defines it
+_EXPORTS: dict[str, str] = {
+    "AntGoToEnv": "ant_goto",
+    "AntMazeEnv": "ant_maze",
+    "AntMazeGymEnv": "ant_maze",
+    "AtariShooterEnv": "atari",
+    "CITY_STYLES": "street_nav",
+    "SHOOTER_ACTIONS": "atari",
+    "SHOOTER_GAMES": "atari",
+    "ShooterGame": "atari",
+    "StreetNavEnv": "street_nav",
+    "StreetNavGymEnv": "street_nav",
+    "ToyClimbEnv": "toy",
+    "make_city": "street_nav",
+    "shooter_game": "atari",
+}
 
 __all__ = [
-    "CITY_STYLES", "SHOOTER_ACTIONS", "SHOOTER_GAMES", "AtariShooterEnv", "ShooterGame", "StreetNavEnv", "StreetNavGymEnv",
-    "ToyClimbEnv", "make_city", "shooter_game",
+    "CITY_STYLES", "SHOOTER_ACTIONS", "SHOOTER_GAMES", "AntGoToEnv", "AntMazeEnv", "AntMazeGymEnv", "AtariShooterEnv",
+    "ShooterGame", "StreetNavEnv", "StreetNavGymEnv", "ToyClimbEnv", "make_city", "register_envs", "shooter_game",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    module = _EXPORTS.get(name)
+    if module is not None:
+        value = getattr(importlib.import_module(f".{module}", __name__), name)
+        globals()[name] = value  # later lookups skip __getattr__
+        return value
+    if not name.startswith("_"):  # a submodule, e.g. ``vep_torchrl.envs.atari`` after ``import vep_torchrl``
+        try:
+            return importlib.import_module(f".{name}", __name__)
+        except ModuleNotFoundError as err:
+            if err.name != f"{__name__}.{name}":
+                raise
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *__all__})

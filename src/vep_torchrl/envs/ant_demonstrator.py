@@ -31,7 +31,7 @@ Suboptimality dials: ``detour``, the per-step chance of starting a 30-step walk 
 random (world) direction, and ``noise``, the std of Gaussian noise added to every action (then
 clipped to ``[-1, 1]``). All randomness comes from the ``np.random.Generator`` handed in.
 
-The defaults of :class:`TrotParams` come from ``examples/tune_ant_trot.py`` (seeded random and
+The defaults of :class:`TrotParams` come from ``examples/studies/tune_ant_trot.py`` (seeded random and
 coordinate search, first on straight-line speed in eight directions, then on episode length in
 the mazes, then the reflex threshold on more maze episodes). Open loop from rest, the tuned
 trot covers 2.0-2.2 m in 2 s in the eight body directions k * 45 deg (cross-track < 0.1 m) and
@@ -49,7 +49,7 @@ import numpy as np
 
 from .ant_maze import XY_SCALE, AntMaze, Placement, cell_to_world, wall_clearance, world_to_cell
 
-__all__ = ["DETOUR_STEPS", "LEG_ANGLES", "PathSteering", "TrotDemonstrator", "TrotParams", "success_rate", "trot_action", "walk"]
+__all__ = ["DETOUR_STEPS", "LEG_ANGLES", "PathSteering", "TrotDemonstrator", "TrotParams", "trot_action", "walk"]
 
 #: body-frame directions of the four legs, in actuator order: front-left, front-right,
 #: back-right, back-left (each leg drives a hip then an ankle actuator)
@@ -280,41 +280,3 @@ def walk(env: AntMaze, direction: float, steps: int, *, params: TrotParams | Non
         env.step(trot_action(p, body, env.steps * dt))
         tilt = max(tilt, _tilt(env.state()))
     return env.position() - p0, tilt
-
-
-def success_rate(maze: str, episodes: int, *, seed: int = 0, detour: float = 0.0, noise: float = 0.0,
-                 max_steps: int = 1200, params: TrotParams | None = None, follower=None) -> dict:
-    """Run the trot demonstrator (or, given a :class:`~vep_torchrl.envs.ant_goto.GoToPolicy` as
-    ``follower``, the :class:`~vep_torchrl.envs.ant_goto.FollowerDemonstrator`) for ``episodes``
-    episodes of ``maze`` with random start and goal cells (``start_goal="random"``, no
-    rendering). Returns ``{"success": fraction reached, "mean_steps": mean length of the
-    successful episodes (nan if none), "episodes": n, "facing": the share of moving steps
-    (torso faster than 0.2 m/s) that travel within 45 degrees of the heading, i.e. where the
-    egocentric camera looks}``."""
-    if int(episodes) < 1:
-        raise ValueError(f"episodes must be >= 1; got {episodes}.")
-    env = AntMaze(maze, render=False, start_goal="random", seed=seed, max_steps=max_steps)
-    place_rng, rng = np.random.default_rng([seed, 0]), np.random.default_rng([seed, 1])
-    if follower is None:
-        demo: PathSteering = TrotDemonstrator(env, rng, detour=detour, noise=noise, params=params)
-    else:
-        from .ant_goto import FollowerDemonstrator
-
-        demo = FollowerDemonstrator(env, follower, rng, detour=detour, noise=noise)
-    lengths, facing = [], []
-    for _ in range(int(episodes)):
-        env.reset(place_rng)
-        demo.begin()
-        before = env.position()
-        while True:
-            _, terminated, truncated = env.step(demo.act())
-            moved, before = env.position() - before, env.position()
-            if np.hypot(*moved) > 0.2 * demo.agent_dt:
-                facing.append(np.cos(np.arctan2(moved[1], moved[0]) - env.heading()) > np.cos(np.pi / 4))
-            if terminated or truncated:
-                break
-        if env.goal_reached:
-            lengths.append(env.steps)
-    env.close()
-    return {"success": len(lengths) / int(episodes), "mean_steps": float(np.mean(lengths)) if lengths else float("nan"),
-            "episodes": int(episodes), "facing": float(np.mean(facing)) if facing else float("nan")}

@@ -1,5 +1,5 @@
 """The ant's second behaviour family: a state-based PPO "go to target" policy, and the maze
-demonstrator that follows the shortest path's waypoints with it (REFERENCE.md section 5).
+demonstrator that follows the shortest path's waypoints with it (docs/ant_maze.md).
 
 The task (:class:`AntGoToEnv`). The ant stands in a maze (empty7x7 by default: an open
 12.5 m floor) and is given targets one after another: each a point 1-3 m away in a random
@@ -19,26 +19,24 @@ order 1.
 
 The follower (:class:`FollowerDemonstrator`). :class:`~vep_torchrl.envs.ant_demonstrator.PathSteering`
 picks the waypoint (the farthest clear point along the BFS path, or the goal) and the policy
-(:class:`GoToPolicy`, a ``vep train env=antgoto:<maze> encoder=none`` run, at any of its
+(:class:`vep_torchrl.collect.ant.GoToPolicy`, a ``vep train env=antgoto:<maze> encoder=none`` run, at any of its
 checkpoints: early ones are the "medium" policies) walks to it. The detour and noise dials
 are the trot's.
 """
 
 from __future__ import annotations
 
-from pathlib import Path
+from collections.abc import Callable
 
 import numpy as np
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from torchrl.data import Composite, Unbounded
-from torchrl.envs import ExplorationType
-from torchrl.envs.utils import set_exploration_type
 
 from .ant_demonstrator import PathSteering
 from .ant_maze import AntBatchEnv, AntMaze, cell_to_world, wall_clearance
 
-__all__ = ["GOTO_OBS_SIZE", "TARGET_HORIZON", "AntGoToEnv", "FollowerDemonstrator", "GoToPolicy", "goto_observation"]
+__all__ = ["GOTO_OBS_SIZE", "TARGET_HORIZON", "AntGoToEnv", "FollowerDemonstrator", "goto_observation"]
 
 #: metres beyond which the target is seen at this distance, in its direction
 TARGET_HORIZON = 3.0
@@ -167,37 +165,12 @@ class AntGoToEnv(AntBatchEnv):
         return self._out(self._observe(), reward, term, trunc)
 
 
-class GoToPolicy:
-    """A trained go-to-target policy (a ``vep train env=antgoto:<maze> encoder=none`` run):
-    :func:`goto_observation` -> float32 ``[8]`` action, the mode of its action distribution.
-
-    ``checkpoint``: the frame count of the checkpoint to act with (the run keeps
-    ``keep_checkpoints`` of them); None: the newest.
-    """
-
-    def __init__(self, run_dir: str | Path, checkpoint: int | None = None):
-        from ..rl.train import load_trained
-
-        ppo, config = load_trained(run_dir, frames=checkpoint)
-        if ppo.encoder is not None or list(ppo.config.extra_keys) != ["observation"]:
-            raise ValueError(f"{run_dir} is not a go-to-target run (env=antgoto:<maze> encoder=none); it trained {config.env} "
-                             f"with encoder {config.encoder!r}.")
-        self.run_dir, self.frames, self.actor = Path(run_dir), ppo.frames, ppo.actor
-
-    @torch.no_grad()
-    def __call__(self, observation: np.ndarray) -> np.ndarray:
-        td = TensorDict({"observation": torch.as_tensor(observation, dtype=torch.float32)[None]}, batch_size=[1])
-        with set_exploration_type(ExplorationType.DETERMINISTIC):
-            return self.actor(td)["action"][0].numpy()
-
-    def __repr__(self) -> str:
-        return f"{type(self).__name__}({str(self.run_dir)!r}, checkpoint={self.frames})"
-
-
 class FollowerDemonstrator(PathSteering):
-    """A :class:`GoToPolicy` walking to :class:`PathSteering`'s waypoints (see the module doc)."""
+    """A go-to-target policy (``observation -> action``, e.g. the trained
+    :class:`vep_torchrl.collect.ant.GoToPolicy`) walking to :class:`PathSteering`'s
+    waypoints (see the module doc)."""
 
-    def __init__(self, env: AntMaze, policy: GoToPolicy, rng: np.random.Generator, *, detour: float = 0.0, noise: float = 0.0,
+    def __init__(self, env: AntMaze, policy: Callable[[np.ndarray], np.ndarray], rng: np.random.Generator, *, detour: float = 0.0, noise: float = 0.0,
                  clearance: float = 0.7):
         super().__init__(env, rng, detour=detour, noise=noise, clearance=clearance)
         self.policy = policy

@@ -1,7 +1,7 @@
 """The Atari shooter suite as a batched TorchRL environment over ale-py's ``AtariVectorEnv``.
 
 The paper transfers between shooting games that share one action space: NOOP, FIRE, RIGHT,
-LEFT, RIGHTFIRE, LEFTFIRE (REFERENCE.md section 4). Each game maps these six actions to
+LEFT, RIGHTFIRE, LEFTFIRE (docs/reference.md, Atari). Each game maps these six actions to
 indices of its own minimal action set; Assault shoots with UP, so its "FIRE" is UP.
 
 ale-py's C++ vector env does the preprocessing (frame skip 4 with max-pooling, 84x84
@@ -35,7 +35,7 @@ SHOOTER_ACTIONS = ("NOOP", "FIRE", "RIGHT", "LEFT", "RIGHTFIRE", "LEFTFIRE")
 @dataclass(frozen=True)
 class ShooterGame:
     """One game of the suite: its ROM, where the six shared actions sit in its minimal action
-    set, the authors' split and the score used to normalise returns (REFERENCE.md sections 1, 4)."""
+    set, the authors' split and the score used to normalise returns (docs/reference.md, Atari and Reference scores)."""
 
     name: str
     actions: tuple[int, ...]

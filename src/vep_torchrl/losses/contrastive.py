@@ -1,4 +1,4 @@
-"""The VEP authors' margin pair loss (pytorch-metric-learning ``ContrastiveLoss()``, REFERENCE.md §1)."""
+"""The VEP authors' margin pair loss (pytorch-metric-learning ``ContrastiveLoss()``; docs/reference.md, The authors' code)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""VIP's objective (Ma et al. 2023; ``facebookresearch/vip:vip/trainer.py``, REFERENCE.md §2)."""
+"""VIP's objective (Ma et al. 2023; ``facebookresearch/vip:vip/trainer.py``; docs/reference.md, Baselines)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Encoder checkpoints: ``encoder.safetensors`` + ``config.json`` in one folder (DESIGN.md section 6).
+"""Encoder checkpoints: ``encoder.safetensors`` + ``config.json`` in one folder (docs/design.md, Models and checkpoints).
 
 Loading rebuilds the encoder from its registered class name and keyword arguments and
 reads the weights with safetensors: no pickle, so a checkpoint can never run code.

@@ -1,4 +1,4 @@
-"""Image encoders: uint8 frames in, embeddings out (DESIGN.md section 6).
+"""Image encoders: uint8 frames in, embeddings out (docs/design.md, Models and checkpoints).
 
 Every encoder scales pixels inside ``forward``, in one place, so that pretraining and RL
 can never disagree about it (the authors' RL model forgot the 1/255 their pretraining
@@ -74,7 +74,7 @@ class ConvEncoder(ImageEncoder):
     """The Nature-CNN (Mnih et al. 2015) widths for 84x84 frames (Atari, navigation).
 
     Conv 8x8/4 (32), conv 4x4/2 (64), conv 3x3/1 (64), each with ReLU, then a linear layer
-    to ``embed_dim`` (64 by default, DESIGN.md section 6). Any channel count.
+    to ``embed_dim`` (64 by default, docs/design.md, Models and checkpoints). Any channel count.
     """
 
     def __init__(self, in_channels: int = 1, image_size: int = 84, embed_dim: int = 64):

@@ -26,30 +26,47 @@ class PretrainConfig(YamlConfig):
     ``image_size`` come from the dataset).
     """
 
+    #: an OfflineDataset folder (with Monte Carlo values for the value-matched methods)
     dataset: str = ""
+    #: the pretraining method: vep, vep_eq1, vep_infonce, vep_l2, vep_temporal, tcn, vip, som, vr (vep pretrain --list)
     method: str = "vep"
+    #: the run folder: new or empty, or this run with --resume
     run_dir: str = "runs/pretrain"
+    #: optimiser steps
     steps: int = 1000
+    #: triplets (or pairs) per step
     batch_size: int = 32
+    #: seeds the weights, the sampler's generator (per rank) and torch's RNG
     seed: int = 0
+    #: the encoder: a registered class and its arguments (in_channels, image_size come from the dataset)
     encoder: dict[str, Any] = field(default_factory=lambda: {"class": "ConvEncoder", "embed_dim": 64})
+    #: overrides of the method's sampler settings (e.g. v_thresh)
     sampler: dict[str, Any] = field(default_factory=dict)
+    #: overrides of the method's loss settings (e.g. margin, temperature)
     loss: dict[str, Any] = field(default_factory=dict)
-    # the authors' optimiser (REFERENCE.md section 1)
+    #: adam or adamw and its settings (the authors': Adam, lr 1e-4, betas 0.5, 0.999)
     optimizer: dict[str, Any] = field(default_factory=lambda: {"name": "adam", "lr": 1e-4, "betas": [0.5, 0.999], "weight_decay": 0.0})
+    #: steps between checkpoints
     checkpoint_every: int = 500
+    #: complete checkpoints kept (the newest)
     keep_checkpoints: int = 2
+    #: steps between logged losses and collapse figures
     log_every: int = 10
+    #: csv, tensorboard or none
     logger: str = "csv"
+    #: batches drawn ahead in a thread (0: none, which keeps resume bitwise)
     prefetch: int = 0
-    # frames stacked on channels per encoder input (ant maze: 3 steps, 27 channels)
+    #: frames stacked on channels per encoder input (ant maze: 3 steps, 27 channels)
     frame_stack: int = 1
+    #: torch threads (null: torch's default)
     threads: int | None = None
-    # collapse detection (CollapseMonitor): the spread ratio to step 0 and its patience
+    #: warn (once) or stop (checkpoint and end the run) when the embeddings collapse
     on_collapse: str = "warn"
+    #: collapse when the spread ratio to step 0 stays below this
     collapse_spread: float = 0.2
+    #: for this many logging steps in a row
     collapse_patience: int = 5
-    # online value probe (OnlineProbe); every=0 turns it off
+    #: the online value probe on held-out episodes; every: 0 turns it off
     probe: dict[str, Any] = field(default_factory=lambda: dict(PROBE_DEFAULTS))
 
     def validate(self) -> None:

@@ -1,4 +1,4 @@
-"""PPO on top of an encoder, from TorchRL parts (DESIGN.md section 7, paper Sec. IV-C).
+"""PPO on top of an encoder, from TorchRL parts (docs/design.md, The frozen encoder in env pipelines; paper Sec. IV-C).
 
 With a frozen encoder (the paper's setting) the env pipeline embeds every frame with
 :class:`FrozenEncoder` and stacks the last four embeddings into ``"embedding_stack"``:
@@ -17,7 +17,6 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
 
 import torch
 from tensordict import TensorDictBase
@@ -44,72 +43,11 @@ from torchrl.weight_update import SharedMemWeightSyncScheme
 from ..data.schema import PIXELS
 from ..transforms import encoder_transforms
 from ..transforms.frozen_encoder import check_frame_shape
+from .ppo_config import PPOConfig
 
 __all__ = ["PPO", "ConcatHead", "FrameStackEncoder", "GaussianHead", "PPOConfig", "make_pipeline", "serial_envs", "train_ppo"]
 
 EnvFactory = Callable[[int], EnvBase]  # num_envs -> a batch of that many envs
-
-
-@dataclass
-class PPOConfig:
-    """PPO hyperparameters: the authors' RLlib values (REFERENCE.md section 1: clip 0.1,
-    entropy 0.01, value clip 10, lr 1e-4, 10 epochs, gamma 0.95), with the batch (20000 ->
-    4096 frames), minibatch (2000 -> 512) and run length (25M -> 1M frames) scaled to a CPU.
-    Frames are agent steps (each one ``frame_skip`` emulator frames)."""
-
-    num_envs: int = 8
-    frames_per_batch: int = 4096
-    total_frames: int = 1_000_000
-    epochs: int = 10
-    minibatch: int = 512
-    lr: float = 1e-4
-    gamma: float = 0.95
-    lmbda: float = 0.95
-    clip_epsilon: float = 0.1
-    entropy_coeff: float = 0.01
-    critic_coeff: float = 0.5
-    clip_value: float | None = 10.0
-    max_grad_norm: float = 0.5
-    hidden: int = 0  # 0: one linear layer per head (Atari, navigation); > 0: a 2-layer MLP
-    num_frames: int = 4  # embeddings (or frames) stacked into the policy input
-    # observations stacked on channels *before* the encoder (ant maze: 3 steps of 9 channels,
-    # the paper's 27-channel input); 1: the encoder embeds each frame alone
-    frame_stack: int = 1
-    collector_workers: int = 0  # 0: collect in this process; k > 0: MultiSyncCollector, k processes
-    # observations the heads read next to the embedding stack (navigation: the odometry,
-    # which the paper passes with the embeddings, Sec. IV-C)
-    extra_keys: list[str] = field(default_factory=list)
-    seed: int = 0
-
-    def validate(self) -> None:
-        """Raise ``ValueError`` naming the setting (``ppo.<name>``) on a value of the wrong
-        type or out of range; runs when a :class:`TrainConfig` is validated."""
-        from ..config import check_fields
-
-        check_fields(self, prefix="ppo.")  # types first: the range checks compare numbers
-        for name in ("num_envs", "frames_per_batch", "total_frames", "epochs", "minibatch", "num_frames", "frame_stack"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"ppo.{name} must be an integer >= 1, got {getattr(self, name)!r}.")
-        if self.hidden < 0:
-            raise ValueError(f"ppo.hidden must be an integer >= 0 (0: one linear layer per head), got {self.hidden!r}.")
-        for name in ("gamma", "lmbda"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"ppo.{name} must be in [0, 1], got {getattr(self, name)!r}.")
-        for name in ("lr", "clip_epsilon", "max_grad_norm"):
-            if not 0.0 < getattr(self, name) < math.inf:
-                raise ValueError(f"ppo.{name} must be a finite number > 0, got {getattr(self, name)!r}.")
-        for name in ("entropy_coeff", "critic_coeff"):
-            if not 0.0 <= getattr(self, name) < math.inf:
-                raise ValueError(f"ppo.{name} must be a finite number >= 0, got {getattr(self, name)!r}.")
-        if self.clip_value is not None and not 0.0 < self.clip_value < math.inf:
-            raise ValueError(f"ppo.clip_value must be a finite number > 0, or null (no value clipping), got {self.clip_value!r}.")
-        if self.frames_per_batch % self.num_envs:
-            raise ValueError(
-                f"ppo.frames_per_batch ({self.frames_per_batch}) must be a multiple of ppo.num_envs ({self.num_envs})."
-            )
-        workers = self.collector_workers
-        if workers < 0 or (workers and self.num_envs % workers):
-            raise ValueError(f"ppo.collector_workers must be 0 or divide ppo.num_envs ({self.num_envs}), got {workers!r}.")
 
 
 class FrameStackEncoder(nn.Module):
@@ -419,7 +357,7 @@ class PPO:
 
 def _shutdown(collector) -> None:
     collector.shutdown()  # closes the envs too
-    # REFERENCE.md section 7: MultiSyncCollector hangs at exit until its schemes are shut down
+    # docs/reference.md, TorchRL 0.15 notes: MultiSyncCollector hangs at exit until its schemes are shut down
     for scheme in (getattr(collector, "_weight_sync_schemes", None) or {}).values():
         shutdown = getattr(scheme, "shutdown", None)
         if shutdown is not None:

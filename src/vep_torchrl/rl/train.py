@@ -17,7 +17,6 @@ not saved), so a resumed run is a faithful continuation, not a bitwise replay.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import time
 from dataclasses import dataclass, field
@@ -29,8 +28,6 @@ from tqdm import tqdm
 
 from ..config import YamlConfig
 from ..data.schema import PIXELS, package_versions, write_json_atomic
-from ..envs import CITY_STYLES, SHOOTER_GAMES, AtariShooterEnv, StreetNavEnv, ToyClimbEnv, shooter_game
-from ..envs.street_nav import canonical_city
 from ..models import build_encoder, load_encoder
 from ..runs import (
     COMPLETE,
@@ -43,75 +40,56 @@ from ..runs import (
     open_run_dir,
     save_state,
 )
-from .ppo import PPO, PPOConfig, serial_envs
+from ..suite import Suite, get_suite, suite_names
+from .ppo import PPO, PPOConfig
 
-__all__ = ["ENV_FAMILIES", "TrainConfig", "load_trained", "run_training"]
-
-#: env families: the defaults a run's ``env_kwargs`` and ``ppo`` settings start from (over
-#: :class:`PPOConfig`'s). Atari collects with two worker processes, which overlap env
-#: stepping with the encoder (benchmarks/bench_ppo.py: ~1.3x the in-process Collector on 2
-#: cores); navigation passes the odometry to the heads next to the embeddings (paper Sec.
-#: IV-C) and collects in two processes too (the renderer is numpy); the toy task learns in
-#: seconds with a larger learning rate and smaller batches.
-ENV_FAMILIES: dict[str, dict[str, dict[str, Any]]] = {
-    "atari": {"env_kwargs": {"reward_clipping": True}, "ppo": {"collector_workers": 2}},  # returns stay unclipped
-    "nav": {"env_kwargs": {}, "ppo": {"extra_keys": ["odometry"], "collector_workers": 2}},
-    # the paper's ant policy (Sec. V): 2x256 MLP on a 64-d embedding of 3 stacked steps of
-    # the 3 cameras (27 channels), 20 epochs per update, 1200-step horizon (4 envs x 1200)
-    "ant": {
-        "env_kwargs": {},
-        "ppo": {"hidden": 256, "epochs": 20, "frame_stack": 3, "num_frames": 1, "num_envs": 4, "frames_per_batch": 4800,
-                "minibatch": 600, "gamma": 0.99, "collector_workers": 2},
-    },
-    # the ant's state-based go-to-target policy (the waypoint follower, envs/ant_goto.py):
-    # 16 envs x 256 steps per batch, 2x256 MLP heads on the 28-d observation
-    "antgoto": {
-        "env_kwargs": {},
-        "ppo": {"extra_keys": ["observation"], "hidden": 256, "num_envs": 16, "frames_per_batch": 4096, "minibatch": 1024,
-                "epochs": 10, "lr": 3e-4, "gamma": 0.99, "clip_epsilon": 0.2, "entropy_coeff": 0.0, "clip_value": None,
-                "total_frames": 851_968, "collector_workers": 2},  # 208 batches
-    },
-    "toy": {
-        "env_kwargs": {"track": 8, "max_steps": 12},
-        "ppo": {"num_envs": 4, "frames_per_batch": 512, "total_frames": 12_288, "epochs": 4, "minibatch": 128, "lr": 1e-3, "clip_value": None},
-    },
-}
-_ENV_HELP = (
-    f"atari:<Game> (Game one of {', '.join(SHOOTER_GAMES)}), nav:<City> (City one of {', '.join(CITY_STYLES)}), "
-    "ant:<maze> (e.g. ant:empty7x7, ant:medium7x7a), antgoto:<maze> (the state-based go-to-target task, with "
-    "encoder=none) or toy:<task> (e.g. toy:1)"
-)
-
+__all__ = ["TrainConfig", "load_trained", "run_training"]
 
 @dataclass
 class TrainConfig(YamlConfig):
     """A PPO run.
 
-    ``env`` is ``atari:<Game>``, ``nav:<City>``, ``ant:<maze>``, ``antgoto:<maze>`` or
-    ``toy:<task>``. ``env_kwargs`` and ``ppo`` override the family's defaults
-    (:data:`ENV_FAMILIES`), which override :class:`PPOConfig`'s; for the env's arguments see
-    :class:`AtariShooterEnv`, :class:`StreetNavEnv`, :class:`AntMaze`, :class:`AntGoToEnv`
-    and :class:`ToyClimbEnv`. ``encoder`` is a checkpoint folder (frozen), ``random`` (frozen
-    at a random initialisation), ``e2e`` (trained with the policy; these two build
-    ``encoder_arch``) or ``none`` (no encoder: the heads read ``ppo.extra_keys``). ``eval_every`` and ``checkpoint_every``
-    count frames (0: at the end only). Evaluation samples actions, as in training, unless
-    ``eval_deterministic`` (greedy policies can stall in Atari games).
+    ``env`` is ``<suite>:<task>``: ``atari:<Game>``, ``nav:<City>``, ``ant:<maze>``,
+    ``antgoto:<maze>``, ``toy:<task>`` or a suite of your own (:func:`~vep_torchrl.suite.register_suite`).
+    ``env_kwargs`` and ``ppo`` override the suite's defaults (``Suite.env_defaults``,
+    ``Suite.ppo_defaults``), which override :class:`PPOConfig`'s; the env's arguments are
+    those of the suite's env classes (``Suite.env_classes``). ``encoder`` is a checkpoint
+    folder (frozen), ``random`` (frozen at a random initialisation), ``e2e`` (trained with
+    the policy; these two build ``encoder_arch``) or ``none`` (no encoder: the heads read
+    ``ppo.extra_keys``). ``eval_every`` and ``checkpoint_every`` count frames (0: at the end
+    only). Evaluation samples actions, as in training, unless ``eval_deterministic``
+    (greedy policies can stall in Atari games).
     """
 
+    #: <suite>:<task>: atari:<Game>, nav:<City>, ant:<maze>, antgoto:<maze>, toy:<n> or a registered suite's
     env: str = "atari:Phoenix"
+    #: a checkpoint folder (frozen), random (frozen), e2e (trained with the policy) or none (heads on ppo.extra_keys)
     encoder: str = "random"
+    #: the encoder that random and e2e build
     encoder_arch: dict[str, Any] = field(default_factory=lambda: {"class": "ConvEncoder", "embed_dim": 64})
+    #: the run folder: new or empty, or this run with --resume
     run_dir: str = "runs/train"
+    #: seeds the envs, the weights and PPO
     seed: int = 0
+    #: PPOConfig settings over the suite's defaults (e.g. ppo.total_frames, ppo.lr)
     ppo: dict[str, Any] = field(default_factory=dict)
+    #: the env's arguments over the suite's defaults
     env_kwargs: dict[str, Any] = field(default_factory=dict)
+    #: frames between evaluations (0: at the end only)
     eval_every: int = 0
+    #: episodes per evaluation (0: none)
     eval_episodes: int = 8
+    #: greedy actions in evaluation (default: sampled, as in training)
     eval_deterministic: bool = False
+    #: steps after which an evaluation episode counts as unfinished
     eval_max_steps: int = 27_000
+    #: frames between checkpoints (0: at the end only)
     checkpoint_every: int = 0
+    #: complete checkpoints kept (the newest)
     keep_checkpoints: int = 2
+    #: csv, tensorboard or none
     logger: str = "csv"
+    #: torch threads (null: torch's default)
     threads: int | None = None
 
     def validate(self) -> None:
@@ -126,97 +104,45 @@ class TrainConfig(YamlConfig):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {getattr(self, name)!r}.")
         check_logger(self.logger)
-        family, arg = self.env_family()
-        if family == "atari":
-            shooter_game(arg)  # raises with the suite's games
-        elif family == "nav" and "streetlearn" not in self.env_kwargs:
-            canonical_city(arg)  # raises with the cities (real StreetLearn areas take any name)
-        elif family in ("ant", "antgoto"):
-            from ..envs.ant_maze import maze_name
-
-            maze_name(arg)  # raises with the seven mazes
-        elif family == "toy" and not arg.isdigit():
-            raise ValueError(f"toy envs are toy:<task number>, got {self.env!r}.")
-        extra = sorted(set(self.env_kwargs) - _env_arguments(family))
+        suite, task = self.suite(), self.env_family()[1]
+        if not (suite.name == "nav" and "streetlearn" in self.env_kwargs):  # real StreetLearn areas take any name
+            suite.task_name(task)  # raises with the suite's tasks
+        extra = sorted(set(self.env_kwargs) - suite.env_arguments())
         if extra:
-            raise ValueError(f"unknown env_kwargs {extra} for {family} envs; known: {sorted(_env_arguments(family))}.")
+            raise ValueError(f"unknown env_kwargs {extra} for {suite.name} envs; known: {sorted(suite.env_arguments())}.")
         ppo = self.ppo_config()
         ppo.validate()
         if self.encoder == "none" and not ppo.extra_keys:
             raise ValueError(f"encoder=none trains heads on ppo.extra_keys alone, and {self.env} sets none: "
                              "name the observations to act on (e.g. ppo.extra_keys=[observation]).")
-        if family == "antgoto" and self.encoder != "none":
-            raise ValueError(f"{self.env} observes states, not pixels: train it with encoder=none.")
+        suite.check_train(task, self.encoder)
 
     def env_family(self) -> tuple[str, str]:
-        family, _, arg = self.env.partition(":")
-        if family not in ENV_FAMILIES or not arg:
-            raise ValueError(f"unknown env {self.env!r}; available: {_ENV_HELP}.")
-        return family, arg
+        """``(suite name, task)`` of ``env``."""
+        name, _, task = self.env.partition(":")
+        if not task or name not in suite_names():
+            raise ValueError(f"unknown env {self.env!r}; give <suite>:<task> with a suite of {_suites_help()}.")
+        return name, task
+
+    def suite(self) -> Suite:
+        return get_suite(self.env_family()[0])
 
     def ppo_config(self) -> PPOConfig:
-        family, _ = self.env_family()
-        return PPOConfig(**{**ENV_FAMILIES[family]["ppo"], **self.ppo, "seed": self.seed})
+        return PPOConfig(**{**self.suite().ppo_defaults, **self.ppo, "seed": self.seed})
 
     def env_config(self) -> dict[str, Any]:
-        family, _ = self.env_family()
-        return {**ENV_FAMILIES[family]["env_kwargs"], **self.env_kwargs}
+        return {**self.suite().env_defaults, **self.env_kwargs}
 
 
-def _env_arguments(family: str) -> set[str]:
-    import inspect
-
-    if family == "ant":  # AntMazeEnv passes its keyword arguments on to AntMaze
-        from ..envs.ant_maze import AntMaze, AntMazeEnv
-
-        classes = [AntMazeEnv, AntMaze]
-    elif family == "antgoto":
-        from ..envs.ant_goto import AntGoToEnv
-        from ..envs.ant_maze import AntMaze
-
-        classes = [AntGoToEnv, AntMaze]
-    else:
-        classes = [{"atari": AtariShooterEnv, "nav": StreetNavEnv, "toy": ToyClimbEnv}[family]]
-    skip = {"self", "game", "city", "task", "maze", "num_envs", "views", "device", "kwargs", "share"}
-    if family == "antgoto":  # a state task with its own targets
-        skip |= {"render", "start_goal", "goal_radius", "goal_jitter"}
-    return {p for cls in classes for p in inspect.signature(cls.__init__).parameters if p not in skip}
-
-
-def _env_factory(config: TrainConfig, encoder) -> tuple[Any, dict[str, Any]]:
-    """``num_envs -> env`` and the env's resolved keyword arguments."""
-    family, arg = config.env_family()
-    kwargs = config.env_config()
-    if family == "atari":
-        return functools.partial(AtariShooterEnv, shooter_game(arg).name, **kwargs), kwargs
-    if family == "nav" and "streetlearn" in kwargs:
-        # read the LevelDB once, here: it admits one process, and collector workers get
-        # the city and its memory-mapped panoramas by pickling
-        from ..envs.street_nav.streetlearn import read_streetlearn
-
-        rest = {k: v for k, v in kwargs.items() if k != "streetlearn"}
-        city, views = read_streetlearn(kwargs["streetlearn"], name=arg, **({"displacement": rest["displacement"]} if "displacement" in rest else {}))
-        return functools.partial(StreetNavEnv, city, views=views, **rest), kwargs
-    if family == "nav":
-        return functools.partial(StreetNavEnv, canonical_city(arg), **kwargs), kwargs
-    if family == "ant":
-        from ..envs.ant_maze import AntMazeEnv, maze_name
-
-        return functools.partial(AntMazeEnv, maze_name(arg), **kwargs), kwargs
-    if family == "antgoto":
-        from ..envs.ant_goto import AntGoToEnv
-        from ..envs.ant_maze import maze_name
-
-        return functools.partial(AntGoToEnv, maze_name(arg), **kwargs), kwargs
-    if encoder is not None:  # toy frames are drawn at any size: match the checkpoint's
-        kwargs.setdefault("size", encoder.image_size)
-    return functools.partial(serial_envs, functools.partial(ToyClimbEnv, int(arg), **kwargs)), kwargs
+def _suites_help() -> str:
+    return "; ".join(f"{n} ({get_suite(n).description}: {', '.join(get_suite(n).task_names())})" for n in suite_names())
 
 
 def _build(config: TrainConfig) -> tuple[PPO, dict[str, Any]]:
     pretrained = config.encoder not in ("random", "e2e", "none")
     encoder = load_encoder(config.encoder) if pretrained else None
-    make_env, env_kwargs = _env_factory(config, encoder)
+    env_kwargs = config.env_config()
+    make_env = config.suite().make_env(config.env_family()[1], env_kwargs, encoder)
     ppo_config = config.ppo_config()
     if encoder is None and config.encoder != "none":
         probe = make_env(1)

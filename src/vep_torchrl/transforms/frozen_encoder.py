@@ -1,4 +1,4 @@
-"""A pretrained encoder, frozen, as a TorchRL transform (DESIGN.md section 7).
+"""A pretrained encoder, frozen, as a TorchRL transform (docs/design.md, The frozen encoder in env pipelines).
 
 ``TransformedEnv(env, Compose(FrozenEncoder(path), CatFrames(N=4, dim=-1, ...)))`` turns
 pixels into ``"embedding"`` at every reset and step and stacks the last four into
@@ -33,7 +33,8 @@ class FrozenEncoder(Transform):
         in_keys: the image entries (``["pixels"]``).
         out_keys: where the embeddings go (``["embedding"]``).
         del_keys: drop the images once embedded (from the data and the observation spec),
-            so rollouts and buffers carry embeddings only.
+            so rollouts and buffers carry embeddings only (default, as in
+            :func:`encoder_transforms`); ``False`` keeps them beside the embeddings.
         device: where the encoder runs; embeddings come back on the observations' device.
 
     The encoder is put in eval mode with gradients off, and stays so when the env or the
@@ -47,7 +48,7 @@ class FrozenEncoder(Transform):
         in_keys: Sequence[NestedKey] = (PIXELS,),
         out_keys: Sequence[NestedKey] = ("embedding",),
         *,
-        del_keys: bool = False,
+        del_keys: bool = True,
         device: torch.device | str | None = None,
     ):
         if len(in_keys) != len(out_keys):
@@ -76,13 +77,22 @@ class FrozenEncoder(Transform):
             target = self._device if self._device is not None else pixels.device
             return self.encoder(pixels.to(target)).to(pixels.device)
 
+    @property
+    def _dropped_keys(self) -> list[NestedKey]:
+        """The images ``del_keys`` removes: the in_keys no embedding is written over."""
+        if not self.del_keys:
+            return []
+        return [key for key in self.in_keys if key not in self.out_keys]
+
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         out = super()._call(next_tensordict)
-        return out.exclude(*self.in_keys) if self.del_keys else out
+        dropped = self._dropped_keys
+        return out.exclude(*dropped) if dropped else out
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         out = super().forward(tensordict)
-        return out.exclude(*self.in_keys) if self.del_keys else out
+        dropped = self._dropped_keys
+        return out.exclude(*dropped) if dropped else out
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         return self._call(tensordict_reset)
@@ -97,7 +107,7 @@ class FrozenEncoder(Transform):
             if dim is None:
                 dim = int(self._apply_transform(spec.zero()).shape[-1])
             observation_spec[out_key] = Unbounded(shape=(*spec.shape[:-3], dim), dtype=torch.float32, device=spec.device)
-            if self.del_keys:
+            if in_key in self._dropped_keys:
                 del observation_spec[in_key]
         return observation_spec
 

@@ -1,4 +1,4 @@
-"""Cities in the StreetLearn data model: a graph of panorama nodes (REFERENCE.md section 6).
+"""Cities in the StreetLearn data model: a graph of panorama nodes (docs/reference.md, City navigation).
 
 A :class:`City` is what StreetLearn's LevelDB holds, less the imagery: node ids, metric
 positions (metres east / north of the city's origin), a heading per node, the neighbour
@@ -168,7 +168,7 @@ class CityStyle:
     fog: float = 250.0
 
 
-#: the paper's six cities (REFERENCE.md section 6), each with a look of its own: three in
+#: the paper's six cities (docs/reference.md, City navigation), each with a look of its own: three in
 #: Manhattan, three in Pittsburgh
 CITY_STYLES: dict[str, CityStyle] = {
     "WallStreet": CityStyle(

@@ -1,6 +1,6 @@
 """Suboptimal navigation demonstrations: the authors' generator and the paper's quality dials.
 
-The authors' demonstrations (REFERENCE.md section 6) start within r hops of the source and
+The authors' demonstrations (docs/reference.md, City navigation) start within r hops of the source and
 follow shortest paths forced through two random intermediate waypoints to the goal: they
 reach the goal, but by a detour. :class:`RouteDemonstrator` plays such routes in a
 :class:`StreetNav` with the MDP's own actions (turn towards the next node in 20- and

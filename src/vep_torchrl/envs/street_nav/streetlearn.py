@@ -1,4 +1,4 @@
-"""Real StreetLearn data behind the city interface (REFERENCE.md section 6).
+"""Real StreetLearn data behind the city interface (docs/reference.md, City navigation).
 
 StreetLearn (Mirowski et al. 2019) ships each area as a LevelDB: key = pano id, value = a
 ``streetlearn.Pano`` protocol buffer (id, lat/lng ``coords``, ``heading_deg``, the JPEG

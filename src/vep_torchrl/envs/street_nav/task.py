@@ -1,4 +1,4 @@
-"""The navigation MDP of the authors' StreetLearn engine (paper Sec. V, REFERENCE.md section 6).
+"""The navigation MDP of the authors' StreetLearn engine (paper Sec. V; docs/reference.md, City navigation).
 
 - Actions, ``Discrete(5)``: 0 moves to the neighbour within ``forward_cone`` (30) degrees of
   the heading (the nearest in angle; none: stay), 1 / 2 turn +10 / -10 degrees, 3 / 4 turn

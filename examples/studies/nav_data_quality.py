@@ -8,9 +8,9 @@ Each dataset is one run of the experiment runner over examples/configs/nav_data_
 - episodes completing 10% of the route;
 - demonstrations from 3 and 4 cities.
 
-    python examples/nav_data_quality.py                       # the paper's budgets
-    python examples/nav_data_quality.py --set seeds=[0] train.ppo.total_frames=65536 \\
-        collect.frames_per_city=20000 pretrain.steps=1000 run_dir=runs/nav_quality_small
+    python examples/studies/nav_data_quality.py                       # the paper's budgets
+    python examples/studies/nav_data_quality.py --set seeds=[0] train.ppo.total_frames=65536 \\
+        collect.frames_per_task=20000 pretrain.steps=1000 run_dir=runs/nav_quality_small
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ import numpy as np
 
 from vep_torchrl.experiment import ExperimentConfig, run_experiment
 
-BASE = Path(__file__).parent / "configs" / "nav_data_quality.yaml"
+BASE = Path(__file__).resolve().parent.parent / "configs" / "nav_data_quality.yaml"
 
 #: dataset name -> overrides of the base config (the paper's Fig. 7 bars)
 DATASETS = {

@@ -19,7 +19,7 @@ Candidates are rounded to 3 decimals before they are evaluated, so the printed b
 what was measured; the defaults of TrotParams are this script's output with the default
 arguments (391 CPU-s measured, 2 cores shared with another job):
 
-    python examples/tune_ant_trot.py
+    python examples/studies/tune_ant_trot.py
 """
 
 from __future__ import annotations
@@ -30,8 +30,9 @@ import time
 
 import numpy as np
 
-from vep_torchrl.envs.ant_demonstrator import TrotParams, success_rate, walk
+from vep_torchrl.envs.ant_demonstrator import TrotParams, walk
 from vep_torchrl.envs.ant_maze import AntMaze
+from vep_torchrl.envs.ant_success import success_rate
 
 PATTERN = ("frequency", "hip", "ankle", "ankle_offset", "lag")
 #: stage 1's random-search box

@@ -14,7 +14,7 @@ each maze with every checkpoint, and with the scripted trot for reference, then 
 table, ``OUT/follower_checkpoints.json`` (with versions and settings) and
 ``OUT/follower_checkpoints.png``:
 
-    python examples/ant_follower_checkpoints.py runs/ant_goto --mazes empty7x7 medium7x7a
+    python examples/studies/ant_follower_checkpoints.py runs/ant_goto --mazes empty7x7 medium7x7a
 """
 
 from __future__ import annotations
@@ -25,9 +25,9 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from vep_torchrl.collect.ant import GoToPolicy
 from vep_torchrl.data.schema import package_versions, write_json_atomic
-from vep_torchrl.envs.ant_demonstrator import success_rate
-from vep_torchrl.envs.ant_goto import GoToPolicy
+from vep_torchrl.envs.ant_success import success_rate
 from vep_torchrl.runs import COMPLETE, complete_checkpoints
 
 

@@ -1,0 +1,83 @@
+"""The ``vep`` command line: one command, a subcommand per stage (docs/design.md, The
+command line), and its error policy (:func:`main`)."""
+
+from __future__ import annotations
+
+import os
+import sys
+
+from .commands import DEMO
+from .parser import DEBUG_ENV, UsageError, build_parser, parse_args
+
+__all__ = ["DEMO", "build_parser", "main", "parse_args"]
+
+
+def _one_line(text: str) -> str:
+    """``text`` on one line: lines joined by a space after punctuation, else by "; "."""
+    out = ""
+    for line in (part.strip() for part in text.splitlines()):
+        if not line:
+            continue
+        out = line if not out else out + (" " if out[-1] in ".:;,!?" else "; ") + line
+    return out
+
+
+def _message(err: BaseException) -> str:
+    """What ``err`` says, on one line; a ``KeyError``'s own text, not its quoted ``repr``."""
+    if isinstance(err, KeyError) and len(err.args) == 1 and isinstance(err.args[0], str):
+        text = err.args[0]
+        if text and not any(c.isspace() for c in text):  # a bare key, not a sentence
+            text = f"missing key {text!r}"
+    else:
+        text = str(err)
+    return _one_line(text) or type(err).__name__
+
+
+def _debugging(argv: list[str]) -> bool:
+    return os.environ.get(DEBUG_ENV, "").strip().lower() in ("1", "true", "yes", "on") or "--debug" in argv
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the ``vep`` command; returns the exit status.
+
+    Every error is one line on stderr, ``error: <what is wrong and what to do>``: exit 2 for
+    bad arguments or config (argparse errors, ``ValueError``, ``KeyError``, ``TypeError``,
+    ``FileNotFoundError``, ``FileExistsError``, YAML errors), 1 for failures while running
+    (:mod:`vep_torchrl.errors`, other ``OSError`` and ``RuntimeError``, and anything
+    unexpected), 130 on Ctrl-C. ``--debug`` (before or after the subcommand) or
+    ``VEP_DEBUG=1`` re-raises instead, showing the traceback.
+    """
+    import yaml
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = _debugging(argv)
+    try:
+        args = parse_args(argv)
+    except UsageError as err:
+        print(f"error: {_message(err)}", file=sys.stderr)
+        return 2
+    debug = debug or bool(getattr(args, "debug", False))
+    try:
+        return args.func(args)
+    except KeyboardInterrupt:
+        if debug:
+            raise
+        print("error: interrupted (Ctrl-C); what was committed is kept: pretrain, train and collect continue with "
+              "--resume, experiment by running it again", file=sys.stderr)
+        return 130
+    except (FileNotFoundError, FileExistsError, ValueError, KeyError, TypeError, yaml.YAMLError) as err:
+        if debug:
+            raise
+        print(f"error: {_message(err)}", file=sys.stderr)
+        return 2
+    except (OSError, RuntimeError) as err:  # vep_torchrl.errors.*, a full disk, a lock held elsewhere...
+        if debug:
+            raise
+        print(f"error: {_message(err)}", file=sys.stderr)
+        return 1
+    except Exception as err:
+        if debug:
+            raise
+        print(f"error: unexpected {type(err).__name__}: {_message(err)} (rerun with --debug for the traceback)",
+              file=sys.stderr)
+        return 1

@@ -1,0 +1,110 @@
+"""Collecting Atari shooters: ``num_envs`` copies of a game step together
+(``AtariShooterEnv``) under a behaviour policy (:mod:`.policies`); every finished episode is
+written whole (pixels, unclipped rewards, terminated / truncated; no actions)."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from typing import Any
+
+import numpy as np
+import torch
+
+from ..data.schema import TaskInfo
+from ..data.writer import OfflineDatasetWriter
+from ..envs import AtariShooterEnv, shooter_game
+from .common import BY_SEGMENT, episodes_from_workers, fill_tasks
+from .policies import make_policy
+
+__all__ = ["collect_atari", "play_episodes"]
+
+
+def play_episodes(
+    game: str,
+    num_envs: int,
+    policy: dict[str, Any],
+    seed: Sequence[int] | int,
+    *,
+    sticky_actions: float = 0.0,
+    max_episode_frames: int = 108_000,
+) -> Iterator[tuple[torch.Tensor, torch.Tensor, bool]]:
+    """Finished episodes of ``game`` under ``policy``, forever: ``(pixels [T, 1, 84, 84],
+    unclipped rewards [T], terminated)``; ``seed`` seeds the envs and the policy."""
+    rng = np.random.default_rng(seed)
+    env = AtariShooterEnv(game, num_envs, sticky_actions=sticky_actions, max_episode_frames=max_episode_frames)
+    env.set_seed(int(rng.integers(2**31)))
+    actor = make_policy(policy, num_envs, rng, game)
+    pixels: list[list[torch.Tensor]] = [[] for _ in range(num_envs)]
+    rewards: list[list[float]] = [[] for _ in range(num_envs)]
+    try:
+        td = env.reset()
+        actor.begin(np.ones(num_envs, dtype=bool))
+        while True:
+            td["action"] = torch.from_numpy(actor.act(td["pixels"]))
+            td, following = env.step_and_maybe_reset(td)
+            reward = td["next", "raw_reward"].reshape(num_envs).tolist()
+            for i in range(num_envs):
+                pixels[i].append(td["pixels"][i])
+                rewards[i].append(reward[i])
+            ended = td["next", "done"].reshape(num_envs).numpy()
+            terminated = td["next", "terminated"].reshape(num_envs).numpy()
+            for i in np.flatnonzero(ended):
+                yield torch.stack(pixels[i]), torch.tensor(rewards[i]), bool(terminated[i])
+                pixels[i], rewards[i] = [], []
+            if ended.any():
+                actor.begin(ended)
+            td = following
+    finally:
+        env.close()
+
+
+def collect_atari(
+    path: str,
+    tasks: Sequence[str],
+    frames_per_task: int,
+    *,
+    policy: dict[str, Any] | None = None,
+    num_envs: int = 8,
+    workers: int = 1,
+    sticky_actions: float = 0.0,
+    max_episode_frames: int = 108_000,
+    chunk_frames: int = 50_000,
+    seed: int = 0,
+    resume: bool = False,
+) -> OfflineDatasetWriter:
+    """Collect ``frames_per_task`` frames (whole episodes) of each game into ``path`` and
+    close the dataset; returns the closed writer (``OfflineDataset.load(path)`` reads it).
+
+    ``workers > 1`` plays in that many processes (``num_envs`` split between them) and
+    writes their episodes in the order they finish: the same seed then gives the same
+    episodes per worker, but which of them make the budget depends on timing.
+    """
+    if frames_per_task < 1 or num_envs < 1:
+        raise ValueError(f"frames_per_task and num_envs must be >= 1, got {frames_per_task}, {num_envs}.")
+    if workers < 1 or num_envs % workers:
+        raise ValueError(f"workers must be >= 1 and divide num_envs ({num_envs}), got {workers}.")
+    policy = policy or {"kind": "random"}
+    names = [shooter_game(g).name for g in tasks]
+    tasks = [
+        TaskInfo(name=n, env=f"AtariShooterEnv({n!r}, sticky_actions={sticky_actions})", behaviour_policy=repr(policy), seed=seed)
+        for n in names
+    ]
+    for name in names:  # a bad spec (or a missing agent) fails before anything is written
+        make_policy(policy, 1, np.random.default_rng(0), name)
+    writer = OfflineDatasetWriter(
+        path, tasks, chunk_frames=BY_SEGMENT, resume=resume,
+        extra_metadata={"collector": "vep collect", "policy": policy, "frames_per_task": frames_per_task,
+                        "num_envs": num_envs, "workers": workers, "seed": seed, "chunk_frames": chunk_frames},
+    )
+
+    def episodes(task: int, segment: int) -> Iterator[tuple[torch.Tensor, torch.Tensor, bool]]:
+        kwargs = {"game": names[task], "num_envs": num_envs, "policy": policy, "seed": [seed, task, segment],
+                  "sticky_actions": sticky_actions, "max_episode_frames": max_episode_frames}
+        if workers == 1:
+            return play_episodes(**kwargs)
+        per = [{**kwargs, "num_envs": num_envs // workers, "seed": [*kwargs["seed"], k]} for k in range(workers)]
+        return episodes_from_workers(play_episodes, names[task], per)
+
+    with writer:  # closed when full; on an error the lock is released and the committed chunks stay
+        fill_tasks(writer, frames_per_task, chunk_frames, episodes)
+    return writer

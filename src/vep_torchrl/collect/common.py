@@ -1,0 +1,120 @@
+"""What every collector shares: episodes played in worker processes, and a dataset filled
+task by task in seeded segments, one atomically committed chunk each (so a resumed
+collection redoes exactly the missing or damaged segments)."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Any
+
+import torch
+from tqdm import tqdm
+
+from ..data.schema import TaskInfo
+from ..data.writer import OfflineDatasetWriter
+
+__all__ = ["BY_SEGMENT", "collect_tasks", "episodes_from_workers", "fill_tasks"]
+
+
+def _worker(produce, kwargs: dict[str, Any], queue, stop) -> None:
+    """A collection process: ``produce(**kwargs)``'s episodes onto ``queue`` until ``stop``
+    is set (or the parent terminates it); errors go onto the queue too."""
+    try:
+        for episode in produce(**kwargs):
+            if stop.is_set():
+                return
+            queue.put(episode)
+    except Exception as err:  # the parent re-raises it with the task's name
+        queue.put(("error", f"{type(err).__name__}: {err}"))
+
+
+def episodes_from_workers(produce, task: str, per_worker: list[dict[str, Any]]) -> Iterator[tuple[torch.Tensor, torch.Tensor, bool]]:
+    """Episodes of ``produce(**kwargs)`` from one spawned process per entry of
+    ``per_worker``, in the order they finish; the workers stop when the consumer closes
+    this generator."""
+    import torch.multiprocessing as mp
+
+    ctx = mp.get_context("spawn")  # ale-py runs threads: never fork it
+    queue, stop = ctx.Queue(), ctx.Event()
+    procs = [ctx.Process(target=_worker, args=(produce, kwargs, queue, stop), daemon=True) for kwargs in per_worker]
+    for proc in procs:
+        proc.start()
+    try:
+        while True:
+            try:
+                item = queue.get(timeout=5.0)
+            except Exception:  # queue.Empty: check that the workers are alive
+                if not any(p.is_alive() for p in procs):
+                    raise RuntimeError(f"every collection worker for {task} exited without an episode.") from None
+                continue
+            if isinstance(item[0], str):
+                raise RuntimeError(f"a collection worker for {task} failed: {item[1]}")
+            yield item
+    finally:
+        # the workers hold nothing worth waiting for: only unfinished or unwanted episodes
+        stop.set()
+        for proc in procs:
+            proc.terminate()
+            proc.join()
+
+
+#: the collectors commit their chunks themselves, one per segment (see :func:`fill_tasks`)
+BY_SEGMENT = 1 << 62
+
+
+def fill_tasks(writer: OfflineDatasetWriter, frames_per_task: int, segment_frames: int, episodes) -> None:
+    """Write whole episodes of every task until it holds ``frames_per_task`` frames.
+
+    A task is written in segments of about ``segment_frames`` frames: segment ``j`` of task
+    ``t`` is the first episodes of ``episodes(t, j)`` (a fresh stream seeded by ``j``,
+    ``(pixels, rewards, terminated)``) that reach the segment's frames, committed as the
+    chunk keyed ``t<t>_s<j>``. A resumed run redoes exactly the segments that are not
+    committed (never written, or set aside as damaged), so with one worker the same seed
+    gives the same dataset, byte for byte, interrupted or not."""
+    if writer.finished:  # resumed after the dataset was closed: nothing left to collect
+        return
+    done = writer.committed_keys()
+    n = len(writer.tasks)
+    bar = tqdm(total=frames_per_task * n, initial=min(sum(done.values()), frames_per_task * n), desc="collect", unit="frame")
+    for task in range(n):
+        written, segment = 0, 0
+        while written < frames_per_task:
+            key = f"t{task:04d}_s{segment:06d}"
+            if key in done:
+                written += done[key]
+            else:
+                want, got = min(segment_frames, frames_per_task - written), 0
+                source = episodes(task, segment)
+                for pixels, rewards, terminated in source:
+                    writer.add_episode(pixels, rewards, task=task, terminated=terminated)
+                    got += len(rewards)
+                    bar.update(len(rewards))
+                    if got >= want:
+                        break
+                source.close()
+                writer.flush(key=key)
+                written += got
+            segment += 1
+    bar.close()
+
+
+def collect_tasks(path: str, names: list[str], frames_per_task: int, produce, *, env: str, benchmark: str, policy: dict[str, Any],
+                   env_kwargs: dict[str, Any], workers: int, chunk_frames: int, seed: int, resume: bool) -> OfflineDatasetWriter:
+    """One dataset task per name, filled with ``produce(name, policy, env_kwargs, seed)``'s
+    episodes (in ``workers`` processes, each from its own seed), and closed."""
+    tasks = [TaskInfo(name=n, env=f"{env}({n!r}, **{env_kwargs!r})", behaviour_policy=repr(policy), seed=seed) for n in names]
+    writer = OfflineDatasetWriter(
+        path, tasks, chunk_frames=BY_SEGMENT, resume=resume,
+        extra_metadata={"collector": "vep collect", "benchmark": benchmark, "policy": policy, "env_kwargs": env_kwargs,
+                        "frames_per_task": frames_per_task, "workers": workers, "seed": seed, "chunk_frames": chunk_frames},
+    )
+
+    def episodes(task: int, segment: int) -> Iterator[tuple[torch.Tensor, torch.Tensor, bool]]:
+        kwargs = {"task": names[task], "policy": policy, "env_kwargs": env_kwargs, "seed": [seed, task, segment]}
+        if workers == 1:
+            return produce(**kwargs)
+        return episodes_from_workers(produce, names[task], [{**kwargs, "seed": [*kwargs["seed"], k]} for k in range(workers)])
+
+    with writer:  # closed when full; on an error the lock is released and the committed chunks stay
+        fill_tasks(writer, frames_per_task, chunk_frames, episodes)
+    return writer
