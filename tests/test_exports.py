@@ -67,7 +67,8 @@ def test_import_loads_no_subpackage_until_asked():
             "print(sorted(m for m in sys.modules if m.startswith('vep_torchrl')), 'torch' in sys.modules)")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
-    assert done.stdout.split() == ["['vep_torchrl',", "'vep_torchrl.envs',", "'vep_torchrl.envs.registration']", "False"]
+    assert done.stdout.split() == ["['vep_torchrl',", "'vep_torchrl.envs',", "'vep_torchrl.envs.registration',",
+                                   "'vep_torchrl.lazy']", "False"]
 
 
 # -- config help ------------------------------------------------------------------------------

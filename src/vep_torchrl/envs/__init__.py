@@ -7,9 +7,9 @@ no env: the Atari suite needs ale-py, the ant maze MuJoCo and dm_control.
 
 from __future__ import annotations
 
-import importlib
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
+from ..lazy import lazy_attributes
 from .registration import register_envs
 
 if TYPE_CHECKING:
@@ -42,20 +42,4 @@ __all__ = [
 ]
 
 
-def __getattr__(name: str) -> Any:
-    module = _EXPORTS.get(name)
-    if module is not None:
-        value = getattr(importlib.import_module(f".{module}", __name__), name)
-        globals()[name] = value  # later lookups skip __getattr__
-        return value
-    if not name.startswith("_"):  # a submodule, e.g. ``vep_torchrl.envs.atari`` after ``import vep_torchrl``
-        try:
-            return importlib.import_module(f".{name}", __name__)
-        except ModuleNotFoundError as err:
-            if err.name != f"{__name__}.{name}":
-                raise
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted({*globals(), *__all__})
+__getattr__, __dir__ = lazy_attributes(__name__, globals(), _EXPORTS, __all__)
