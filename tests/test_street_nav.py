@@ -251,21 +251,22 @@ def test_vep_collect_writes_navigation_demonstrations(tmp_path, capsys):
 
 def test_navigation_collection_resumes_and_random_play_truncates(tmp_path, monkeypatch):
     from vep_torchrl import collect
+    from vep_torchrl.collect import nav
     from vep_torchrl.data import OfflineDataset
 
     path = str(tmp_path / "d")
-    original = collect.nav_episodes
+    original = nav.nav_episodes
 
     def crash_in_cmu(nav, policy, rng):
         if nav.city.name == "CMU":
             raise OSError("killed")
         return original(nav, policy, rng)
 
-    monkeypatch.setattr(collect, "nav_episodes", crash_in_cmu)
+    monkeypatch.setattr(nav, "nav_episodes", crash_in_cmu)
     kwargs = dict(policy={"kind": "random"}, env_kwargs={"max_steps": 40}, chunk_frames=80)
     with pytest.raises(OSError, match="killed"):
         collect.collect_street_nav(path, ["Allegheny", "CMU"], 200, **kwargs)
-    monkeypatch.setattr(collect, "nav_episodes", original)
+    monkeypatch.setattr(nav, "nav_episodes", original)
     collect.collect_street_nav(path, ["Allegheny", "CMU"], 200, resume=True, **kwargs)
     ds = OfflineDataset.load(path)
     assert ds.validate() == []
