@@ -1,10 +1,11 @@
-"""ValueTripletSampler throughput against per-sample and plain-searchsorted samplers (DESIGN.md section 9).
+"""ValueTripletSampler throughput against per-sample and plain-searchsorted samplers (docs/design.md, Performance targets).
 
-Index-only: B = 256 triplets per call over 5 tasks x 2M frames, for two value layouts:
-"reset" (values gamma**k up to the next reward, the authors' setting: few distinct values)
-and "episode" (whole-episode discounted returns normalised per task: millions of distinct
-values). Three samplers draw the same triplets (paper Algorithm 1) in this process, with
-their calls interleaved so machine noise hits all alike:
+Index-only: B = 256 triplets per call over 5 tasks x 2M frames, for three value layouts:
+"reset" (values gamma**k up to the next reward, the authors' setting: few distinct values),
+"episode" (whole-episode discounted returns normalised per task: millions of distinct
+values) and "mixed" (tasks 0-2 "reset", tasks 3-4 "episode"). Three samplers draw the same
+triplets (paper Algorithm 1) in this process, with their calls interleaved so machine noise
+hits all alike:
 
 - ours: ``ValueTripletSampler.sample``, with ``draw_ahead=8`` (the default) and ``1``;
 - bisect: a per-sample Python sampler of the kind the authors wrote (sorted value lists
@@ -18,7 +19,8 @@ time the sampler takes.
     python benchmarks/bench_sampler.py
     python benchmarks/bench_sampler.py --frames 200000 --json out.json   # a quick run
 
-Targets: >= 1M triplets/s index-only and >= 20x the bisect sampler.
+Targets: >= 1M triplets/s index-only and >= 20x the bisect sampler, on every layout
+(``ours``, the default ``draw_ahead=8``; ``"meets_target"`` in the JSON).
 """
 
 from __future__ import annotations
@@ -49,12 +51,21 @@ def make_rewards(frames: int, tasks: int, seed: int) -> tuple[torch.Tensor, torc
     return reward, done, torch.arange(tasks).repeat_interleave(frames)
 
 
+LAYOUTS = ("reset", "episode", "mixed")
+TARGET_RATE, TARGET_RATIO = 1e6, 20.0
+
+
 def make_values(frames: int, tasks: int, layout: str, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
     reward, done, task = make_rewards(frames, tasks, seed)
-    value = monte_carlo_values(reward, done, gamma=0.95, reset_on_reward=layout == "reset")
+    if layout in ("reset", "mixed"):
+        reset = monte_carlo_values(reward, done, gamma=0.95, reset_on_reward=True)
+    if layout in ("episode", "mixed"):
+        episode = normalize_per_task(monte_carlo_values(reward, done, gamma=0.95), task)
+    if layout == "reset":
+        return reset, task
     if layout == "episode":
-        value = normalize_per_task(value, task)
-    return value, task
+        return episode, task
+    return torch.where(task < 3, reset, episode), task
 
 
 class BisectSampler:
@@ -159,11 +170,13 @@ def index_only(args, layout: str) -> dict:
         "valued_frames": len(ix.values),
         "distinct_values": int(ix.values.num_distinct.sum()),
         "index_build_s": build_s,
+        "index_mib": ix.values.nbytes / 2**20,
         "triplets_per_s": rates,
         "ratio_vs_bisect": rates["ours_draw_ahead_8"] / rates["bisect"],
         "ratio_vs_bisect_draw_ahead_1": rates["ours_draw_ahead_1"] / rates["bisect"],
         "ratio_vs_searchsorted": rates["ours_draw_ahead_8"] / rates["searchsorted"],
         "redraw_share": ours.stats["redraws"] / max(ours.stats["samples"], 1),  # draw_ahead=1: per served triplet
+        "meets_target": rates["ours_draw_ahead_8"] >= TARGET_RATE and rates["ours_draw_ahead_8"] / rates["bisect"] >= TARGET_RATIO,
     }
 
 
@@ -212,6 +225,7 @@ def main() -> None:
     parser.add_argument("--pixel-frames", type=int, default=20_000, help="frames per task with pixels")
     parser.add_argument("--full-calls", type=int, default=50)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--layouts", nargs="+", choices=LAYOUTS, default=list(LAYOUTS))
     parser.add_argument("--json", help="write the results to this file")
     args = parser.parse_args()
     torch.set_num_threads(1)  # a data-loading thread, beside a training process
@@ -220,7 +234,8 @@ def main() -> None:
         "config": vars(args),
         "versions": package_versions(),
         "machine": {"cpu": platform.processor() or platform.machine(), "threads": torch.get_num_threads()},
-        "index_only": [index_only(args, layout) for layout in ("reset", "episode")],
+        "targets": {"triplets_per_s": TARGET_RATE, "ratio_vs_bisect": TARGET_RATIO},
+        "index_only": [index_only(args, layout) for layout in args.layouts],
         "full_sample": full_sample(args),
     }
     print(f"\nindex-only, B={args.batch_size}, {args.tasks} tasks x {args.frames:,} frames, v_thresh={args.v_thresh}")
@@ -237,6 +252,8 @@ def main() -> None:
             f"{r['ratio_vs_bisect']:9.1f} {r['ratio_vs_bisect_draw_ahead_1']:9.1f} {r['ratio_vs_searchsorted']:6.1f} "
             f"{r['redraw_share']:8.2%}"
         )
+    met = all(r["meets_target"] for r in results["index_only"])
+    print(f"target >= {TARGET_RATE / 1e6:g}M triplets/s and >= {TARGET_RATIO:g}x bisect on every layout: {'met' if met else 'NOT met'}")
     full = results["full_sample"]
     print(f"\nrb.sample() from memmap, {full['frames']:,} frames of 1x84x84, B={args.batch_size} triplets")
     for key in ("prefetch_None", "prefetch_4"):

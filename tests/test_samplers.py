@@ -336,6 +336,39 @@ def test_frame_frequencies_with_many_distinct_values_crowded_near_zero():
         assert_chi2(np.bincount(index[:, role], minlength=values.size), probs[role])
 
 
+@pytest.mark.parametrize("positive, negative, negative_from", [("any", "any", "g"), ("same", "other", "anchor")])
+def test_value_triplets_over_many_distinct_values_meet_every_constraint(positive, negative, negative_from):
+    # 2 x 150k distinct values: more than the index's draw table separates, so window edges
+    # land in bins of many values and some draws take their exact second try
+    rng = np.random.default_rng(38)
+    n = 300_000
+    values = rng.uniform(0.0, 1.0, n).astype(np.float32)
+    values[rng.random(n) < 0.1] = 0.0
+    task = rng.integers(0, 2, n)
+    td = TensorDict({"mc_value": torch.from_numpy(values), "task": torch.from_numpy(task)}, [n])
+    storage = TensorStorage(td)
+    make = lambda: ValueTripletSampler(  # noqa: E731
+        0.05, positive_task=positive, negative_task=negative, negative_from=negative_from
+    )
+    s = seeded(make(), 39)
+    index, info = draw(s, storage, batches=2)
+    check_value_triplets(index, info, values, task, 0.05, negative_from)
+    assert (index >= 0).all()
+    if negative_from == "g":
+        assert s.stats["redraws"] == 0  # every bucket is non-empty for every g
+        assert ks_statistic(info["g"], lambda x: x) < 2.0 / math.sqrt(info["g"].size)
+    again = seeded(make(), 39)
+    index2, info2 = draw(again, storage, batches=2)
+    assert np.array_equal(index, index2) and np.array_equal(info["g"], info2["g"])
+    # away from 0 and 1 every frame of a task is an anchor equally often (its window holds
+    # about as many frames whatever g): anchors per value bin follow the frames per bin
+    edges = np.linspace(0.3, 0.7, 21)
+    frames = np.histogram(values[(task == 0) & (values > 0)], edges)[0]
+    anchors = np.histogram(values[index[:, 0]][info["sampled_task"][:, 0] == 0], edges)[0]
+    assert anchors.sum() > 15_000
+    assert_chi2(anchors, frames / frames.sum())
+
+
 def test_negative_from_anchor_redraws_g_uniformly_over_the_g_that_give_a_triplet():
     # task 0 spans (0, 1]; task 1 only [0.45, 0.55]. Negatives come from the other task,
     # beyond v_thresh of the anchor's value: a task-0 anchor valued in about [0.45, 0.55] has

@@ -27,6 +27,11 @@ __all__ = ["IndexedSampler"]
 _STATE_FILE = "sampler_state.json"
 
 
+def _state_bytes(state: torch.Tensor) -> bytes:
+    """A generator state (``uint8`` tensor) as bytes, to compare states cheaply."""
+    return state.numpy().tobytes()
+
+
 class IndexedSampler(Sampler):
     """Base class: caches an index over the storage and invalidates it on every write.
 
@@ -99,17 +104,19 @@ class IndexedSampler(Sampler):
             or pool["next"] >= self.draw_ahead
             or pool["batch_size"] != batch_size
             or (pool["index_of"] is not None and pool["index_of"] is not index)
-            or not torch.equal(generator.get_state(), pool["rng_state"])
+            or _state_bytes(generator.get_state()) != pool["rng_bytes"]  # bytes: cheaper than torch.equal
         )
         if stale:
             out, info = self._draw(index, batch_size * self.draw_ahead, self._rng)
+            state = generator.get_state()
             pool = self._pool = {
                 "index_of": index,
                 "batch_size": batch_size,
                 "next": 0,
                 "index": out,
                 "info": info,
-                "rng_state": generator.get_state(),
+                "rng_state": state,
+                "rng_bytes": _state_bytes(state),
             }
         part = slice(pool["next"] * batch_size, (pool["next"] + 1) * batch_size)
         pool["next"] += 1
@@ -204,6 +211,7 @@ class IndexedSampler(Sampler):
                 "info": {k: torch.tensor(v, dtype=getattr(torch, pool["info_dtype"][k])) for k, v in pool["info"].items()},
                 "rng_state": torch.tensor(pool["rng_state"], dtype=torch.uint8),
             }
+            self._pool["rng_bytes"] = _state_bytes(self._pool["rng_state"])
 
     def dumps(self, path) -> None:
         path = Path(path)

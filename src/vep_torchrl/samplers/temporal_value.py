@@ -1,4 +1,4 @@
-"""The VEP authors' temporal variant of the value sampler (REFERENCE.md section 1).
+"""The VEP authors' temporal variant of the value sampler (docs/reference.md, The authors' code).
 
 In the authors' code (``prtr4gym:dataclass/VEPContSingleChan.py``) the anchor is any frame
 with a value > 0, its positive a *later* frame of the same episode at most ``max_len`` steps
@@ -26,7 +26,7 @@ from ..data.segments import draw_from_segments
 from ..data.value_index import ValueIndex
 from ..data.values import MonteCarloValue
 from .episodes import EpisodeSampler
-from .value_triplet import _value_token, read_values
+from .storage_values import read_values, value_token
 
 __all__ = ["TemporalValueSampler"]
 
@@ -99,7 +99,7 @@ class TemporalValueSampler(EpisodeSampler):
         }
 
     def _cache_token(self, storage) -> Any:
-        return _value_token(storage, self.value_key)
+        return value_token(storage, self.value_key)
 
     def _build(self, data, storage) -> _TemporalIndex:
         value, task = read_values(data, self.value_key, self.task_key, self.values, self._ring_cursor(storage))
@@ -120,19 +120,9 @@ class TemporalValueSampler(EpisodeSampler):
     def _anchors(self, ix: _TemporalIndex, tasks: np.ndarray, u: np.ndarray) -> np.ndarray:
         """``[b, S]`` anchor rows: uniform in task 0, nearest in value in the others."""
         vi = ix.values
-        first, end = vi._offsets.take(tasks), vi._offsets.take(tasks + 1)
-        pos0, _ = draw_from_segments(first[:, 0], end[:, 0] - first[:, 0], 0, 0, u[:, 0])
-        target = vi._values[pos0][:, None]
-        # the first value >= target and the one before it: the nearer wins, ties go up
-        above = vi.first_at_least(tasks, np.broadcast_to(target, tasks.shape))
-        up = vi._values.take(above, mode="clip")
-        down = vi._values.take(above - 1, mode="clip")
-        use_down = (above >= end) | ((above > first) & (target - down < up - target))
-        nearest = np.where(use_down, down, up)
-        start, stop = vi.first_at_least(tasks, nearest), vi.first_at_least(tasks, np.nextafter(nearest, np.float32(np.inf)))
-        pos, _ = draw_from_segments(start, stop - start, stop, 0, u)
-        pos[:, 0] = pos0
-        return vi._index.take(pos)
+        first = vi.draw_valued(tasks[:, 0], u[:, 0])
+        others = vi.draw_nearest(tasks[:, 1:], first.value[:, None], u[:, 1:])
+        return np.concatenate([first.index[:, None], others.index], 1)
 
     def _positives_negatives(self, ix: _TemporalIndex, anchor: np.ndarray, u: np.ndarray, w: np.ndarray):
         """Positive and negative rows for anchor rows (any shape), and whether both exist."""

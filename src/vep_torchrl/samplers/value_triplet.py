@@ -19,66 +19,16 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
 from ..data.schema import TASK, VALUE
-from ..data.segments import draw_from_segments
 from ..data.value_index import ValueIndex
 from ..data.values import MonteCarloValue
 from .base import IndexedSampler
 from .intervals import IntervalTable, clip_intervals, cover, intersect
+from .storage_values import read_values, value_token
 
 __all__ = ["ValueTripletSampler"]
 
 TaskChoice = Literal["any", "same", "other"]
 _CHOICES = ("any", "same", "other")
-
-
-def read_values(
-    data: TensorDictBase,
-    value_key: NestedKey,
-    task_key: NestedKey,
-    values: MonteCarloValue | None,
-    cursor: int | None = None,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """``[N]`` values and task ids of a flat storage, computing values when asked to.
-
-    ``cursor`` is a full ring buffer's last written row: computed values then follow time
-    order, oldest row (``cursor + 1``) first, not storage order.
-    """
-    keys = data.keys(include_nested=True)
-    if value_key in keys:
-        value = data.get(value_key)
-    elif values is not None:
-        value = _computed_values(data, values, cursor)
-    else:
-        raise KeyError(
-            f"the storage has no {value_key!r} entry: add Monte Carlo values first "
-            "(OfflineDataset.add_values(gamma=...), the MonteCarloValue transform), or pass "
-            "values=MonteCarloValue(gamma=...) to compute them from the rewards."
-        )
-    value = value.reshape(len(data), -1)
-    if value.shape[1] != 1:
-        raise ValueError(f"{value_key!r} must hold one value per frame, got shape {tuple(value.shape)}.")
-    task = data.get(task_key).reshape(-1).long() if task_key in keys else torch.zeros(len(data), dtype=torch.long)
-    return value.reshape(-1), task
-
-
-def _computed_values(data: TensorDictBase, values: MonteCarloValue, cursor: int | None) -> torch.Tensor:
-    n = len(data)
-    needed = data.select(*values.in_keys, values.task_key, values.episode_key, values.step_key, strict=False)
-    if cursor is None or cursor == n - 1:
-        return values.compute(needed)
-    order = (torch.arange(n) + cursor + 1) % n  # oldest row first
-    out = torch.empty(n, dtype=torch.float32)
-    out[order] = values.compute(needed[order]).float()
-    return out
-
-
-def _value_token(storage, value_key: NestedKey) -> int | None:
-    """Where the storage's value entry lives in memory (``None`` without one)."""
-    content = getattr(storage, "_storage", None)
-    if not isinstance(content, TensorDictBase):
-        return None
-    value = content.get(value_key, None)
-    return None if value is None else value.untyped_storage().data_ptr()
 
 
 @dataclass
@@ -92,8 +42,6 @@ class _TripletIndex:
 
     def __post_init__(self):
         self.identity_tasks = bool(np.array_equal(self.tasks, np.arange(self.tasks.size)))
-        self.negative_row = np.array([[False], [False], [True]])
-        self.ends = self.values._offsets[1:]  # ends[t]: one past task t's last position
         self.last_pick = self.task_ranges - 1
 
 
@@ -187,7 +135,6 @@ class ValueTripletSampler(IndexedSampler):
         self.values = values
         self.task_names = list(task_names) if task_names is not None else None
         self.max_redraws = int(max_redraws)
-        self._plus_minus = np.array([-self.v_thresh, self.v_thresh], dtype=np.float32)
 
     def config(self) -> dict[str, Any]:
         return {
@@ -212,7 +159,7 @@ class ValueTripletSampler(IndexedSampler):
     def _cache_token(self, storage) -> Any:
         # Replacing the value entry (OfflineDataset.add_values with another gamma) does not
         # write through the buffer: the entry's memory tells.
-        return _value_token(storage, self.value_key)
+        return value_token(storage, self.value_key)
 
     def _build(self, data: TensorDictBase, storage) -> _TripletIndex:
         values, task = read_values(data, self.value_key, self.task_key, self.values, self._ring_cursor(storage))
@@ -317,30 +264,19 @@ class ValueTripletSampler(IndexedSampler):
                 picks[row] = (picks[0] + 1 + picks[row]) % num
         return picks if ix.identity_tasks else ix.tasks.take(picks)
 
-    def _edges(self, center: np.ndarray) -> np.ndarray:
-        """``[center - v, center + v]`` (float32 arithmetic) as two "first at least" edges ``[2, ...]``."""
-        edges = center + self._plus_minus.reshape((2,) + (1,) * center.ndim)
-        np.nextafter(edges[1], np.float32(np.inf), out=edges[1])
-        return edges
-
-    def _triplets(self, ix: _TripletIndex, g: np.ndarray, tasks: np.ndarray, u: np.ndarray):
+    def _triplets(self, ix: _TripletIndex, g: np.ndarray, tasks: np.ndarray, u: np.ndarray, generator):
         """Index ``[3, b]`` and success ``[3, b]`` for float32 ``g [b]``, ``tasks [3, b]``, uniforms ``[3, b]``.
 
-        Entries that fail hold arbitrary valid indices; the caller redraws their rows.
+        Entries that fail hold -1; the caller redraws their rows.
         """
         vi = ix.values
-        # start/stop of every role's window: queries broadcast as [2 edges, 3 roles, b]
-        start, stop = vi.first_at_least(tasks, self._edges(g)[:, None])
-        if self.negative_from == "anchor":  # the negative's window is centred on the anchor's value
-            anchor, _ = draw_from_segments(start[0], stop[0] - start[0], stop[0], 0, u[0])  # the draw below
-            start[2], stop[2] = vi.first_at_least(tasks[2], self._edges(vi._values.take(anchor, mode="clip")))
-        first, last = vi._offsets.take(tasks), ix.ends.take(tasks)
-        # anchor and positive inside their windows; the negative on either side of its own
-        neg = ix.negative_row
-        pos, found = draw_from_segments(
-            np.where(neg, first, start), np.where(neg, start - first, stop - start), stop, np.where(neg, last - stop, 0), u
-        )
-        return vi._index.take(pos, mode="clip"), found
+        if self.negative_from == "g":
+            draw = vi.draw_triplets(tasks, g, self.v_thresh, u, generator=generator)
+            return draw.index, draw.found
+        # the negative's window is centred on the anchor's value
+        near = vi.draw_within(tasks[:2], g, self.v_thresh, u[:2], generator=generator)
+        far = vi.draw_beyond(tasks[2], near.value[0], self.v_thresh, u[2], generator=generator)
+        return np.concatenate([near.index, far.index[None]]), np.concatenate([near.found, far.found[None]])
 
     def _redraw_g(self, ix: _TripletIndex, tasks: np.ndarray, u: np.ndarray) -> np.ndarray:
         if ix.feasible is None:
@@ -355,14 +291,14 @@ class ValueTripletSampler(IndexedSampler):
         # never rounds to 0
         g = (1.0 - u[0]).astype(np.float32)
         tasks = self._draw_tasks(ix, u[1:4])
-        index, found = self._triplets(ix, g, tasks, u[4:])
+        index, found = self._triplets(ix, g, tasks, u[4:], generator)
         if not found.all():
             rows = (~found.all(0)).nonzero()[0]
             for _ in range(self.max_redraws):
                 self.stats["redraws"] += rows.size
                 u_rows = torch.rand(4, rows.size, dtype=torch.float64, generator=generator).numpy()
                 g[rows] = self._redraw_g(ix, tasks[:, rows], u_rows[0])
-                index[:, rows], found_rows = self._triplets(ix, g[rows], tasks[:, rows], u_rows[1:])
+                index[:, rows], found_rows = self._triplets(ix, g[rows], tasks[:, rows], u_rows[1:], generator)
                 rows = rows[~found_rows.all(0)]
                 if rows.size == 0:
                     break
