@@ -395,3 +395,34 @@ def test_a_change_to_a_step_that_has_not_begun_is_not_a_changed_config(tmp_path)
         _check_unchanged(root, changed)
     with pytest.raises(ValueError, match=r"collect was \{\}"):
         _check_unchanged(root, ExperimentConfig.from_dict({**first.to_dict(), "collect": {"seed": 3}}))
+
+
+def _as_legacy(chunk: Path) -> None:
+    """Make ``chunk`` look written by the vep-torchrl before manifests and segment keys."""
+    info = json.loads((chunk / "chunk.json").read_text())
+    for key in ("key", "extra_metadata", "task_frames"):
+        info.pop(key, None)
+    (chunk / "chunk.json").write_text(json.dumps(info))
+    (chunk / "manifest.json").unlink()
+
+
+def test_a_chunk_from_before_manifests_is_kept_on_resume_and_counted(tmp_path):
+    writer = OfflineDatasetWriter(tmp_path / "d", ["a"], chunk_frames=10)
+    writer.add_episode(torch.zeros(10, 1, 4, 4, dtype=torch.uint8), torch.ones(10))
+    del writer
+    (chunk,) = (tmp_path / "d" / "chunks").glob("chunk_*")
+    _as_legacy(chunk)
+    resumed = OfflineDatasetWriter(tmp_path / "d", ["a"], chunk_frames=10, resume=True)
+    assert resumed.committed_frames_per_task() == [10] and chunk.exists()  # not set aside as damaged
+    assert len(resumed.close()) == 10
+
+
+def test_a_collection_begun_before_segment_keys_is_refused_not_mixed(tmp_path, crash_on_game):
+    path = tmp_path / "d"
+    _interrupted_collection(path, crash_on_game)
+    for chunk in (path / "chunks").glob("chunk_*"):
+        _as_legacy(chunk)
+    before = _tree(path / "chunks")
+    with pytest.raises(ValueError, match=r"begun by an older vep-torchrl .* collect into a new folder"):
+        collect_atari(str(path), GAMES, 300, resume=True, **COLLECT)
+    assert _tree(path / "chunks") == before

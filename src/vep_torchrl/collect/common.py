@@ -74,6 +74,11 @@ def fill_tasks(writer: OfflineDatasetWriter, frames_per_task: int, segment_frame
     if writer.finished:  # resumed after the dataset was closed: nothing left to collect
         return
     done = writer.committed_keys()
+    if sum(writer.committed_frames_per_task()) != sum(done.values()):
+        # chunks without a segment key: a collection begun before segments, whose chunks
+        # this run could neither redo nor count
+        raise ValueError(f"{writer.path} holds chunks of a collection begun by an older vep-torchrl (without segment "
+                         "keys): finish it with that version, or collect into a new folder.")
     n = len(writer.tasks)
     bar = tqdm(total=frames_per_task * n, initial=min(sum(done.values()), frames_per_task * n), desc="collect", unit="frame")
     for task in range(n):

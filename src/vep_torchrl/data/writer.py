@@ -32,7 +32,7 @@ from tensordict import TensorDict
 
 from ..locks import LOCK_FILE, FolderLock
 from .frames import as_tensor, frames_to_tensordict
-from .memmap_io import check_key, read_memmap, verify_manifest, write_memmap
+from .memmap_io import MANIFEST, check_key, read_memmap, verify_manifest, write_memmap
 from .schema import (
     EPISODE,
     METADATA_FILE,
@@ -165,11 +165,14 @@ class OfflineDatasetWriter:
 
     @staticmethod
     def _damage(chunk: Path) -> str | None:
-        """Why ``chunk`` cannot be used (a missing, resized or altered file), or ``None``."""
+        """Why ``chunk`` cannot be used (a missing, resized or altered file), or ``None``. A
+        chunk written before manifests existed is checked by its files' sizes alone."""
         try:
             read_memmap(chunk)
         except (ValueError, RuntimeError) as err:
             return str(err)
+        if not (chunk / MANIFEST).exists():
+            return None
         problems = verify_manifest(chunk)
         return "; ".join(problems) if problems else None
 
