@@ -34,7 +34,7 @@ from ..errors import DatasetError
 from .memmap_io import check_inside, read_memmap, verify_manifest, write_memmap
 from .schema import EPISODE, METADATA_FILE, PIXELS, TASK, VALUE, DatasetMetadata, TaskInfo
 from .values import MonteCarloValue
-from .writer import CHUNKS_DIR, DATA_DIR, OfflineDatasetWriter, copy_into_memmap
+from .writer import CHUNKS_DIR, DATA_DIR, OfflineDatasetWriter
 
 __all__ = ["OfflineDataset"]
 
@@ -178,7 +178,7 @@ class OfflineDataset:
             raise FileExistsError(f"{path} already holds a dataset; choose another path.")
         path.mkdir(parents=True, exist_ok=True)
         frames = self.data.exclude(VALUE)
-        copy_into_memmap([frames], path / DATA_DIR)
+        write_memmap([frames], path / DATA_DIR)
         if self.has_values:
             self._write_values(path, self.data.get(VALUE), self.value_config)
         self.metadata.save(path)
@@ -236,7 +236,7 @@ class OfflineDataset:
         if (path / METADATA_FILE).exists() or (path / DATA_DIR).exists():
             raise FileExistsError(f"{path} already holds a dataset; choose another path.")
         path.mkdir(parents=True, exist_ok=True)
-        copy_into_memmap(parts, path / DATA_DIR)
+        write_memmap(parts, path / DATA_DIR)
         metadata.save(path)
         return OfflineDataset.load(path)
 

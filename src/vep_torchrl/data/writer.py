@@ -403,10 +403,3 @@ def _metadata(writer: OfflineDatasetWriter, frame_shape: tuple[int, ...], num_ep
         num_episodes=num_episodes,
         extra=writer.extra_metadata,
     )
-
-
-def copy_into_memmap(parts: Sequence[TensorDict], directory: Path) -> TensorDict:
-    """Concatenate ``parts`` into a new memmap folder ``directory`` (see :func:`write_memmap`)
-    and return it mapped."""
-    write_memmap(parts, directory)
-    return read_memmap(directory)
