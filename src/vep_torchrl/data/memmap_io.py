@@ -93,8 +93,8 @@ def _read_meta(directory: Path, root: Path) -> dict[str, Any]:
     return meta
 
 
-def _check_tree(directory: Path, root: Path, prefix: tuple[str, ...], rows: int | None) -> int:
-    """Check one folder of the tree; returns its batch size's first dimension."""
+def _check_tree(directory: Path, root: Path, prefix: tuple[str, ...], rows: int | None) -> None:
+    """Check one folder of the tree (and its nested folders), before anything is mapped."""
     meta = _read_meta(directory, root)
     where = directory / META
     if meta.get("_class", _CLASS) != _CLASS or "TensorDict" not in str(meta.get("_type", "TensorDict")):
@@ -144,7 +144,6 @@ def _check_tree(directory: Path, root: Path, prefix: tuple[str, ...], rows: int 
                 f"{file} is {have} bytes but its metadata says {want} ({name}: {dims} {entry['dtype']}); the file is "
                 f"{'truncated' if have < want else 'longer than written'}: re-collect or restore the dataset."
             )
-    return n
 
 
 def read_memmap(directory: str | os.PathLike, *, root: str | os.PathLike | None = None) -> TensorDict:
