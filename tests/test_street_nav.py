@@ -211,7 +211,7 @@ def test_demonstrations_respect_their_dials():
     for band in [(1, 400), (500, 800)]:
         episodes = RouteDemonstrator(nav, length=band, min_return=12).episodes(rng)
         for _ in range(4):
-            views, rewards, reached = next(episodes)
+            views, rewards, reached, _ = next(episodes)
             assert band[0] <= len(views) == len(rewards) <= band[1]
             assert 12 <= sum(rewards) <= 15 and reached
     rng = np.random.default_rng(3)

@@ -13,6 +13,7 @@ from tensordict import TensorDict
 from torchrl.envs import ExplorationType
 from torchrl.envs.utils import set_exploration_type
 
+from ..data.schema import STATE
 from ..data.writer import OfflineDatasetWriter
 from .common import collect_tasks
 
@@ -77,9 +78,11 @@ def _ant_demonstrators(kind: str, spec: dict[str, Any], envs: list, rng: np.rand
     return [None] * len(envs)
 
 
-def _maze_episodes(task: str, policy: dict[str, Any], env_kwargs: dict[str, Any], seed: Sequence[int]) -> Iterator[tuple[torch.Tensor, torch.Tensor, bool]]:
+def _maze_episodes(task: str, policy: dict[str, Any], env_kwargs: dict[str, Any],
+                   seed: Sequence[int]) -> Iterator[tuple[torch.Tensor, torch.Tensor, bool, dict[str, torch.Tensor]]]:
     """Episodes of ``policy`` in an ant maze as tensors, forever: 9-channel frames, the
-    dataset reward (1 on the frame whose action reaches the goal, else 0), reached."""
+    dataset reward (1 on the frame whose action reaches the goal, else 0), reached, and the
+    ``"state"`` of each frame (float32, :data:`~vep_torchrl.envs.ant_maze.DATASET_STATE_LAYOUT`)."""
     from ..envs.ant_maze import AntMaze
 
     kind, spec = _ant_policy(policy)
@@ -96,14 +99,15 @@ def _maze_episodes(task: str, policy: dict[str, Any], env_kwargs: dict[str, Any]
             env.reset(rng)
             if demo is not None:
                 demo.begin()
-            frames, terminated, truncated = [], False, False
+            frames, states, terminated, truncated = [], [], False, False
             while not (terminated or truncated):
                 frames.append(env.pixels())
+                states.append(env.dataset_state())
                 action = demo.act() if demo is not None else rng.uniform(-1.0, 1.0, 8).astype(np.float32)
                 _, terminated, truncated = env.step(action)
             rewards = torch.zeros(len(frames))
             rewards[-1] = float(terminated)  # the paper's pretraining reward: 1 where the goal is reached
-            yield torch.from_numpy(np.stack(frames)), rewards, terminated
+            yield torch.from_numpy(np.stack(frames)), rewards, terminated, {STATE: torch.from_numpy(np.stack(states))}
     finally:
         for env in envs:
             env.close()
@@ -131,7 +135,9 @@ def collect_ant_maze(
     goals are random cells (``env_kwargs.start_goal``), ``env_kwargs`` reach :class:`AntMaze`
     (``style``, ``max_steps``, ...); ``style`` may be a list (DMC-VB's training styles
     ``[2, 3, 4, 5]``): each episode is then played in one of them. Frames are the 3 cameras, uint8 ``[9, 64, 64]``; the
-    reward is 1 on the frame that reaches the goal. ``workers > 1`` plays in that many
+    reward is 1 on the frame that reaches the goal; ``"state"`` holds the simulator state of each frame (float32
+    ``[34]``: the ant's joints and velocities, torso and goal vectors, the geodesic distance to the goal;
+    :data:`~vep_torchrl.envs.ant_maze.DATASET_STATE_LAYOUT`). ``workers > 1`` plays in that many
     processes (rendering is CPU-bound and scales with them).
     """
     from ..envs.ant_maze import maze_name

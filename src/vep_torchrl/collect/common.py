@@ -68,9 +68,11 @@ def fill_tasks(writer: OfflineDatasetWriter, frames_per_task: int, segment_frame
     A task is written in segments of about ``segment_frames`` frames: segment ``j`` of task
     ``t`` is the first episodes of ``episodes(t, j)`` (a fresh stream seeded by ``j``,
     ``(pixels, rewards, terminated)``) that reach the segment's frames, committed as the
-    chunk keyed ``t<t>_s<j>``. A resumed run redoes exactly the segments that are not
-    committed (never written, or set aside as damaged), so with one worker the same seed
-    gives the same dataset, byte for byte, interrupted or not."""
+    chunk keyed ``t<t>_s<j>``. An episode may carry a fourth item, a mapping of further
+    per-frame keys (``{"state": [T, ...]}``: the simulator state beside the frames). A
+    resumed run redoes exactly the segments that are not committed (never written, or set
+    aside as damaged), so with one worker the same seed gives the same dataset, byte for
+    byte, interrupted or not."""
     if writer.finished:  # resumed after the dataset was closed: nothing left to collect
         return
     done = writer.committed_keys()
@@ -90,8 +92,8 @@ def fill_tasks(writer: OfflineDatasetWriter, frames_per_task: int, segment_frame
             else:
                 want, got = min(segment_frames, frames_per_task - written), 0
                 source = episodes(task, segment)
-                for pixels, rewards, terminated in source:
-                    writer.add_episode(pixels, rewards, task=task, terminated=terminated)
+                for pixels, rewards, terminated, *extra in source:
+                    writer.add_episode(pixels, rewards, task=task, terminated=terminated, extra=extra[0] if extra else None)
                     got += len(rewards)
                     bar.update(len(rewards))
                     if got >= want:

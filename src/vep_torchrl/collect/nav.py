@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..data.schema import STATE
 from ..data.writer import OfflineDatasetWriter
 from .common import collect_tasks
 
@@ -18,9 +19,10 @@ __all__ = ["NAV_POLICIES", "collect_street_nav", "nav_episodes"]
 NAV_POLICIES = ("route", "random")
 
 
-def nav_episodes(nav, policy: dict[str, Any], rng: np.random.Generator) -> Iterator[tuple[list[np.ndarray], list[float], bool]]:
+def nav_episodes(nav, policy: dict[str, Any], rng: np.random.Generator) -> Iterator[tuple[list[np.ndarray], list[float], bool, list[np.ndarray]]]:
     """Episodes of a :class:`StreetNav` under a navigation policy spec, forever:
-    ``(views, rewards, reached the goal)``."""
+    ``(views, rewards, reached the goal, poses)``, the pose (:meth:`StreetNav.state`) taken
+    with each view."""
     from ..envs.street_nav.demonstrator import RouteDemonstrator
 
     spec = dict(policy)
@@ -30,12 +32,13 @@ def nav_episodes(nav, policy: dict[str, Any], rng: np.random.Generator) -> Itera
     elif kind == "random" and not spec:
         while True:
             nav.reset(rng)
-            views, rewards, terminated, truncated = [], [], False, False
+            views, rewards, states, terminated, truncated = [], [], [], False, False
             while not (terminated or truncated):
                 views.append(nav.pixels())
+                states.append(nav.state())
                 r, terminated, truncated = nav.step(int(rng.integers(5)))
                 rewards.append(r)
-            yield views, rewards, terminated
+            yield views, rewards, terminated, states
     else:
         raise ValueError(
             f"bad navigation policy {policy!r}: use {{kind: route}} (options waypoints: 2, length: [lo, hi], "
@@ -43,13 +46,17 @@ def nav_episodes(nav, policy: dict[str, Any], rng: np.random.Generator) -> Itera
         )
 
 
-def _city_episodes(task: str, policy: dict[str, Any], env_kwargs: dict[str, Any], seed: Sequence[int]) -> Iterator[tuple[torch.Tensor, torch.Tensor, bool]]:
-    """Episodes of ``policy`` in the city ``task`` as tensors, forever (one collection process)."""
+def _city_episodes(task: str, policy: dict[str, Any], env_kwargs: dict[str, Any],
+                   seed: Sequence[int]) -> Iterator[tuple[torch.Tensor, torch.Tensor, bool, dict[str, torch.Tensor]]]:
+    """Episodes of ``policy`` in the city ``task`` as tensors, forever (one collection
+    process), with the poses as the dataset's ``"state"`` (float32 ``[T, STATE_SIZE]``,
+    :data:`~vep_torchrl.envs.street_nav.task.STATE_LAYOUT`)."""
     from ..envs.street_nav import build_street_nav
 
     nav = build_street_nav(task, **env_kwargs)
-    for views, rewards, reached in nav_episodes(nav, policy, np.random.default_rng(seed)):
-        yield torch.from_numpy(np.stack(views)), torch.tensor(rewards, dtype=torch.float32), reached
+    for views, rewards, reached, states in nav_episodes(nav, policy, np.random.default_rng(seed)):
+        yield (torch.from_numpy(np.stack(views)), torch.tensor(rewards, dtype=torch.float32), reached,
+               {STATE: torch.from_numpy(np.stack(states))})
 
 
 def collect_street_nav(
@@ -73,8 +80,11 @@ def collect_street_nav(
     :class:`RouteDemonstrator`) or ``{kind: random}`` (uniform actions until the horizon).
     ``env_kwargs`` reach :func:`build_street_nav` (``start_radius``, ``milestones``,
     ``displacement``, ``city_seed``, ``max_steps``, ``cache``, ...). Frames are RGB
-    ``[3, 84, 84]``; rewards are the MDP's milestones. ``workers > 1`` plays in that many
-    processes, each from its own seed, writing episodes in the order they finish.
+    ``[3, 84, 84]``; rewards are the MDP's milestones; ``"state"`` holds the agent's pose at
+    each frame (float32 ``[8]``: offset from the goal, heading, odometry, distance, next
+    milestone; :data:`~vep_torchrl.envs.street_nav.task.STATE_LAYOUT`). ``workers > 1``
+    plays in that many processes, each from its own seed, writing episodes in the order they
+    finish.
     """
     from ..envs.street_nav import build_street_nav, canonical_city
 

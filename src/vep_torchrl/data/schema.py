@@ -23,6 +23,10 @@ EPISODE = "episode"
 TASK = "task"
 STEP = "step"
 VALUE = "mc_value"
+#: optional: the simulator's low-dimensional state when each frame was shown, float or uint8
+#: ``[N, D]`` (ALE RAM, a navigation pose, the ant's joints and goal); read by the state-ceiling
+#: diagnostic, never by pretraining, which learns from the pixels alone
+STATE = "state"
 
 FORMAT_VERSION = 1
 METADATA_FILE = "metadata.json"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -14,6 +15,7 @@ from .schema import (
     EPISODE,
     PIXELS,
     REWARD,
+    STATE,
     STEP,
     TASK,
     TERMINATED,
@@ -64,7 +66,42 @@ def validate_dataset(
     metadata: DatasetMetadata,
     value_config: Mapping[str, Any] | None = None,
 ) -> list[DatasetProblem]:
-    """Every violation of the dataset contract found in ``data`` and its metadata."""
+    """Every violation of the dataset contract found in ``data`` and its metadata.
+
+    The optional ``"state"`` is checked apart: the frames' checks do not need it, so a bad
+    state never hides their problems, nor theirs its own."""
+    problems = _check_frames(data, metadata, value_config)
+    if STATE in data.keys():
+        problems.extend(_check_state(data.get(STATE)))
+    return problems
+
+
+def _check_state(state: torch.Tensor) -> list[DatasetProblem]:
+    """The problems of an optional ``"state"``: uint8 or floating ``[N, D]``, ``D >= 1``,
+    finite. Its rows are the frames' by construction (a TensorDict of batch size ``[N]``
+    holds nothing else, and loading refuses a file of another length)."""
+    shape = tuple(state.shape)
+    if state.ndim != 2 or shape[1] == 0:
+        fix = {1: "store it as [N, 1] (state.unsqueeze(-1))", 2: "leave the key out when there is no state"}.get(
+            state.ndim, "flatten it to one row per frame (state.flatten(1))")
+        return [DatasetProblem(STATE, f"shape is {shape}, expected [N, D] with D >= 1 values per frame: {fix}")]
+    if state.dtype != torch.uint8 and not state.is_floating_point():
+        return [DatasetProblem(STATE, f"dtype is {state.dtype}, expected uint8 (raw bytes such as ALE RAM) or a float "
+                                      "dtype: convert it with state.float()")]
+    if state.is_floating_point():
+        finite = torch.isfinite(state)
+        rows = ~finite.all(dim=1)
+        if bool(rows.any()):
+            i = _first(rows)
+            j = _first(~finite[i])
+            return [DatasetProblem(STATE, f"non-finite value {state[i, j].item()} at frame {i} (column {j}; "
+                                          f"{int(rows.sum())} frame(s) in all): the simulator gave no valid state "
+                                          "there; re-collect those episodes, or drop the key (data.exclude('state'))")]
+    return []
+
+
+def _check_frames(data, metadata, value_config) -> list[DatasetProblem]:
+    """The contract's problems apart from the optional state."""
     problems: list[DatasetProblem] = []
 
     def bad(key, cause: str) -> None:
@@ -182,8 +219,8 @@ def _quantiles(x: torch.Tensor) -> dict[str, float] | None:
 
 
 def summarize_dataset(data: TensorDictBase, metadata: DatasetMetadata, bins: int = 10) -> dict[str, Any]:
-    """Per-task counts (frames, episodes, rewards, lengths, returns and their quartiles) and
-    a value histogram."""
+    """Per-task counts (frames, episodes, rewards, lengths, returns and their quartiles), a
+    value histogram, and the optional state's width and dtype (``None`` without one)."""
     reward = data.get(REWARD).reshape(-1).double()
     done = data.get(DONE).reshape(-1)
     episode = data.get(EPISODE)
@@ -221,10 +258,13 @@ def summarize_dataset(data: TensorDictBase, metadata: DatasetMetadata, bins: int
                     "counts": [int(c) for c in counts],
                 }
         tasks.append(row)
+    state = data.get(STATE) if STATE in data.keys() else None
     return {
         "frames": data.numel(),
         "episodes": metadata.num_episodes,
         "frame_shape": list(metadata.frame_shape),
         "keys": sorted(_key(k) for k in data.keys(include_nested=True, leaves_only=True)),
+        # what the state-ceiling diagnostic needs: whether it is there, how wide (values per frame)
+        "state": None if state is None else {"width": math.prod(state.shape[1:]), "dtype": str(state.dtype).removeprefix("torch.")},
         "tasks": tasks,
     }

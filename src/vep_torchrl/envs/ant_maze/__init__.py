@@ -52,14 +52,14 @@ from .scene import (
     place,
     texture_indices,
 )
-from .sim import NUM_ACTIONS, STATE_LAYOUT, STATE_SIZE, AntMaze
+from .sim import DATASET_STATE_LAYOUT, NUM_ACTIONS, STATE_LAYOUT, STATE_SIZE, AntMaze
 
 GYM_IDS = register_gym_envs()
 
 __all__ = [
-    "CAMERAS", "GYM_IDS", "IMAGE_SIZE", "MAZES", "NUM_ACTIONS", "SKY_STYLE", "STATE_LAYOUT", "STATE_SIZE", "STYLES",
-    "TARGET_RADIUS", "TEST_STYLES", "TRAIN_STYLES", "WALL_HEIGHT", "XY_SCALE", "AntBatchEnv", "AntMaze", "AntMazeEnv",
-    "AntMazeGymEnv", "AntMazeTask", "CameraRig", "GeodesicMap", "Placement", "build_task", "cell_to_world", "free_cells",
-    "grid_geodesic", "maze_name", "maze_walls", "place", "register_gym_envs", "texture_indices", "wall_clearance",
-    "world_to_cell",
+    "CAMERAS", "DATASET_STATE_LAYOUT", "GYM_IDS", "IMAGE_SIZE", "MAZES", "NUM_ACTIONS", "SKY_STYLE", "STATE_LAYOUT",
+    "STATE_SIZE", "STYLES", "TARGET_RADIUS", "TEST_STYLES", "TRAIN_STYLES", "WALL_HEIGHT", "XY_SCALE", "AntBatchEnv",
+    "AntMaze", "AntMazeEnv", "AntMazeGymEnv", "AntMazeTask", "CameraRig", "GeodesicMap", "Placement", "build_task",
+    "cell_to_world", "free_cells", "grid_geodesic", "maze_name", "maze_walls", "place", "register_gym_envs",
+    "texture_indices", "wall_clearance", "world_to_cell",
 ]

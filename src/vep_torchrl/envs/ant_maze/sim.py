@@ -35,7 +35,7 @@ from .camera import CAMERAS, IMAGE_SIZE, CameraRig
 from .maze import XY_SCALE, GeodesicMap, Placement, cell_to_world, free_cells, maze_name, maze_walls
 from .scene import STYLES, TARGET_RADIUS, _check_style, _compile, _target_mocap, place, texture_indices
 
-__all__ = ["NUM_ACTIONS", "STATE_LAYOUT", "STATE_SIZE", "AntMaze"]
+__all__ = ["DATASET_STATE_LAYOUT", "NUM_ACTIONS", "STATE_LAYOUT", "STATE_SIZE", "AntMaze"]
 
 # the float32 state vector: (name, size) in order
 STATE_LAYOUT = (
@@ -46,6 +46,11 @@ STATE_LAYOUT = (
     ("goal_vector_ego", 2),  # the same in the ant's heading frame (x forward, y left)
 )
 STATE_SIZE = sum(n for _, n in STATE_LAYOUT)
+#: what a dataset records as a frame's "state" (:meth:`AntMaze.dataset_state`): the state and the
+#: geodesic distance to the goal, which the goal vectors cannot give in a maze (a wall between
+#: ant and goal makes the way far longer than the straight line) and which sets the value (the
+#: reward is 1 on reaching the goal)
+DATASET_STATE_LAYOUT = (*STATE_LAYOUT, ("geodesic_distance", 1))
 NUM_ACTIONS = 8
 
 
@@ -229,6 +234,10 @@ class AntMaze:
         c, s = np.cos(self.heading()), np.sin(self.heading())
         ego = np.array([c * vec[0] + s * vec[1], -s * vec[0] + c * vec[1]])
         return np.concatenate([self.data.qpos[2:], self.data.qvel, pos, vec, ego]).astype(np.float32)
+
+    def dataset_state(self) -> np.ndarray:
+        """float32 ``[STATE_SIZE + 1]``, laid out as :data:`DATASET_STATE_LAYOUT`."""
+        return np.append(self.state(), np.float32(self._distance))
 
     def pixels(self) -> np.ndarray:
         """uint8 ``[9, 64, 64]``: the top-down, egocentric and follow cameras' RGB, CHW."""

@@ -19,12 +19,12 @@ from .city import (
 )
 from .env import StreetNavEnv, StreetNavGymEnv, build_street_nav, register_gym_envs
 from .render import FacadeRenderer, PanoramaSource
-from .task import ACTIONS, StreetNav
+from .task import ACTIONS, STATE_LAYOUT, STATE_SIZE, StreetNav
 
 GYM_IDS = register_gym_envs()
 
 __all__ = [
-    "ACTIONS", "CITY_STYLES", "DEFAULT_DISPLACEMENT", "GYM_IDS", "Buildings", "City", "CityStyle", "FacadeRenderer",
-    "PanoramaSource", "StreetNav", "StreetNavEnv", "StreetNavGymEnv", "bearing", "build_street_nav", "canonical_city",
-    "generate_city", "make_city", "register_gym_envs",
+    "ACTIONS", "CITY_STYLES", "DEFAULT_DISPLACEMENT", "GYM_IDS", "STATE_LAYOUT", "STATE_SIZE", "Buildings", "City",
+    "CityStyle", "FacadeRenderer", "PanoramaSource", "StreetNav", "StreetNavEnv", "StreetNavGymEnv", "bearing",
+    "build_street_nav", "canonical_city", "generate_city", "make_city", "register_gym_envs",
 ]

@@ -107,8 +107,10 @@ class RouteDemonstrator:
             actions[at:at] = unit
         return actions
 
-    def episodes(self, rng: np.random.Generator) -> Iterator[tuple[list[np.ndarray], list[float], bool]]:
-        """Demonstrations, forever: ``(views [T] of uint8 [3, H, W], rewards [T], reached goal)``."""
+    def episodes(self, rng: np.random.Generator) -> Iterator[tuple[list[np.ndarray], list[float], bool, list[np.ndarray]]]:
+        """Demonstrations, forever: ``(views [T] of uint8 [3, H, W], rewards [T], reached goal,
+        poses [T] of float32 [STATE_SIZE])``, each pose taken with its view
+        (:meth:`StreetNav.state`)."""
         nav = self.nav
         while True:
             for _ in range(self.max_tries):
@@ -119,16 +121,17 @@ class RouteDemonstrator:
                         continue
                     lo, hi = self.length
                     actions = self._pad(actions, int(rng.integers(max(lo, len(actions)), hi + 1)), rng)
-                views, rewards, terminated = [], [], False
+                views, rewards, states, terminated = [], [], [], False
                 for a in actions:
                     views.append(nav.pixels())
+                    states.append(nav.state())
                     r, terminated, _ = nav.step(a)
                     rewards.append(r)
                     if terminated:
                         break
                 fits = self.length is None or self.length[0] <= len(rewards) <= self.length[1]  # a route may cross the goal early
                 if fits and sum(rewards) >= self.min_return:
-                    yield views, rewards, terminated
+                    yield views, rewards, terminated, states
                     break
             else:
                 raise RuntimeError(

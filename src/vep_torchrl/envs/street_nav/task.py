@@ -14,6 +14,8 @@
 - ``max_steps`` (700) steps end an episode (truncated).
 - Odometry: the agent's position relative to the episode's start, in units of
   ``odometry_scale`` metres.
+- State (:meth:`StreetNav.state`, :data:`STATE_LAYOUT`): the agent's pose for a dataset's
+  ``"state"`` key, not an observation of the MDP.
 """
 
 from __future__ import annotations
@@ -23,10 +25,23 @@ import numpy as np
 from .city import City
 from .render import PanoramaSource
 
-__all__ = ["ACTIONS", "StreetNav"]
+__all__ = ["ACTIONS", "STATE_LAYOUT", "STATE_SIZE", "StreetNav"]
 
 #: action index -> heading change in degrees (None: move forward)
 ACTIONS: tuple[float | None, ...] = (None, 10.0, -10.0, 20.0, -20.0)
+
+#: the float32 pose of :meth:`StreetNav.state`: (name, size) in order. Positions are relative
+#: to the goal, the one point every episode of a city (a dataset task) shares: the value is a
+#: function of the way left to it, whereas a start-relative position means something else in
+#: each episode (the odometry, kept as the agent observes it).
+STATE_LAYOUT = (
+    ("goal_offset", 2),  # agent - goal, metres (east, north)
+    ("heading_cos_sin", 2),  # cos and sin of the compass heading: the facing direction's north and east parts
+    ("odometry", 2),  # :meth:`StreetNav.odometry`: (east, north) from the start, in odometry_scale metres
+    ("goal_distance", 1),  # straight-line metres to the goal, what the milestones measure
+    ("next_milestone", 1),  # k of the next milestone radius d0 * k / L to cross (L - 1 down to 0: only the goal left)
+)
+STATE_SIZE = sum(n for _, n in STATE_LAYOUT)
 
 
 class StreetNav:
@@ -132,3 +147,11 @@ class StreetNav:
     def odometry(self) -> np.ndarray:
         """float32 ``[2]``: (east, north) from the episode's start, in ``odometry_scale`` m."""
         return ((self.city.xy[self.node] - self.city.xy[self.start]) / self.odometry_scale).astype(np.float32)
+
+    def state(self) -> np.ndarray:
+        """float32 ``[STATE_SIZE]``: the pose now, laid out as :data:`STATE_LAYOUT` (the
+        dataset's ``"state"`` of the frame :meth:`pixels` shows now)."""
+        h = np.radians(self.heading)
+        offset = self.city.xy[self.node] - self.goal_xy
+        pose = [offset, [np.cos(h), np.sin(h)], self.odometry(), [self.distance[self.node], self.next_milestone]]
+        return np.concatenate(pose).astype(np.float32)
