@@ -102,3 +102,104 @@ def test_vep_evaluate_writes_diagnostics_and_a_tsne_map(tmp_path, capsys):
     assert "value probe R²" in capsys.readouterr().out
     assert main(["evaluate", str(a), str(tmp_path / "toy"), "--fit-tasks", "nope", "--out", str(out)]) == 2
     assert "unknown task 'nope'" in capsys.readouterr().err
+
+
+# -- triplet accuracy and the state ceiling ---------------------------------------------------
+def test_triplet_accuracy_matches_a_hand_count_and_ties_count_half():
+    from vep_torchrl.diagnostics import triplet_accuracy
+
+    g = torch.Generator().manual_seed(0)
+    z = torch.randn(50, 4, generator=g)
+    triplets = torch.randint(0, 50, (400, 3), generator=g)
+    got = triplet_accuracy(z, triplets)
+    closer = [(z[a] - z[p]).norm() < (z[a] - z[n]).norm() for a, p, n in triplets.tolist()]
+    tie = [a == p == n or (p == n) for a, p, n in triplets.tolist()]
+    expect = sum(float(c) if not t else 0.5 for c, t in zip(closer, tie, strict=True)) / len(closer)
+    assert got["euclidean"] == pytest.approx(expect)
+    zn = torch.nn.functional.normalize(z, dim=1)
+    closer_cos = [(zn[a] - zn[p]).norm() < (zn[a] - zn[n]).norm() for a, p, n in triplets.tolist()]
+    assert got["cosine"] == pytest.approx(sum(float(c) if not t else 0.5 for c, t in zip(closer_cos, tie, strict=True)) / 400)
+    collapsed = triplet_accuracy(torch.ones(50, 4), triplets)
+    assert collapsed["euclidean"] == collapsed["cosine"] == 0.5 and collapsed["triplets"] == 400
+
+
+def test_held_out_triplets_are_value_matched_and_stay_inside_the_rows(tmp_path):
+    from vep_torchrl import make_toy_dataset
+    from vep_torchrl.diagnostics import held_out_triplets
+
+    ds = make_toy_dataset(num_tasks=2, episodes_per_task=6, size=16, path=tmp_path / "toy").add_values(gamma=0.95)
+    rows = torch.nonzero(ds.data["episode"] % 3 == 0).squeeze(1)
+    triplets = held_out_triplets(ds, rows, 500, v_thresh=0.1, seed=4)
+    assert triplets.shape == (500, 3) and torch.isin(triplets, rows).all()
+    v = ds.data["mc_value"][triplets]
+    # anchor and positive share a window of width 2 v_thresh; the negative is never 0-valued
+    assert ((v[:, 0] - v[:, 1]).abs() <= 0.2 + 1e-6).all() and (v > 0).all()
+    assert torch.equal(triplets, held_out_triplets(ds, rows, 500, v_thresh=0.1, seed=4))  # seeded
+
+
+def _stateful(path, *, state_shows_value: bool):
+    """Two tasks whose value (gamma 0.9 to the next reward) a float state shows exactly,
+    or a state of noise."""
+    from vep_torchrl import OfflineDataset, monte_carlo_values
+
+    g = torch.Generator().manual_seed(1)
+    episodes = []
+    for t in range(2):
+        for _ in range(10):
+            reward = (torch.rand(60, generator=g) < 0.08).float()
+            reward[-1] = 1.0
+            v = monte_carlo_values(reward, torch.arange(60) == 59, gamma=0.9, reset_on_reward=True)
+            state = v[:, None] if state_shows_value else torch.rand(60, 1, generator=g)
+            episodes.append({"pixels": torch.zeros(60, 1, 36, 36, dtype=torch.uint8), "reward": reward, "task": t,
+                             "extra": {"state": torch.cat([state, torch.rand(60, 2, generator=g)], 1)}})
+    return OfflineDataset.from_episodes(episodes, tasks=["a", "b"], path=path).add_values(gamma=0.9, reset_on_reward=True)
+
+
+def test_state_ceiling_reads_a_state_that_shows_the_value_and_not_noise(tmp_path):
+    from vep_torchrl.diagnostics import state_ceiling, state_features
+
+    good = _stateful(tmp_path / "good", state_shows_value=True)
+    bad = _stateful(tmp_path / "bad", state_shows_value=False)
+    for ds in (good, bad):
+        data = ds.data
+        rows = torch.nonzero(data["mc_value"] > 0).squeeze(1)
+        held = data["episode"][rows] % 5 == 0
+        features = state_features(data, rows[:3])
+        previous = torch.where(data["step"][rows[:3]] > 0, rows[:3] - 1, rows[:3])
+        assert torch.equal(features, torch.cat([data["state"][rows[:3]], data["state"][previous]], 1))
+        ceiling = state_ceiling(data, rows[~held], rows[held], seed=0)
+        assert ceiling["available"] and ceiling["frames_scored"] == int(held.sum()) and ceiling["state_width"] == 3
+        if ds is good:
+            assert ceiling["r2"] > 0.95
+        else:
+            assert ceiling["r2"] < 0.3
+    assert state_ceiling(good.data, rows[~held], rows[held], seed=0) == state_ceiling(good.data, rows[~held], rows[held], seed=0)
+
+
+def test_no_state_means_no_ceiling_and_says_why(tmp_path):
+    from vep_torchrl import make_toy_dataset
+    from vep_torchrl.diagnostics import ceiling_fraction, state_ceiling
+
+    ds = make_toy_dataset(num_tasks=1, episodes_per_task=3, size=16, path=tmp_path / "toy").add_values(gamma=0.95)
+    data = ds.data.exclude("state")
+    ceiling = state_ceiling(data, torch.arange(10), torch.arange(10, 20))
+    assert ceiling == {"available": False, "reason": ceiling["reason"]} and "no simulator state" in ceiling["reason"]
+    assert ceiling_fraction(0.3, ceiling) != ceiling_fraction(0.3, ceiling)  # NaN
+    assert ceiling_fraction(0.3, {"available": True, "r2": 0.6}) == pytest.approx(0.5)
+
+
+def test_vep_evaluate_reports_the_ceiling_and_the_triplet_accuracy(tmp_path, capsys):
+    from vep_torchrl.models import ConvEncoder, save_encoder
+
+    _stateful(tmp_path / "ds", state_shows_value=True)
+    torch.manual_seed(0)
+    a = save_encoder(ConvEncoder(1, 36, 4), tmp_path / "a")
+    out = tmp_path / "diag"
+    assert main(["evaluate", str(a), str(tmp_path / "ds"), "--frames-per-task", "300", "--triplets", "256", "--out", str(out)]) == 0
+    report = json.loads((out / "diagnostics.json").read_text())
+    assert report["state_ceiling"]["available"] and report["state_ceiling"]["r2"] > 0.9
+    enc = report["encoders"]["a"]
+    # all-zero frames: every embedding is the same, so the encoder ties on every triplet
+    assert enc["triplet_accuracy"]["euclidean"] == 0.5 and enc["triplet_accuracy"]["triplets"] == 256
+    assert enc["value_probe"]["r2_of_ceiling"] == pytest.approx(enc["value_probe"]["r2_fit_tasks"] / report["state_ceiling"]["r2"])
+    assert "state ceiling" in capsys.readouterr().out

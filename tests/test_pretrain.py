@@ -294,6 +294,7 @@ def test_run_dir_guards_and_resume_checks(valued_toy, tmp_path, capsys):
         ("method=tcn", "method", "'vep'", "'tcn'"),
         ("batch_size=4", "batch_size", "8", "4"),
         ("sampler.v_thresh=0.2", "sampler", "{}", "{'v_thresh': 0.2}"),
+        ("augment.kind=shift", "augment", "{'kind': 'none'}", "{'kind': 'shift'}"),
     ]:
         assert main([*_argv(valued_toy, run_dir, override, steps=6), "--resume"]) == 2
         assert f"--resume: {key} was {old} in {latest}, now {new}." in capsys.readouterr().err
@@ -448,7 +449,8 @@ def _last_logged_step(file: Path) -> int:
     return int(complete[-1].split(",")[0]) if complete else 0
 
 
-@pytest.mark.parametrize(("method", "probe"), [("vep", ()), ("vr", ()), ("vep", ("probe.every=30",))])
+@pytest.mark.parametrize(("method", "probe"), [("vep", ()), ("vr", ()), ("vep", ("probe.every=30",)),
+                                               ("vep", ("augment.kind=shift", "augment.pad=2"))])
 def test_kill_and_resume_ends_bitwise_equal_to_an_uninterrupted_run(valued_toy, tmp_path, method, probe):
     steps, every = 100, 10
     extra = ("seed=5", "batch_size=16", "log_every=1", *probe)
@@ -500,7 +502,7 @@ def test_kill_and_resume_ends_bitwise_equal_to_an_uninterrupted_run(valued_toy, 
     final = f"checkpoints/step_{steps:08d}/trainer_rank0.pt"
     a = torch.load(killed / final, weights_only=True)
     b = torch.load(reference / final, weights_only=True)
-    for key in ("model", "optimizer", "generator", "sampler", "step", "collapse", "probe_curve"):
+    for key in ("model", "optimizer", "generator", "sampler", "step", "collapse", "probe_curve", "augment"):
         assert _nested_equal(a[key], b[key]), key
     # the loss curve too: every step is logged, steps redone after the kill with the same value
     ref_loss = dict(_read_scalars(reference / "logs" / "scalars" / "loss.csv"))

@@ -14,7 +14,14 @@ are known (``tests/test_diagnostics.py``):
 - ``task_identifiability``: held-out accuracy of a linear (softmax) classifier predicting
   the task from the embedding, next to chance (lower: more task-agnostic);
 - ``temporal_smoothness``: mean distance between consecutive frames' embeddings over the
-  mean distance between random pairs (lower: smoother along episodes).
+  mean distance between random pairs (lower: smoother along episodes);
+- ``triplet_accuracy``: the share of value-matched (anchor, positive, negative) triplets
+  (paper Algorithm 1, drawn by ``held_out_triplets``) whose anchor embeds closer to its
+  positive than to its negative: whether the VEP objective (Eq. 1) holds on frames it was
+  not trained on (0.5: chance);
+- ``state_ceiling``: R² of gradient-boosted trees (scikit-learn) fit on the simulator
+  ``state`` recorded beside the frames, scored on the value probe's held-out frames: how
+  much of the value the state makes readable, the ceiling a frame encoder is read against.
 
 Distances are Euclidean between L2-normalised embeddings, the geometry the contrastive
 losses train. ``embed_frames`` draws the frames (seeded) and embeds them.
@@ -28,17 +35,24 @@ from typing import Any
 import torch
 from torch import nn
 
+from .data.schema import STATE
 from .samplers.frame_stack import episode_starts, stack_index
 
 __all__ = [
+    "ceiling_fraction",
     "cross_task_alignment",
     "diagnose",
     "embed_frames",
     "embed_rows",
     "evaluate_encoders",
+    "held_out_triplets",
+    "probe_split",
     "split_episodes",
+    "state_ceiling",
+    "state_features",
     "task_identifiability",
     "temporal_smoothness",
+    "triplet_accuracy",
     "tsne_map",
     "value_probe",
 ]
@@ -69,6 +83,15 @@ def _r2(pred: torch.Tensor, target: torch.Tensor) -> float:
     return float(1.0 - ((target - pred) ** 2).sum() / total) if total > 0 else math.nan
 
 
+def probe_split(task: torch.Tensor, episode: torch.Tensor, fit_tasks, *, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """The value probe's frames: ``(fit, scored)`` positions among the ``fit_tasks``' frames,
+    whole episodes each (the scored ones are held out, seeded by ``seed``)."""
+    fitting = torch.isin(task, torch.as_tensor(list(fit_tasks)))
+    held = split_episodes(episode[fitting], task[fitting], torch.Generator().manual_seed(seed))
+    rows = fitting.nonzero().squeeze(1)
+    return rows[~held], rows[held]
+
+
 def value_probe(
     z: torch.Tensor, value: torch.Tensor, task: torch.Tensor, episode: torch.Tensor, fit_tasks, *, ridge: float = 1e-3, seed: int = 0
 ) -> dict[str, float]:
@@ -77,9 +100,7 @@ def value_probe(
     x = torch.cat([z.double(), torch.ones(len(z), 1, dtype=torch.float64)], 1)
     v = value.double()
     fitting = torch.isin(task, torch.as_tensor(list(fit_tasks)))
-    held = split_episodes(episode[fitting], task[fitting], torch.Generator().manual_seed(seed))
-    train_idx = fitting.nonzero().squeeze(1)[~held]
-    test_idx = fitting.nonzero().squeeze(1)[held]
+    train_idx, test_idx = probe_split(task, episode, fit_tasks, seed=seed)
     a = x[train_idx]
     reg = ridge * torch.eye(x.shape[1], dtype=torch.float64)
     reg[-1, -1] = 0.0  # the bias is not shrunk
@@ -161,6 +182,76 @@ def temporal_smoothness(z: torch.Tensor, episode: torch.Tensor, step: torch.Tens
     return {"consecutive_distance": near, "random_distance": far, "ratio": near / far if far > 0 else math.nan}
 
 
+def triplet_accuracy(z: torch.Tensor, triplets: torch.Tensor) -> dict[str, float]:
+    """The share of ``triplets`` (``[T, 3]`` positions into ``z``: anchor, positive,
+    negative) whose anchor is closer to its positive than to its negative: in the raw
+    embedding (``euclidean``, the geometry of paper Eq. 1) and between L2-normalised
+    embeddings (``cosine``). Ties count half, so a collapsed embedding scores 0.5."""
+    out = {}
+    for name, e in (("euclidean", z.double()), ("cosine", _normalise(z))):
+        a, p, n = e[triplets[:, 0]], e[triplets[:, 1]], e[triplets[:, 2]]
+        d_pos, d_neg = (a - p).square().sum(1), (a - n).square().sum(1)
+        out[name] = float(((d_pos < d_neg).double() + 0.5 * (d_pos == d_neg).double()).mean()) if len(triplets) else math.nan
+    out["triplets"] = len(triplets)
+    return out
+
+
+def held_out_triplets(dataset, rows: torch.Tensor, count: int, *, v_thresh: float = 0.1, seed: int = 0) -> torch.Tensor:
+    """``[count, 3]`` dataset rows: value-matched triplets (paper Algorithm 1, as
+    :class:`~vep_torchrl.samplers.ValueTripletSampler` draws them with ``v_thresh``) among
+    the storage rows ``rows`` only (e.g. held-out episodes), seeded."""
+    from .samplers import ValueTripletSampler
+    from .samplers.subset import SubsetSampler
+
+    sampler = SubsetSampler(ValueTripletSampler(v_thresh=v_thresh), torch.sort(rows).values)
+    sampler._rng = torch.Generator().manual_seed(int(seed))
+    index, _ = sampler.sample(dataset.as_storage(), int(count))
+    return torch.as_tensor(index)
+
+
+def state_features(data, rows: torch.Tensor) -> torch.Tensor:
+    """The tree features of dataset ``rows``: the recorded ``state`` of the frame and of the
+    frame before it in its episode (the frame itself at an episode's first step), so that
+    velocities, like those a frame stack shows, are readable."""
+    state, step = data[STATE], data["step"]
+    previous = torch.where(step[rows] > 0, rows - 1, rows)
+    return torch.cat([state[rows].reshape(len(rows), -1), state[previous].reshape(len(rows), -1)], 1).float()
+
+
+def state_ceiling(data, fit_rows: torch.Tensor, score_rows: torch.Tensor, *, max_fit: int = 100_000, seed: int = 0) -> dict[str, Any]:
+    """R² on ``score_rows`` of gradient-boosted trees (scikit-learn's
+    ``HistGradientBoostingRegressor``, seeded) fit to ``mc_value`` from
+    :func:`state_features` of ``fit_rows`` (at most ``max_fit`` of them, drawn seeded).
+
+    Read a frame probe's R² on the same ``score_rows`` against this, not against 1: the
+    share of the value (paper Eq. 3) that the simulator state makes readable. A dataset
+    without ``state`` gives ``{"available": False, "reason": ...}``."""
+    if STATE not in data.keys():
+        return {"available": False, "reason": "the dataset records no simulator state (key 'state'); collect it again to get the ceiling."}
+    from sklearn.ensemble import HistGradientBoostingRegressor
+
+    fit_rows, score_rows = torch.as_tensor(fit_rows).reshape(-1), torch.as_tensor(score_rows).reshape(-1)
+    if len(fit_rows) < 20 or len(score_rows) < 2:
+        return {"available": False, "reason": f"too few frames for the trees ({len(fit_rows)} to fit, {len(score_rows)} to score)."}
+    if len(fit_rows) > max_fit:
+        pick = torch.randperm(len(fit_rows), generator=torch.Generator().manual_seed(seed))[:max_fit]
+        fit_rows = torch.sort(fit_rows[pick]).values
+    value = data["mc_value"]
+    trees = HistGradientBoostingRegressor(max_iter=300, random_state=seed)
+    trees.fit(state_features(data, fit_rows).numpy(), value[fit_rows].double().numpy())
+    pred = torch.from_numpy(trees.predict(state_features(data, score_rows).numpy()))
+    return {"available": True, "r2": _r2(pred, value[score_rows].double()), "frames_fit": len(fit_rows),
+            "frames_scored": len(score_rows), "state_width": int(data[STATE][:1].reshape(1, -1).shape[1]),
+            "model": "HistGradientBoostingRegressor(max_iter=300) on state and previous state"}
+
+
+def ceiling_fraction(r2: float | None, ceiling: dict[str, Any] | None) -> float:
+    """``r2`` as a fraction of a :func:`state_ceiling` (NaN where there is none)."""
+    if r2 is None or not ceiling or not ceiling.get("available") or not ceiling["r2"] > 0:
+        return math.nan
+    return float(r2) / float(ceiling["r2"])
+
+
 def _frames_per_input(encoder: nn.Module, channels: int) -> int:
     """How many consecutive dataset frames ``encoder`` reads stacked on channels (1, or the
     ``frame_stack`` it was pretrained with)."""
@@ -235,24 +326,42 @@ def diagnose(frames: dict[str, torch.Tensor], fit_tasks, *, seed: int = 0) -> di
 
 
 def evaluate_encoders(
-    encoders: dict[str, nn.Module], dataset, fit_tasks, out, *, frames_per_task: int = 2000, seed: int = 0
+    encoders: dict[str, nn.Module], dataset, fit_tasks, out, *, frames_per_task: int = 2000, seed: int = 0,
+    triplets: int = 2048, v_thresh: float = 0.1,
 ) -> dict[str, Any]:
-    """:func:`diagnose` each encoder on ``dataset`` and map them side by side; writes
+    """:func:`diagnose` each encoder on ``dataset``, score its :func:`triplet_accuracy` on
+    ``triplets`` value-matched triplets of the whole dataset (``v_thresh``; 0: none) and its
+    probe R² against the :func:`state_ceiling` (fit on the fitting tasks' valued frames
+    outside the probe's scored episodes), and map them side by side; writes
     ``OUT/diagnostics.json`` and ``OUT/tsne.png`` and returns what the JSON holds."""
     from pathlib import Path
 
     from .data.schema import package_versions, write_json_atomic
 
-    results, maps = {}, {}
+    data = dataset.data
+    drawn = held_out_triplets(dataset, torch.arange(len(dataset)), triplets, v_thresh=v_thresh, seed=seed) if triplets else None
+    results, maps, ceiling = {}, {}, None
     for name, encoder in encoders.items():
-        maps[name] = embed_frames(encoder, dataset, frames_per_task=frames_per_task, seed=seed)
-        results[name] = diagnose(maps[name], fit_tasks, seed=seed)
+        maps[name] = frames = embed_frames(encoder, dataset, frames_per_task=frames_per_task, seed=seed)
+        results[name] = diagnose(frames, fit_tasks, seed=seed)
+        if ceiling is None:  # the same frames for every encoder: one ceiling
+            _, scored = probe_split(frames["task"], frames["episode"], fit_tasks, seed=seed)
+            scored_rows = frames["index"][scored]
+            valued = (data["mc_value"] > 0) & torch.isin(data["task"], torch.as_tensor(list(fit_tasks)))
+            valued &= ~torch.isin(data["episode"], torch.unique(frames["episode"][scored]))
+            ceiling = state_ceiling(data, valued.nonzero().squeeze(1), scored_rows, seed=seed)
+        results[name]["value_probe"]["r2_of_ceiling"] = ceiling_fraction(results[name]["value_probe"]["r2_fit_tasks"], ceiling)
+        if drawn is not None:
+            rows, where = torch.unique(drawn, return_inverse=True)
+            results[name]["triplet_accuracy"] = triplet_accuracy(embed_rows(encoder, data, rows), where)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     tsne_map(maps, dataset.task_names, out / "tsne.png", seed=seed)
     report = {
         "dataset": str(dataset.path), "fit_tasks": [dataset.task_names[i] for i in fit_tasks],
-        "frames_per_task": frames_per_task, "seed": seed, "encoders": results, "versions": package_versions(),
+        "frames_per_task": frames_per_task, "seed": seed, "state_ceiling": ceiling,
+        "triplets": {"count": 0 if drawn is None else len(drawn), "v_thresh": v_thresh},
+        "encoders": results, "versions": package_versions(),
     }
     write_json_atomic(out / "diagnostics.json", report)
     return report
@@ -267,10 +376,18 @@ def tsne_map(maps: dict[str, dict[str, torch.Tensor]], task_names: list[str], pa
     import matplotlib.pyplot as plt
     from sklearn.manifold import TSNE
 
-    markers = "o^sDvP*X"
+    markers, points = "o^sDvP*X", None
     fig, axes = plt.subplots(1, len(maps), figsize=(4.6 * len(maps), 4.2), squeeze=False)
     for ax, (name, frames) in zip(axes[0], maps.items(), strict=True):
         z = _normalise(frames["z"]).numpy()
+        distinct = torch.unique(torch.from_numpy(z).float(), dim=0).shape[0]
+        if distinct < 10:  # scikit-learn's Barnes-Hut t-SNE crashes on (nearly) all-equal points
+            ax.text(0.5, 0.5, f"collapsed: {len(z)} frames embed\nto {distinct} distinct point(s)", ha="center", va="center",
+                    transform=ax.transAxes)
+            ax.set_title(name)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            continue
         xy = TSNE(n_components=2, perplexity=min(perplexity, (len(z) - 1) / 3), random_state=seed, init="pca").fit_transform(z)
         for k, t in enumerate(torch.unique(frames["task"]).tolist()):
             m = (frames["task"] == t).numpy()
@@ -282,6 +399,7 @@ def tsne_map(maps: dict[str, dict[str, torch.Tensor]], task_names: list[str], pa
         legend = ax.legend(fontsize=7, markerscale=2)
         for handle in legend.legend_handles:  # markers name tasks; colour is the value
             handle.set_color("gray")
-    fig.colorbar(points, ax=axes[0].tolist(), label="Monte Carlo value", shrink=0.8)
+    if points is not None:
+        fig.colorbar(points, ax=axes[0].tolist(), label="Monte Carlo value", shrink=0.8)
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -182,7 +182,8 @@ def _markdown(report: dict, config: dict, train_games: set[str]) -> str:
     if pre:
         lines += ["## Pretraining health", "",
                   "Collapse monitor and online value probe (held-out episodes of the source games; docs/pretraining.md).", "",
-                  "| method | collapsed | probe R² (step 0 -> last) | probe NN ratio (step 0 -> last) |", "|---|---|---|---|"]
+                  "| method | collapsed | probe R² (step 0 -> last) | of state ceiling (last) | held-out triplet accuracy (step 0 -> last) "
+                  "| probe NN ratio (step 0 -> last) |", "|---|---|---|---|---|---|"]
         for name, r in pre.items():
             c = r.get("collapse") or {}
             collapsed = f"yes, at step {c['step']}" if c.get("collapsed") else ("no" if c else "not monitored")
@@ -191,16 +192,23 @@ def _markdown(report: dict, config: dict, train_games: set[str]) -> str:
             def span(key, first=first, last=last):
                 return f"{first[key]:.3f} -> {last[key]:.3f}" if key in first and key in last else "off"
 
-            lines.append(f"| {name} | {collapsed} | {span('probe_r2')} | {span('probe_nn_ratio')} |")
+            ceiling = f"{last['probe_r2_of_ceiling']:.2f} of {last['probe_state_ceiling']:.3f}" if "probe_state_ceiling" in last else "no state"
+            lines.append(f"| {name} | {collapsed} | {span('probe_r2')} | {ceiling} | {span('probe_triplet_acc')} | {span('probe_nn_ratio')} |")
         lines.append("")
     diag = report.get("diagnostics")
     if diag:
         lines += ["## Encoder diagnostics (held-out data)", "",
-                  f"Value probe fit on {', '.join(diag['fit_tasks'])}; see docs/evaluation.md. t-SNE: `../diagnostics/tsne.png`.", "",
-                  "| encoder | probe R² fit / unseen | NN value error ratio | task accuracy (chance) | smoothness |", "|---|---|---|---|---|"]
+                  f"Value probe fit on {', '.join(diag['fit_tasks'])}; see docs/evaluation.md. t-SNE: `../diagnostics/tsne.png`.", ""]
+        ceiling = diag.get("state_ceiling") or {"available": False, "reason": "not measured (diagnostics from an older version)"}
+        lines += [f"State ceiling (trees on the simulator state, the probe's held-out frames): R² {ceiling['r2']:.3f}." if ceiling["available"]
+                  else f"State ceiling: none ({ceiling['reason']})", "",
+                  "| encoder | probe R² fit / unseen | of ceiling | triplet accuracy (cosine) | NN value error ratio | task accuracy (chance) "
+                  "| smoothness |", "|---|---|---|---|---|---|---|"]
         for name, r in diag["encoders"].items():
             p, a, t, s = r["value_probe"], r["cross_task_alignment"], r["task_identifiability"], r["temporal_smoothness"]
-            lines.append(f"| {name} | {p['r2_fit_tasks']:.3f} / {p['r2_unseen_tasks']:.3f} | {a['mean_ratio']:.3f} | "
+            acc = r.get("triplet_accuracy") or {"euclidean": float("nan"), "cosine": float("nan")}
+            lines.append(f"| {name} | {p['r2_fit_tasks']:.3f} / {p['r2_unseen_tasks']:.3f} | {p.get('r2_of_ceiling', float('nan')):.2f} | "
+                         f"{acc['euclidean']:.3f} ({acc['cosine']:.3f}) | {a['mean_ratio']:.3f} | "
                          f"{t['accuracy']:.3f} ({t['chance']:.2f}) | {s['ratio']:.3f} |")
         lines.append("")
     lines += ["Plots: `curves.png` (learning curves, 95% bands), `finals.png` (final returns). Data: `report.json`."]

@@ -174,11 +174,18 @@ def cmd_evaluate(args) -> int:
     for path in [args.encoder, *args.compare]:
         label = Path(path).name if Path(path).name != "encoder" else Path(path).parent.name
         encoders[label] = load_encoder(path)
-    report = evaluate_encoders(encoders, ds, fit, args.out, frames_per_task=args.frames_per_task, seed=args.seed)
-    print(f"{'encoder':<16} {'value probe R² (fit / unseen)':>30} {'NN value error ratio':>21} {'task acc (chance)':>18} {'smoothness':>11}")
+    report = evaluate_encoders(encoders, ds, fit, args.out, frames_per_task=args.frames_per_task, seed=args.seed,
+                               triplets=args.triplets, v_thresh=args.v_thresh)
+    ceiling = report["state_ceiling"]
+    print(f"state ceiling (trees on the simulator state, same held-out frames): "
+          + (f"R² {ceiling['r2']:.3f}" if ceiling["available"] else f"none: {ceiling['reason']}"))
+    print(f"{'encoder':<16} {'value probe R² (fit / unseen)':>30} {'of ceiling':>10} {'triplet acc (cos)':>18} "
+          f"{'NN value error ratio':>21} {'task acc (chance)':>18} {'smoothness':>11}")
     for label, r in report["encoders"].items():
         p, a, t, s = r["value_probe"], r["cross_task_alignment"], r["task_identifiability"], r["temporal_smoothness"]
-        print(f"{label:<16} {p['r2_fit_tasks']:>14.3f} / {p['r2_unseen_tasks']:<13.3f} {a['mean_ratio']:>21.3f} "
+        acc = r.get("triplet_accuracy", {"euclidean": float("nan"), "cosine": float("nan")})
+        print(f"{label:<16} {p['r2_fit_tasks']:>14.3f} / {p['r2_unseen_tasks']:<13.3f} {p['r2_of_ceiling']:>10.2f} "
+              f"{acc['euclidean']:>10.3f} ({acc['cosine']:.3f}) {a['mean_ratio']:>21.3f} "
               f"{t['accuracy']:>9.3f} ({t['chance']:.2f}) {s['ratio']:>11.3f}")
     print(f"written to {args.out} (diagnostics.json, tsne.png)")
     return 0

@@ -124,6 +124,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--compare", nargs="*", default=[], help="more encoders, measured and mapped side by side")
     p.add_argument("--fit-tasks", nargs="*", help="tasks the value probe is fit on (default all); the others are unseen")
     p.add_argument("--frames-per-task", type=int, default=2000)
+    p.add_argument("--triplets", type=int, default=2048,
+                   help="value-matched triplets of the dataset scored for the triplet accuracy (0: none)")
+    p.add_argument("--v-thresh", type=float, default=0.1, help="their value window (the VEP sampler's v_thresh)")
     p.add_argument("--out", default="runs/evaluate")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=commands.cmd_evaluate)

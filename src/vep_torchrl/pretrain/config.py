@@ -13,8 +13,9 @@ from ..runs import check_logger
 __all__ = ["PROBE_DEFAULTS", "PretrainConfig"]
 
 #: the online probe's settings: every N steps (0: off), the share of episodes held out,
-#: valued frames embedded per task, the split's seed, a dataset of unseen tasks ("": none)
-PROBE_DEFAULTS: dict[str, Any] = {"every": 0, "held_out": 0.1, "frames_per_task": 1000, "seed": 0, "unseen": ""}
+#: valued frames embedded per task, the split's seed, a dataset of unseen tasks ("": none),
+#: value-matched triplets of held-out episodes scored for the triplet accuracy (0: none)
+PROBE_DEFAULTS: dict[str, Any] = {"every": 0, "held_out": 0.1, "frames_per_task": 1000, "seed": 0, "unseen": "", "triplets": 2048}
 
 
 @dataclass
@@ -68,6 +69,8 @@ class PretrainConfig(YamlConfig):
     collapse_patience: int = 5
     #: the online value probe on held-out episodes; every: 0 turns it off
     probe: dict[str, Any] = field(default_factory=lambda: dict(PROBE_DEFAULTS))
+    #: augmentation of every sampled image: {kind: none} or {kind: shift, pad: 4} (DrQ random shift)
+    augment: dict[str, Any] = field(default_factory=lambda: {"kind": "none"})
 
     def validate(self) -> None:
         for name in ("steps", "batch_size", "checkpoint_every", "log_every", "keep_checkpoints", "frame_stack"):
@@ -79,7 +82,7 @@ class PretrainConfig(YamlConfig):
         if not isinstance(self.prefetch, int) or self.prefetch < 0:
             raise ValueError(f"prefetch must be an integer >= 0, got {self.prefetch!r}.")
         check_logger(self.logger)
-        for name in ("encoder", "sampler", "loss", "optimizer", "probe"):
+        for name in ("encoder", "sampler", "loss", "optimizer", "probe", "augment"):
             if not isinstance(getattr(self, name), dict):
                 raise ValueError(f"{name} must be a mapping, got {getattr(self, name)!r}.")
         if self.on_collapse not in ("warn", "stop"):
@@ -98,6 +101,9 @@ class PretrainConfig(YamlConfig):
             raise ValueError(f"collapse_patience must be an integer >= 1, got {self.collapse_patience!r}.")
         self._validate_probe()
         self._validate_optimizer()
+        from ..transforms.augment import make_augmentation
+
+        make_augmentation(self.augment, seed=0)  # a bad spec fails with its message before the run starts
         embed_dim = self.encoder.get("embed_dim")
         if embed_dim is not None and (not _is_int(embed_dim) or embed_dim < 1):
             raise ValueError(f"encoder.embed_dim must be an integer >= 1, got {embed_dim!r}.")
@@ -116,6 +122,8 @@ class PretrainConfig(YamlConfig):
             raise ValueError(f"probe.seed must be an integer, got {seed!r}.")
         if not isinstance(unseen, str):
             raise ValueError(f"probe.unseen is a dataset folder of unseen tasks ('': none), got {unseen!r}.")
+        if not _is_int(probe["triplets"]) or probe["triplets"] < 0:
+            raise ValueError(f"probe.triplets is how many held-out triplets to score (0: none), got {probe['triplets']!r}.")
 
     def _validate_optimizer(self) -> None:
         import inspect
@@ -166,6 +174,16 @@ class PretrainConfig(YamlConfig):
         if (sampler is not None and issubclass(sampler, TemporalValueSampler) and v is not None
                 and not (_is_number(v) and 0.0 < v < math.inf)):
             raise ValueError(f"sampler.v_thresh must be a number > 0, or null (unbounded), for method {self.method!r}, got {v!r}.")
+
+    @property
+    def triplet_v_thresh(self) -> float:
+        """The value window of the probe's held-out triplets: the method's ``v_thresh``
+        where its sampler has one in (0, 1), else 0.1 (the authors' runs)."""
+        from .methods import METHODS
+
+        method = METHODS.get(self.method)
+        v = {**(method.sampler_kwargs if method else {}), **self.sampler}.get("v_thresh")
+        return float(v) if _is_number(v) and 0.0 < v < 1.0 else 0.1
 
     @property
     def probe_settings(self) -> dict[str, Any]:

@@ -12,6 +12,16 @@ set of their valued frames and measures what ``vep evaluate`` measures offline:
   (:func:`~vep_torchrl.diagnostics.cross_task_alignment`; < 1 when equal values embed
   together across tasks, about 1 when they do not);
 
+- ``probe_triplet_acc`` (``_cos``): the held-out triplet accuracy
+  (:func:`~vep_torchrl.diagnostics.triplet_accuracy`), the share of a fixed set of
+  value-matched triplets drawn among the held-out episodes whose anchor embeds closer to
+  its positive than to its negative, in the raw (Eq. 1) and the L2-normalised geometry:
+  whether the VEP objective is being learned beyond the frames it trains on (0.5: chance);
+- ``probe_state_ceiling`` and ``probe_r2_of_ceiling``: where the dataset records the
+  simulator ``state``, the R² of gradient-boosted trees on it, scored on the same frames as
+  ``probe_r2`` (:func:`~vep_torchrl.diagnostics.state_ceiling`, fit once on the training
+  episodes), and ``probe_r2`` as a fraction of it;
+
 and, given a dataset of ``unseen`` tasks, the same on them (``probe_r2_unseen`` from the
 probe fit on the held-out source episodes, ``probe_nn_ratio_unseen`` among the unseen tasks).
 """
@@ -25,7 +35,17 @@ import torch
 from torch import nn
 
 from ..data.dataset import OfflineDataset
-from ..diagnostics import cross_task_alignment, embed_rows, split_episodes, value_probe
+from ..diagnostics import (
+    ceiling_fraction,
+    cross_task_alignment,
+    embed_rows,
+    held_out_triplets,
+    probe_split,
+    split_episodes,
+    state_ceiling,
+    triplet_accuracy,
+    value_probe,
+)
 
 __all__ = ["OnlineProbe"]
 
@@ -53,10 +73,13 @@ class OnlineProbe:
         seed: seeds the split and the frames (not the training seed: runs with different
             seeds are measured on the same episodes).
         unseen: an optional dataset (with values) of tasks the encoder is not trained on.
+        triplets: value-matched triplets drawn once among the held-out episodes for the
+            triplet accuracy (0: not measured).
+        v_thresh: their value window (the pretraining method's, where it has one).
     """
 
     def __init__(self, dataset: OfflineDataset, *, held_out: float = 0.1, frames_per_task: int = 1000,
-                 seed: int = 0, unseen: OfflineDataset | None = None):
+                 seed: int = 0, unseen: OfflineDataset | None = None, triplets: int = 2048, v_thresh: float = 0.1):
         if not 0.0 < float(held_out) < 1.0:
             raise ValueError(f"probe.held_out is the share of episodes held out, in (0, 1); got {held_out!r}.")
         if int(frames_per_task) != frames_per_task or frames_per_task < 10:
@@ -80,10 +103,30 @@ class OnlineProbe:
             everything = torch.ones(len(unseen), dtype=torch.bool)
             self.unseen_rows = _valued_frames(unseen.data, everything, int(frames_per_task), generator)
         self.held_out_episodes = int(torch.unique(data["episode"][held]).numel())
+        self.v_thresh, self.triplets, self.triplet_problem = float(v_thresh), None, None
+        if int(triplets) != triplets or triplets < 0:
+            raise ValueError(f"probe.triplets is how many held-out triplets to score (0: none), got {triplets!r}.")
+        if triplets:
+            try:
+                self.triplets = held_out_triplets(dataset, held.nonzero().squeeze(1), int(triplets), v_thresh=self.v_thresh, seed=self.seed)
+            except ValueError as err:  # e.g. too few held-out values for the window: said in the summary
+                self.triplet_problem = str(err)
+        # the state ceiling: fit once on the training episodes' valued frames, scored where probe_r2 is
+        _, scored = probe_split(data["task"][self.rows], data["episode"][self.rows], torch.unique(data["task"][self.rows]).tolist(), seed=self.seed)
+        self._ceiling_rows = (self.train_rows[data["mc_value"][self.train_rows] > 0], self.rows[scored])
+        self.ceiling: dict[str, Any] | None = None
 
     def config(self) -> dict[str, Any]:
         return {"held_out_episodes": self.held_out_episodes, "frames": int(self.rows.numel()),
-                "unseen_frames": 0 if self.unseen_rows is None else int(self.unseen_rows.numel()), "seed": self.seed}
+                "unseen_frames": 0 if self.unseen_rows is None else int(self.unseen_rows.numel()), "seed": self.seed,
+                "triplets": 0 if self.triplets is None else len(self.triplets), "v_thresh": self.v_thresh,
+                "triplet_problem": self.triplet_problem, "state_ceiling": self.state_ceiling()}
+
+    def state_ceiling(self) -> dict[str, Any]:
+        """The state ceiling on the probe's scored frames (computed at the first call)."""
+        if self.ceiling is None:
+            self.ceiling = state_ceiling(self.dataset.data, *self._ceiling_rows, seed=self.seed)
+        return self.ceiling
 
     def __call__(self, encoder: nn.Module) -> dict[str, float]:
         data = self.dataset.data
@@ -91,6 +134,10 @@ class OnlineProbe:
         value, task, episode = data["mc_value"][self.rows].float(), data["task"][self.rows], data["episode"][self.rows]
         sources = torch.unique(task).tolist()
         out = {"probe_nn_ratio": cross_task_alignment(z, value, task, seed=self.seed)["mean_ratio"]}
+        if self.triplets is not None:
+            rows, where = torch.unique(self.triplets, return_inverse=True)
+            accuracy = triplet_accuracy(embed_rows(encoder, data, rows), where)
+            out["probe_triplet_acc"], out["probe_triplet_acc_cos"] = accuracy["euclidean"], accuracy["cosine"]
         if self.unseen_rows is not None:
             u = self.unseen.data
             zu = embed_rows(encoder, u, self.unseen_rows)
@@ -102,6 +149,9 @@ class OnlineProbe:
             z, value, task, episode = torch.cat([z, zu]), torch.cat([value, vu]), torch.cat([task, tu]), torch.cat([episode, eu])
         probe = value_probe(z, value, task, episode, sources, seed=self.seed)
         out["probe_r2"] = probe["r2_fit_tasks"]
+        ceiling = self.state_ceiling()
+        if ceiling.get("available"):
+            out["probe_state_ceiling"], out["probe_r2_of_ceiling"] = ceiling["r2"], ceiling_fraction(probe["r2_fit_tasks"], ceiling)
         if self.unseen_rows is not None:
             out["probe_r2_unseen"] = probe["r2_unseen_tasks"]
         return {k: float(v) if v is not None else math.nan for k, v in out.items()}

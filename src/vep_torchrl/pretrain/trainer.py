@@ -41,6 +41,7 @@ from ..runs import (
 )
 from ..samplers.frame_stack import FrameStackSampler, StackFrames
 from ..samplers.subset import SubsetSampler
+from ..transforms.augment import make_augmentation
 from .collapse import CollapseMonitor, CollapseWarning
 from .config import PROBE_DEFAULTS, PretrainConfig
 from .methods import get_method
@@ -104,9 +105,11 @@ class Pretrainer:
         if probe["every"]:
             unseen = OfflineDataset.load(probe["unseen"]) if probe["unseen"] else None
             self.probe = OnlineProbe(self.dataset, held_out=probe["held_out"], frames_per_task=probe["frames_per_task"],
-                                     seed=probe["seed"], unseen=unseen)
+                                     seed=probe["seed"], unseen=unseen, triplets=probe["triplets"], v_thresh=config.triplet_v_thresh)
             drawing = SubsetSampler(drawing, self.probe.train_rows)  # held-out episodes are never drawn
         self.monitor = CollapseMonitor(config.collapse_spread, config.collapse_patience)
+        # a generator of its own: the sampler draws the same batches with augmentation on or off
+        self.augment = make_augmentation(config.augment, seed=config.seed * 1_000_003 + self.rank + 7919)
         if config.frame_stack > 1:
             drawing, transform = FrameStackSampler(drawing, config.frame_stack), StackFrames(config.frame_stack)
         self.buffer = self.dataset.as_replay_buffer(
@@ -156,6 +159,7 @@ class Pretrainer:
             "collapse": self.monitor.state_dict(),
             "probe_curve": list(self.probe_curve),
             "metrics": dict(self.metrics),
+            "augment": None if self.augment is None else self.augment.state_dict(),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -168,6 +172,8 @@ class Pretrainer:
         self.monitor.load_state_dict(state.get("collapse", {}))  # checkpoints from before the monitor lack both
         self.probe_curve = list(state.get("probe_curve", []))
         self.metrics = dict(state.get("metrics", {}))
+        if self.augment is not None and state.get("augment") is not None:
+            self.augment.load_state_dict(state["augment"])
 
     def checkpoints(self) -> list[Path]:
         """Complete checkpoints of this run, oldest first."""
@@ -186,7 +192,8 @@ class Pretrainer:
             saved["probe"] = {**PROBE_DEFAULTS, **saved["probe"]}
         saved.setdefault("probe", dict(PROBE_DEFAULTS))
         now = {**self.config.to_dict(), "probe": self.config.probe_settings}
-        for key in ("method", "seed", "batch_size", "encoder", "sampler", "loss", "optimizer", "probe",
+        saved.setdefault("augment", {"kind": "none"})  # checkpoints from before augmentation had none
+        for key in ("method", "seed", "batch_size", "encoder", "sampler", "loss", "optimizer", "probe", "augment",
                     "on_collapse", "collapse_spread", "collapse_patience"):
             if key in saved and saved[key] != json.loads(json.dumps(now[key])):
                 raise ValueError(f"--resume: {key} was {saved[key]!r} in {latest}, now {now[key]!r}.")
@@ -300,6 +307,8 @@ class Pretrainer:
         stopped = "collapse" if cfg.on_collapse == "stop" and self.monitor.collapsed else None
         while self.step < cfg.steps and not stopped:
             batch = self.buffer.sample()
+            if self.augment is not None:
+                batch = self.augment(batch)
             if self.monitor.reference is None:  # the spread before any update
                 self.monitor.set_reference(self._embed(batch))
             metrics = self.train_step(batch)
