@@ -15,11 +15,11 @@ def _restore_torch_state():
 
 @pytest.fixture
 def crash_on_game(monkeypatch):
-    """``crash_on_game("Phoenix")`` makes creating that Atari game's env raise
+    """``crash_on_game("Phoenix")`` makes creating that Atari game's player raise
     ``OSError("killed")`` (a collection dying there); ``crash_on_game(None)`` undoes it."""
-    from vep_torchrl.envs import atari
+    from vep_torchrl.envs import atari_ale
 
-    original = atari.AtariShooterEnv.__init__
+    original = atari_ale.AtariShooterPlayer.__init__
 
     def crash(game_to_crash):
         def init(self, game, *args, **kwargs):
@@ -27,6 +27,6 @@ def crash_on_game(monkeypatch):
                 raise OSError("killed")
             original(self, game, *args, **kwargs)
 
-        monkeypatch.setattr(atari.AtariShooterEnv, "__init__", init if game_to_crash else original)
+        monkeypatch.setattr(atari_ale.AtariShooterPlayer, "__init__", init if game_to_crash else original)
 
     return crash

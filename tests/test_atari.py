@@ -1,12 +1,14 @@
-"""The Atari shooter suite over ale-py's vector env: action maps, specs, rewards, seeding."""
+"""The Atari shooter suite over ale-py's vector env: action maps, specs, rewards, seeding; and the
+single-game player of collection, whose frames are the vector env's, with RAM and snapshots."""
 
 import ale_py
+import numpy as np
 import pytest
 import torch
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-from vep_torchrl.envs import SHOOTER_ACTIONS, SHOOTER_GAMES, AtariShooterEnv, shooter_game
+from vep_torchrl.envs import SHOOTER_ACTIONS, SHOOTER_GAMES, AtariShooterEnv, AtariShooterPlayer, shooter_game
 from vep_torchrl.models import ConvEncoder
 from vep_torchrl.transforms import encoder_transforms
 
@@ -93,3 +95,86 @@ def test_64_bit_seeds_from_torchrl_are_folded_into_ale_seeds():
     other = AtariShooterEnv("Phoenix", 2)
     other.set_seed(2**40 + 5)
     assert torch.equal(other.reset()["pixels"], td["pixels"])  # still deterministic
+
+
+# -- AtariShooterPlayer: one game on ale_py.ALEInterface, with RAM and snapshots ----------------
+
+
+def _random_actions(steps: int, seed: int = 0) -> list[int]:
+    return np.random.default_rng(seed).integers(0, 6, steps).tolist()
+
+
+@pytest.mark.parametrize(("name", "steps", "max_frames"), [
+    ("SpaceInvaders", 800, 108_000),  # a game over (random play loses in ~600 steps)
+    ("Phoenix", 450, 402),  # truncated in the middle of a step: 402 is not a multiple of the frame skip
+    ("Assault", 300, 1000),  # shoots with UP (the action map); truncated at the end of a step
+])
+def test_the_player_makes_the_vector_envs_frames_bit_for_bit(name, steps, max_frames):
+    env = AtariShooterEnv(name, 1, noop_max=0, max_episode_frames=max_frames)
+    env.set_seed(7)
+    player = AtariShooterPlayer(name, 7, noop_max=0, max_episode_frames=max_frames)
+    td = env.reset()
+    assert np.array_equal(player.reset(), td["pixels"][0, 0].numpy())
+    ends = 0
+    for action in _random_actions(steps):
+        td["action"] = torch.tensor([action])
+        td, following = env.step_and_maybe_reset(td)
+        frame, reward, terminated, truncated = player.step(action)
+        assert np.array_equal(frame, td["next", "pixels"][0, 0].numpy())
+        assert (reward, terminated, truncated) == (td["next", "raw_reward"].item(), td["next", "terminated"].item(),
+                                                   td["next", "truncated"].item())
+        if terminated or truncated:  # the end frame pools what the buffers hold; then a reset, with the next seed
+            ends += 1
+            assert np.array_equal(player.reset(), following["pixels"][0, 0].numpy())
+        td = following
+    assert ends >= 1
+
+
+def test_area_resize_averages_each_output_pixels_area_and_rounds_like_opencv():
+    from vep_torchrl.envs.atari_ale import AreaResize
+
+    def overlaps(src, dst):  # weights from first principles: the overlap of output cell d with source pixel k
+        edges = np.arange(dst + 1) * src / dst
+        k = np.arange(src)
+        return np.clip(np.minimum(edges[1:, None], k + 1) - np.maximum(edges[:-1, None], k), 0, None) * dst / src
+
+    resize = AreaResize((210, 160), (84, 84))
+    image = np.random.default_rng(0).integers(0, 256, (210, 160), dtype=np.uint8)
+    exact = overlaps(210, 84) @ image.astype(np.float64) @ overlaps(160, 84).T
+    diff = np.abs(resize(image).astype(np.float64) - exact)
+    assert diff.max() <= 0.5 + 1e-4  # rounded to nearest: off by at most a float32 rounding at a .5
+    assert np.array_equal(resize(np.full((210, 160), 77, dtype=np.uint8)), np.full((84, 84), 77, dtype=np.uint8))
+    with pytest.raises(ValueError, match=r"expects a uint8 image of shape \(210, 160\)"):
+        resize(np.zeros((84, 84), dtype=np.uint8))
+    with pytest.raises(ValueError, match="only shrinks"):
+        AreaResize((84, 84), (210, 160))
+
+
+def test_snapshots_restore_the_game_its_random_generator_and_ram_exactly():
+    # sticky actions draw from the emulator's generator: a restore must bring it back too
+    looked_ahead = AtariShooterPlayer("DemonAttack", 3, sticky_actions=0.25)
+    untouched = AtariShooterPlayer("DemonAttack", 3, sticky_actions=0.25)
+    assert np.array_equal(looked_ahead.reset(), untouched.reset())
+    actions = _random_actions(120, seed=1)
+    rams = []
+    for t, action in enumerate(actions):
+        if t % 10 == 0:  # wander off for a while, then come back
+            snapshot = looked_ahead.clone()
+            for other in _random_actions(15, seed=t):
+                looked_ahead.advance(other)
+            looked_ahead.step(5)
+            looked_ahead.restore(snapshot)
+        assert np.array_equal(looked_ahead.ram(), untouched.ram())
+        a, b = looked_ahead.step(action), untouched.step(action)
+        assert np.array_equal(a[0], b[0]) and a[1:] == b[1:]
+        rams.append(untouched.ram())
+    assert rams[0].dtype == np.uint8 and rams[0].shape == (128,)
+    assert len({r.tobytes() for r in rams}) > 100  # the RAM follows the game
+
+
+def test_a_players_seed_fixes_its_no_op_starts():
+    first = [AtariShooterPlayer("Phoenix", seed).reset() for seed in (1, 1, 2, 3, 4)]
+    assert np.array_equal(first[0], first[1])
+    assert any(not np.array_equal(first[0], f) for f in first[2:])  # 0-29 no-op frames: some start elsewhere
+    with pytest.raises(ValueError, match=r"sticky_actions is a probability in \[0, 1\), got 1.0"):
+        AtariShooterPlayer("Phoenix", 0, sticky_actions=1.0)

@@ -45,6 +45,20 @@ def test_each_policy_writes_a_valid_dataset_of_whole_episodes(tmp_path, policy):
     td = ds.data
     assert "action" not in td.keys() and td["pixels"].shape[1:] == (1, 84, 84)
     assert bool(td["next", "done"][-1]) and td["next", "reward"].max() > 1  # unclipped scores
+    assert td["state"].dtype == torch.uint8 and td["state"].shape == (len(ds), 128)  # the RAM beside each frame
+
+
+def test_the_same_seed_collects_the_same_frames_rewards_and_ram(tmp_path):
+    def collect(name, seed):
+        collect_atari(str(tmp_path / name), ["Phoenix"], 300, policy={"kind": "sticky"}, num_envs=2, seed=seed,
+                      sticky_actions=0.25)
+        return OfflineDataset.load(tmp_path / name).data
+
+    a, b, c = collect("a", 1), collect("b", 1), collect("c", 2)
+    for key in ("pixels", "state", ("next", "reward"), ("next", "terminated"), "episode"):
+        assert torch.equal(a[key], b[key]), key
+    assert not torch.equal(a["state"][:100], c["state"][:100])
+    assert (a["state"][1:] != a["state"][:-1]).any(-1).float().mean() > 0.9  # the RAM follows the game, frame by frame
 
 
 def test_an_interrupted_collection_keeps_its_chunks_and_resume_finishes_it(tmp_path, crash_on_game):
@@ -74,8 +88,15 @@ def test_vep_collect_prints_and_writes_the_summary(tmp_path, capsys):
     assert main(["collect", str(tmp_path / "d"), "--games", "DemonAttack", "--frames", "200", "--envs", "2"]) == 0
     out = capsys.readouterr().out
     assert "value histogram of DemonAttack" in out
+    assert "frames/s" in out
     summary = json.loads((tmp_path / "d" / "collect_summary.json").read_text())
     assert summary["policy"] == {"kind": "random"} and summary["values"]["gamma"] == 0.95
+    returns, ds = summary["returns"]["DemonAttack"], OfflineDataset.load(tmp_path / "d")
+    rewards = ds.data["next", "reward"].reshape(-1).double()
+    per_episode = torch.zeros(ds.num_episodes, dtype=torch.float64).index_add_(0, ds.data["episode"], rewards)
+    assert returns["episodes"] == ds.num_episodes and returns["mean"] == pytest.approx(float(per_episode.mean()))
+    assert (returns["min"], returns["max"]) == (float(per_episode.min()), float(per_episode.max()))
+    assert summary["timing"]["frames_per_second"] == pytest.approx(len(ds) / summary["timing"]["seconds"])
     assert main(["collect", str(tmp_path / "e"), "--games", "Pong"]) == 2
     assert "'Pong' is not in the Atari shooter suite" in capsys.readouterr().err
 

@@ -210,8 +210,9 @@ def _check_collect(ref: Path, out: Path, rc: int, err: str, kill: Kill) -> list[
     mine, theirs = ds.metadata.to_dict(), reference.metadata.to_dict()
     assert {k: v for k, v in mine.items() if k != "created"} == {k: v for k, v in theirs.items() if k != "created"}
     assert ds.value_config == reference.value_config
-    summary = json.loads((out / "collect_summary.json").read_text())
-    assert summary == json.loads((ref / "collect_summary.json").read_text())
+    summary, expected = (json.loads((d / "collect_summary.json").read_text()) for d in (out, ref))
+    summary.pop("timing"), expected.pop("timing")  # wall clock, of each run
+    assert summary == expected
     return []
 
 

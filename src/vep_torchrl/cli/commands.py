@@ -122,6 +122,8 @@ def cmd_import(args) -> int:
 
 
 def cmd_collect(args) -> int:
+    import time
+
     from ..config import _parse
     from ..data import OfflineDataset
     from ..suite import get_suite
@@ -141,8 +143,10 @@ def cmd_collect(args) -> int:
         if options[name] is not None and name not in takes:
             raise ValueError(f"{flag} is not a setting of the {suite.name} collector (it takes {takes}).")
     options = {k: v for k, v in options.items() if v is not None}
+    start = time.perf_counter()
     suite.collect(args.path, args.tasks or list(suite.default_tasks), args.frames, policy=policy, workers=args.workers,
                   chunk_frames=args.chunk_frames, seed=args.seed, resume=args.resume, **options)
+    seconds = time.perf_counter() - start
     ds = OfflineDataset.load(args.path)
     try:
         ds.add_values(gamma=args.gamma, reset_on_reward=True)  # the authors' values (docs/reference.md, The authors' code)
@@ -153,8 +157,19 @@ def cmd_collect(args) -> int:
     for task in summary["tasks"]:  # goals reached (navigation, ant mazes) or games over (Atari)
         print(f"{task['task']}: {task['terminated_episodes']}/{task['episodes']} episodes terminated "
               f"({task['terminated_episodes'] / max(task['episodes'], 1):.0%}), mean length {task['episode_length_mean']:.0f} steps")
+    # the policy's quality at a glance (the summary tables above print the same per task):
+    # raw episode returns, the sums of unclipped rewards
+    returns = {t["task"]: {"episodes": t["episodes"], "mean": t["episode_return_mean"],
+                           **{k: t["episode_return_quantiles"][k] for k in ("median", "min", "max")}}
+               for t in summary["tasks"] if t["episodes"]}
+    # a resumed run wrote only part of the frames it finds: its rate would be meaningless
+    speed = None if args.resume else len(ds) / seconds
+    print(f"policy {json.dumps(policy)}: collected in {seconds:.1f} s"
+          + (f", {speed:.0f} frames/s" if speed else " (resumed: no frames/s)"))
     out = Path(args.path) / "collect_summary.json"
-    out.write_text(json.dumps({"summary": summary, "values": ds.value_config, "policy": policy}, indent=2))
+    # "timing" is the one part of the file that differs between two runs of the same collection
+    out.write_text(json.dumps({"summary": summary, "values": ds.value_config, "policy": policy, "returns": returns,
+                               "timing": {"seconds": seconds, "frames_per_second": speed}}, indent=2))
     print(f"wrote {args.path}; summary in {out}")
     return 0
 
@@ -177,7 +192,7 @@ def cmd_evaluate(args) -> int:
     report = evaluate_encoders(encoders, ds, fit, args.out, frames_per_task=args.frames_per_task, seed=args.seed,
                                triplets=args.triplets, v_thresh=args.v_thresh)
     ceiling = report["state_ceiling"]
-    print(f"state ceiling (trees on the simulator state, same held-out frames): "
+    print("state ceiling (trees on the simulator state, same held-out frames): "
           + (f"R² {ceiling['r2']:.3f}" if ceiling["available"] else f"none: {ceiling['reason']}"))
     print(f"{'encoder':<16} {'value probe R² (fit / unseen)':>30} {'of ceiling':>10} {'triplet acc (cos)':>18} "
           f"{'NN value error ratio':>21} {'task acc (chance)':>18} {'smoothness':>11}")

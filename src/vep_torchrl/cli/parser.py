@@ -104,7 +104,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, default=20_000, help="frames per task (whole episodes)")
     p.add_argument("--policy",
                    help="behaviour policy as YAML. Atari: {kind: random} (default), {kind: sticky, repeat: 0.8}, "
-                        "{kind: epsilon_greedy, run: DIR}, {kind: mixture, components: [...], weights: [...]}. "
+                        "{kind: epsilon_greedy, run: DIR}, {kind: planner, horizon: 12, rollouts: 1, epsilon: 0.0}, {kind: mixture, components: [...], weights: [...]}. "
                         "nav: {kind: route} (default; options waypoints, length: [lo, hi], completion, min_return) "
                         "or {kind: random}. ant: {kind: trot} (default; options detour, noise) or {kind: random}")
     p.add_argument("--env-kwargs",

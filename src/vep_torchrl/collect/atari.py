@@ -1,6 +1,8 @@
-"""Collecting Atari shooters: ``num_envs`` copies of a game step together
-(``AtariShooterEnv``) under a behaviour policy (:mod:`.policies`); every finished episode is
-written whole (pixels, unclipped rewards, terminated / truncated; no actions)."""
+"""Collecting Atari shooters: ``num_envs`` copies of a game (each an
+:class:`~vep_torchrl.envs.atari_ale.AtariShooterPlayer`, whose frames are
+``AtariShooterEnv``'s) step together under a behaviour policy (:mod:`.policies`); every
+finished episode is written whole (pixels, unclipped rewards, terminated / truncated, the
+emulator's RAM as ``"state"``; no actions)."""
 
 from __future__ import annotations
 
@@ -12,7 +14,7 @@ import torch
 
 from ..data.schema import TaskInfo
 from ..data.writer import OfflineDatasetWriter
-from ..envs import AtariShooterEnv, shooter_game
+from ..envs import AtariShooterPlayer, shooter_game
 from .common import BY_SEGMENT, episodes_from_workers, fill_tasks
 from .policies import make_policy
 
@@ -27,35 +29,36 @@ def play_episodes(
     *,
     sticky_actions: float = 0.0,
     max_episode_frames: int = 108_000,
-) -> Iterator[tuple[torch.Tensor, torch.Tensor, bool]]:
+) -> Iterator[tuple[torch.Tensor, torch.Tensor, bool, dict[str, torch.Tensor]]]:
     """Finished episodes of ``game`` under ``policy``, forever: ``(pixels [T, 1, 84, 84],
-    unclipped rewards [T], terminated)``; ``seed`` seeds the envs and the policy."""
+    unclipped rewards [T], terminated, {"state": RAM [T, 128]})``, the RAM (uint8) the
+    emulator held at each frame; ``seed`` seeds the players and the policy, so the same seed
+    plays the same episodes."""
     rng = np.random.default_rng(seed)
-    env = AtariShooterEnv(game, num_envs, sticky_actions=sticky_actions, max_episode_frames=max_episode_frames)
-    env.set_seed(int(rng.integers(2**31)))
+    players = [AtariShooterPlayer(game, int(s), sticky_actions=sticky_actions, max_episode_frames=max_episode_frames)
+               for s in rng.integers(2**31, size=num_envs)]
     actor = make_policy(policy, num_envs, rng, game)
-    pixels: list[list[torch.Tensor]] = [[] for _ in range(num_envs)]
+    frames = [[p.reset()] for p in players]
+    states = [[p.ram()] for p in players]
     rewards: list[list[float]] = [[] for _ in range(num_envs)]
-    try:
-        td = env.reset()
-        actor.begin(np.ones(num_envs, dtype=bool))
-        while True:
-            td["action"] = torch.from_numpy(actor.act(td["pixels"]))
-            td, following = env.step_and_maybe_reset(td)
-            reward = td["next", "raw_reward"].reshape(num_envs).tolist()
-            for i in range(num_envs):
-                pixels[i].append(td["pixels"][i])
-                rewards[i].append(reward[i])
-            ended = td["next", "done"].reshape(num_envs).numpy()
-            terminated = td["next", "terminated"].reshape(num_envs).numpy()
-            for i in np.flatnonzero(ended):
-                yield torch.stack(pixels[i]), torch.tensor(rewards[i]), bool(terminated[i])
-                pixels[i], rewards[i] = [], []
-            if ended.any():
-                actor.begin(ended)
-            td = following
-    finally:
-        env.close()
+    actor.begin(np.ones(num_envs, dtype=bool))
+    while True:
+        pixels = torch.from_numpy(np.stack([f[-1] for f in frames])).unsqueeze(1)
+        actions = actor.act(pixels, players)
+        ended = np.zeros(num_envs, dtype=bool)
+        for i, player in enumerate(players):
+            frame, reward, terminated, truncated = player.step(int(actions[i]))
+            rewards[i].append(reward)
+            if terminated or truncated:
+                yield (torch.from_numpy(np.stack(frames[i])).unsqueeze(1), torch.tensor(rewards[i], dtype=torch.float32),
+                       terminated, {"state": torch.from_numpy(np.stack(states[i]))})
+                frames[i], states[i], rewards[i] = [player.reset()], [player.ram()], []
+                ended[i] = True
+            else:
+                frames[i].append(frame)
+                states[i].append(player.ram())
+        if ended.any():
+            actor.begin(ended)
 
 
 def collect_atari(
@@ -86,7 +89,7 @@ def collect_atari(
     policy = policy or {"kind": "random"}
     names = [shooter_game(g).name for g in tasks]
     tasks = [
-        TaskInfo(name=n, env=f"AtariShooterEnv({n!r}, sticky_actions={sticky_actions})", behaviour_policy=repr(policy), seed=seed)
+        TaskInfo(name=n, env=f"AtariShooterPlayer({n!r}, sticky_actions={sticky_actions})", behaviour_policy=repr(policy), seed=seed)
         for n in names
     ]
     for name in names:  # a bad spec (or a missing agent) fails before anything is written
@@ -97,7 +100,7 @@ def collect_atari(
                         "num_envs": num_envs, "workers": workers, "seed": seed, "chunk_frames": chunk_frames},
     )
 
-    def episodes(task: int, segment: int) -> Iterator[tuple[torch.Tensor, torch.Tensor, bool]]:
+    def episodes(task: int, segment: int) -> Iterator[tuple[torch.Tensor, torch.Tensor, bool, dict[str, torch.Tensor]]]:
         kwargs = {"game": names[task], "num_envs": num_envs, "policy": policy, "seed": [seed, task, segment],
                   "sticky_actions": sticky_actions, "max_episode_frames": max_episode_frames}
         if workers == 1:

@@ -12,8 +12,12 @@ Behaviour policies act on the six shared actions:
 - both take ``"checkpoint": FRAMES`` (a kept snapshot of the run, e.g. a weaker early one;
   default the newest), and ``{task}`` in ``DIR`` names the game being played, so that one
   spec plays every game with that game's own agent (``runs/agents/{task}``);
+- ``{"kind": "planner", "horizon": 12, "rollouts": 1, "epsilon": 0.0}``: looks ahead in the
+  game's emulator (:class:`_Planner`): game-agnostic play far above random (it needs no
+  trained agent), a uniform action with probability epsilon;
 - ``{"kind": "mixture", "components": [spec, ...], "weights": [w, ...]}``: each episode
-  is played by one component, drawn with those weights.
+  is played by one component, drawn with those weights (a planner, a weaker planner and
+  random play mixed give demonstrations of several qualities).
 
 A trained agent sees what it saw in training: each frame embedded by its encoder and the
 last ``num_frames`` embeddings concatenated, repeated at an episode's first frame (as
@@ -28,14 +32,18 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..envs import SHOOTER_ACTIONS, shooter_game
+from ..envs import SHOOTER_ACTIONS, AtariShooterPlayer, shooter_game
 
 __all__ = ["BehaviourPolicy", "make_policy"]
 
 
 class BehaviourPolicy:
     """Actions for ``num_envs`` envs from a seeded numpy generator; ``begin(mask)`` marks
-    the envs whose episodes start now, ``act(pixels)`` gets their current frames."""
+    the envs whose episodes start now, ``act(pixels, players, playing)`` gets their current
+    frames and their emulators.
+
+    The emulators come with each call rather than at construction so that a spec is checked
+    (``make_policy(spec, 1, rng)``) without any game running."""
 
     def __init__(self, num_envs: int, rng: np.random.Generator):
         self.num_envs, self.rng = num_envs, rng
@@ -43,12 +51,18 @@ class BehaviourPolicy:
     def begin(self, mask: np.ndarray) -> None:
         """Called with the envs starting an episode (all of them first)."""
 
-    def act(self, pixels: torch.Tensor) -> np.ndarray:
+    def act(self, pixels: torch.Tensor, players: Sequence[AtariShooterPlayer] | None = None,
+            playing: np.ndarray | None = None) -> np.ndarray:
+        """An action per env: ``pixels`` are the envs' frames ``[N, 1, 84, 84]``, ``players``
+        their emulators (in their real state; a policy may look ahead in them but must leave
+        them as it found them), ``playing`` marks the envs whose action will be used (None:
+        all; a mixture's component plays only its episodes), so that a costly policy can
+        skip the others."""
         raise NotImplementedError
 
 
 class _Random(BehaviourPolicy):
-    def act(self, pixels: torch.Tensor) -> np.ndarray:
+    def act(self, pixels, players=None, playing=None) -> np.ndarray:
         return self.rng.integers(0, len(SHOOTER_ACTIONS), self.num_envs)
 
 
@@ -63,7 +77,7 @@ class _Sticky(BehaviourPolicy):
     def begin(self, mask: np.ndarray) -> None:
         self.last[mask] = self.rng.integers(0, len(SHOOTER_ACTIONS), int(mask.sum()))
 
-    def act(self, pixels: torch.Tensor) -> np.ndarray:
+    def act(self, pixels, players=None, playing=None) -> np.ndarray:
         fresh = self.rng.integers(0, len(SHOOTER_ACTIONS), self.num_envs)
         keep = self.rng.random(self.num_envs) < self.repeat
         self.last = np.where(keep, self.last, fresh)
@@ -84,9 +98,69 @@ class _Mixture(BehaviourPolicy):
         for c in self.components:
             c.begin(mask)
 
-    def act(self, pixels: torch.Tensor) -> np.ndarray:
-        actions = np.stack([c.act(pixels) for c in self.components])
+    def act(self, pixels, players=None, playing=None) -> np.ndarray:
+        playing = np.ones(self.num_envs, dtype=bool) if playing is None else playing
+        actions = np.stack([c.act(pixels, players, playing & (self.which == k)) for k, c in enumerate(self.components)])
         return actions[self.which, np.arange(self.num_envs)]
+
+
+class _Planner(BehaviourPolicy):
+    """Look-ahead search in each game's own emulator: game-agnostic (it reads scores only),
+    no trained agent needed.
+
+    At every step, from a snapshot of the real state, each of the six actions is tried
+    ``rollouts`` times for ``horizon`` agent steps, summing the raw rewards until the
+    episode ends, and the action with the best mean return is taken, ties drawn uniformly
+    (so a stretch with no reward in reach is played as random play). The first rollout
+    repeats its action for the whole horizon; further ones follow it with uniform random
+    actions. Repeating is the better and cheaper guess of what an action leads to: in 300
+    step games (seeds paired), repeating scored 147 on SpaceInvaders and 112 on DemonAttack
+    where random continuations scored 88 and 100 (random play 76 and 60), and three random
+    continuations no more than the one repeat, at three times the cost (docs/datasets.md).
+
+    The player is restored to the snapshot before the real step (its sticky-action
+    generator included), so the dataset's frames and rewards are those of the real
+    trajectory, as if nobody had looked ahead. With probability ``epsilon`` a uniform
+    action is taken instead, without searching: weaker demonstrations, and faster.
+    """
+
+    def __init__(self, num_envs: int, rng: np.random.Generator, horizon: int, rollouts: int, epsilon: float):
+        super().__init__(num_envs, rng)
+        self.horizon, self.rollouts, self.epsilon = horizon, rollouts, epsilon
+
+    def act(self, pixels, players=None, playing=None) -> np.ndarray:
+        if players is None:
+            raise ValueError("a planner looks ahead in the games' emulators: pass the envs' players to act() "
+                             "(vep_torchrl.collect.play_episodes does).")
+        actions = self.rng.integers(0, len(SHOOTER_ACTIONS), self.num_envs)  # explored, or not this policy's envs
+        search = self.rng.random(self.num_envs) >= self.epsilon
+        if playing is not None:
+            search &= playing
+        for i in np.flatnonzero(search):
+            actions[i] = self._plan(players[i])
+        return actions
+
+    def _plan(self, player: AtariShooterPlayer) -> int:
+        real = player.clone()
+        returns = np.zeros(len(SHOOTER_ACTIONS))
+        for first in range(len(SHOOTER_ACTIONS)):
+            for rollout in range(self.rollouts):
+                player.restore(real)
+                returns[first] += self._rollout(player, first, repeat=rollout == 0)
+        player.restore(real)
+        best = np.flatnonzero(returns == returns.max())
+        return int(best[self.rng.integers(len(best))])
+
+    def _rollout(self, player: AtariShooterPlayer, first: int, repeat: bool) -> float:
+        total, action = 0.0, first
+        for _ in range(self.horizon):
+            reward, ended = player.advance(action)
+            total += reward
+            if ended:
+                break
+            if not repeat:
+                action = int(self.rng.integers(len(SHOOTER_ACTIONS)))
+        return total
 
 
 class _Agent(BehaviourPolicy):
@@ -121,7 +195,7 @@ class _Agent(BehaviourPolicy):
         self.fresh |= mask
 
     @torch.no_grad()
-    def act(self, pixels: torch.Tensor) -> np.ndarray:
+    def act(self, pixels, players=None, playing=None) -> np.ndarray:  # one batched forward for every env
         emb = self.encoder(pixels).unsqueeze(1)  # [N, 1, D]
         repeated = emb.expand(-1, self.num_frames, -1)
         shifted = repeated if self.stack is None else torch.cat([self.stack[:, 1:], emb], dim=1)
@@ -150,10 +224,20 @@ def make_policy(spec: dict[str, Any], num_envs: int, rng: np.random.Generator, g
         return _Agent(num_envs, rng, str(spec["run"]), float(spec.get("epsilon", 0.1)), None, spec.get("checkpoint"), game)
     if kind == "softmax" and "run" in spec and set(spec) <= {"run", "temperature", "checkpoint"}:
         return _Agent(num_envs, rng, str(spec["run"]), None, float(spec.get("temperature", 1.0)), spec.get("checkpoint"), game)
+    if kind == "planner" and set(spec) <= {"horizon", "rollouts", "epsilon"}:
+        horizon, rollouts, epsilon = spec.get("horizon", 12), spec.get("rollouts", 1), spec.get("epsilon", 0.0)
+        for name, value in (("horizon", horizon), ("rollouts", rollouts)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"a planner's {name} is a whole number of agent steps >= 1 (e.g. {name}: "
+                                 f"{12 if name == 'horizon' else 1}), got {value!r}.")
+        if isinstance(epsilon, bool) or not isinstance(epsilon, (int, float)) or not 0.0 <= epsilon <= 1.0:
+            raise ValueError(f"a planner's epsilon is a probability in [0, 1] (e.g. epsilon: 0.1), got {epsilon!r}.")
+        return _Planner(num_envs, rng, horizon, rollouts, float(epsilon))
     if kind == "mixture" and set(spec) == {"components", "weights"}:
         return _Mixture(num_envs, rng, [make_policy(c, num_envs, rng, game) for c in spec["components"]], spec["weights"])
     raise ValueError(
         f"bad behaviour policy {dict(kind=kind, **spec)!r}: use {{kind: random}}, {{kind: sticky, repeat: 0.8}}, "
-        "{kind: epsilon_greedy, run: DIR, epsilon: 0.1, checkpoint: FRAMES}, {kind: softmax, run: DIR, temperature: 1.0} "
-        "or {kind: mixture, components: [...], weights: [...]}; DIR may hold {task}, the game played."
+        "{kind: epsilon_greedy, run: DIR, epsilon: 0.1, checkpoint: FRAMES}, {kind: softmax, run: DIR, temperature: 1.0}, "
+        "{kind: planner, horizon: 12, rollouts: 1, epsilon: 0.0} or {kind: mixture, components: [...], weights: [...]}; "
+        "DIR may hold {task}, the game played."
     )

@@ -16,6 +16,7 @@ if TYPE_CHECKING:
     from .ant_goto import AntGoToEnv
     from .ant_maze import AntMazeEnv, AntMazeGymEnv
     from .atari import SHOOTER_ACTIONS, SHOOTER_GAMES, AtariShooterEnv, ShooterGame, shooter_game
+    from .atari_ale import AtariShooterPlayer, PlayerSnapshot
     from .street_nav import CITY_STYLES, StreetNavEnv, StreetNavGymEnv, make_city
     from .toy import ToyClimbEnv
 
@@ -25,7 +26,9 @@ _EXPORTS: dict[str, str] = {
     "AntMazeEnv": "ant_maze",
     "AntMazeGymEnv": "ant_maze",
     "AtariShooterEnv": "atari",
+    "AtariShooterPlayer": "atari_ale",
     "CITY_STYLES": "street_nav",
+    "PlayerSnapshot": "atari_ale",
     "SHOOTER_ACTIONS": "atari",
     "SHOOTER_GAMES": "atari",
     "ShooterGame": "atari",
@@ -38,7 +41,8 @@ _EXPORTS: dict[str, str] = {
 
 __all__ = [
     "CITY_STYLES", "SHOOTER_ACTIONS", "SHOOTER_GAMES", "AntGoToEnv", "AntMazeEnv", "AntMazeGymEnv", "AtariShooterEnv",
-    "ShooterGame", "StreetNavEnv", "StreetNavGymEnv", "ToyClimbEnv", "make_city", "register_envs", "shooter_game",
+    "AtariShooterPlayer", "PlayerSnapshot", "ShooterGame", "StreetNavEnv", "StreetNavGymEnv", "ToyClimbEnv", "make_city",
+    "register_envs", "shooter_game",
 ]
 
 

@@ -4,7 +4,9 @@ Nine shooters with the six shared actions (docs/training.md). PPO collects with 
 processes, which overlap env stepping with the encoder (benchmarks/bench_ppo.py: ~1.3x the
 in-process Collector on 2 cores); rewards are clipped for learning, returns reported
 unclipped. Demonstrations come from the behaviour policies of
-:mod:`vep_torchrl.collect.policies` (uniform or sticky random play, trained agents, mixtures).
+:mod:`vep_torchrl.collect.policies` (uniform or sticky random play, trained agents, a
+look-ahead planner, mixtures), played on ``AtariShooterPlayer`` (the same frames, plus the
+RAM stored as ``"state"`` and the snapshots a planner needs).
 """
 
 from __future__ import annotations
