@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
+import os
+import resource
+from pathlib import Path
 from typing import Any
 
 
@@ -20,6 +23,28 @@ def proc_status_mib(*keys: str) -> dict[str, float]:
     if missing:
         raise RuntimeError(f"no {sorted(missing)} in /proc/self/status")
     return out
+
+
+def evict_page_cache(*paths: str | os.PathLike) -> None:
+    """Drop the page-cache pages of the files under ``paths`` (``POSIX_FADV_DONTNEED``:
+    clean pages no process maps are dropped; no privileges needed, unlike drop_caches), so
+    that the next reads come from the disk: a first pass over a dataset measured cold."""
+    for root in paths:
+        root = Path(root)
+        for file in [root] if root.is_file() else (p for p in root.rglob("*") if p.is_file()):
+            fd = os.open(file, os.O_RDONLY)
+            try:
+                os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+            finally:
+                os.close(fd)
+
+
+def io_counters() -> dict[str, int]:
+    """Bytes this process caused to be read from the disk (``/proc/self/io`` read_bytes:
+    page-cache misses, by reads or by page faults on a map) and its major page faults."""
+    with open("/proc/self/io") as f:
+        fields = dict(line.split(": ") for line in f.read().splitlines())
+    return {"read_bytes": int(fields["read_bytes"]), "major_faults": resource.getrusage(resource.RUSAGE_SELF).ru_majflt}
 
 
 def in_fresh_process(target, *args) -> Any:

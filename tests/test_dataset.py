@@ -208,6 +208,39 @@ def test_replay_buffer_over_memmap_is_read_only_and_seeded(tmp_path):
         rb1.extend(ds.data[:2])
 
 
+def test_sampled_frames_are_read_from_the_files_and_equal_the_map(tmp_path):
+    import pickle
+
+    from vep_torchrl.data.dataset import DatasetStorage, read_rows
+
+    ds = make_toy_dataset(2, 5, seed=7, path=tmp_path / "toy")
+    pixels, n = ds.data["pixels"], len(ds)
+    gen = torch.Generator().manual_seed(0)
+    # any shape, repeats, runs of consecutive rows, negative rows, no rows
+    for index in (torch.randint(0, n, (8, 3), generator=gen), torch.tensor([4, 5, 6, 5, -1, 0]),
+                  torch.arange(n), torch.zeros(0, dtype=torch.long), np.array([[2, 3], [1, 0]])):
+        assert torch.equal(read_rows(pixels, index), pixels[torch.as_tensor(index)])
+    with pytest.raises(IndexError):
+        read_rows(pixels, torch.tensor([n]))
+    step = ds.data["step"]  # any dtype, and tensors that are not maps are indexed
+    assert torch.equal(read_rows(step, torch.tensor([3, 1])), step[torch.tensor([3, 1])])
+    assert torch.equal(read_rows(pixels.clone(), torch.tensor([3])), pixels[torch.tensor([3])])
+
+    storage = ds.as_storage()
+    assert isinstance(storage, DatasetStorage)
+    index = torch.randint(0, n, (16, 3), generator=gen)
+    want = ds.data[index]
+    for got in (storage.get(index), pickle.loads(pickle.dumps(storage)).get(index)):
+        assert set(got.keys(True, True)) == set(want.keys(True, True)) and got.batch_size == want.batch_size
+        assert all(torch.equal(got[k], want[k]) for k in want.keys(True, True))
+    # slices stay the memory-mapped views the samplers index from
+    assert isinstance(storage.get(slice(None))["pixels"], MemoryMappedTensor)
+    assert torch.equal(storage.get(3)["pixels"], pixels[3])
+    # a dataset in memory reads as before
+    memory = make_toy_dataset(2, 5, seed=7)
+    assert torch.equal(memory.as_storage().get(index)["pixels"], memory.data["pixels"][index])
+
+
 def test_validate_reports_each_problem_with_its_key(tmp_path):
     ds = make_toy_dataset(2, 4, seed=8)
     ds.add_values(0.95)
