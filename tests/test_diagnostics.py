@@ -149,7 +149,9 @@ def _stateful(path, *, state_shows_value: bool):
             reward = (torch.rand(60, generator=g) < 0.08).float()
             reward[-1] = 1.0
             v = monte_carlo_values(reward, torch.arange(60) == 59, gamma=0.9, reset_on_reward=True)
-            state = v[:, None] if state_shows_value else torch.rand(60, 1, generator=g)
+            # task b shows the value mirrored: the same state means another value there, so
+            # only trees of the task's own read both (as two games' RAM bytes mean different things)
+            state = (v if t == 0 else 1 - v)[:, None] if state_shows_value else torch.rand(60, 1, generator=g)
             episodes.append({"pixels": torch.zeros(60, 1, 36, 36, dtype=torch.uint8), "reward": reward, "task": t,
                              "extra": {"state": torch.cat([state, torch.rand(60, 2, generator=g)], 1)}})
     return OfflineDataset.from_episodes(episodes, tasks=["a", "b"], path=path).add_values(gamma=0.9, reset_on_reward=True)
@@ -169,8 +171,9 @@ def test_state_ceiling_reads_a_state_that_shows_the_value_and_not_noise(tmp_path
         assert torch.equal(features, torch.cat([data["state"][rows[:3]], data["state"][previous]], 1))
         ceiling = state_ceiling(data, rows[~held], rows[held], seed=0)
         assert ceiling["available"] and ceiling["frames_scored"] == int(held.sum()) and ceiling["state_width"] == 3
+        assert set(ceiling["r2_per_task"]) == {0, 1}
         if ds is good:
-            assert ceiling["r2"] > 0.95
+            assert ceiling["r2"] > 0.95 and min(ceiling["r2_per_task"].values()) > 0.95
         else:
             assert ceiling["r2"] < 0.3
     assert state_ceiling(good.data, rows[~held], rows[held], seed=0) == state_ceiling(good.data, rows[~held], rows[held], seed=0)

@@ -35,6 +35,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from .data.dataset import read_rows
 from .data.schema import STATE
 from .samplers.frame_stack import episode_starts, stack_index
 
@@ -221,7 +222,10 @@ def state_features(data, rows: torch.Tensor) -> torch.Tensor:
 def state_ceiling(data, fit_rows: torch.Tensor, score_rows: torch.Tensor, *, max_fit: int = 100_000, seed: int = 0) -> dict[str, Any]:
     """R² on ``score_rows`` of gradient-boosted trees (scikit-learn's
     ``HistGradientBoostingRegressor``, seeded) fit to ``mc_value`` from
-    :func:`state_features` of ``fit_rows`` (at most ``max_fit`` of them, drawn seeded).
+    :func:`state_features` of ``fit_rows``: one model per task, fit on that task's
+    ``fit_rows`` (at most ``max_fit`` of them, drawn seeded), since a state's layout is the
+    task's own (two games' RAM bytes mean different things). ``r2`` pools every scored frame
+    (each predicted by its task's model); ``r2_per_task`` gives each task's.
 
     Read a frame probe's R² on the same ``score_rows`` against this, not against 1: the
     share of the value (paper Eq. 3) that the simulator state makes readable. A dataset
@@ -231,18 +235,27 @@ def state_ceiling(data, fit_rows: torch.Tensor, score_rows: torch.Tensor, *, max
     from sklearn.ensemble import HistGradientBoostingRegressor
 
     fit_rows, score_rows = torch.as_tensor(fit_rows).reshape(-1), torch.as_tensor(score_rows).reshape(-1)
-    if len(fit_rows) < 20 or len(score_rows) < 2:
-        return {"available": False, "reason": f"too few frames for the trees ({len(fit_rows)} to fit, {len(score_rows)} to score)."}
-    if len(fit_rows) > max_fit:
-        pick = torch.randperm(len(fit_rows), generator=torch.Generator().manual_seed(seed))[:max_fit]
-        fit_rows = torch.sort(fit_rows[pick]).values
-    value = data["mc_value"]
-    trees = HistGradientBoostingRegressor(max_iter=300, random_state=seed)
-    trees.fit(state_features(data, fit_rows).numpy(), value[fit_rows].double().numpy())
-    pred = torch.from_numpy(trees.predict(state_features(data, score_rows).numpy()))
-    return {"available": True, "r2": _r2(pred, value[score_rows].double()), "frames_fit": len(fit_rows),
+    task, value = data["task"], data["mc_value"]
+    fit_task, score_task = task[fit_rows], task[score_rows]
+    pred = torch.full((len(score_rows),), math.nan, dtype=torch.float64)
+    per_task, fitted = {}, 0
+    for t in torch.unique(score_task).tolist():
+        rows = fit_rows[fit_task == t]
+        if len(rows) < 20:
+            return {"available": False, "reason": f"too few frames of task {t} for the trees ({len(rows)} to fit)."}
+        if len(rows) > max_fit:
+            rows = torch.sort(rows[torch.randperm(len(rows), generator=torch.Generator().manual_seed(seed))[:max_fit]]).values
+        trees = HistGradientBoostingRegressor(max_iter=300, random_state=seed)
+        trees.fit(state_features(data, rows).numpy(), value[rows].double().numpy())
+        here = score_task == t
+        pred[here] = torch.from_numpy(trees.predict(state_features(data, score_rows[here]).numpy()))
+        per_task[int(t)] = _r2(pred[here], value[score_rows[here]].double())
+        fitted += len(rows)
+    if len(score_rows) < 2:
+        return {"available": False, "reason": f"too few frames to score the trees on ({len(score_rows)})."}
+    return {"available": True, "r2": _r2(pred, value[score_rows].double()), "r2_per_task": per_task, "frames_fit": fitted,
             "frames_scored": len(score_rows), "state_width": int(data[STATE][:1].reshape(1, -1).shape[1]),
-            "model": "HistGradientBoostingRegressor(max_iter=300) on state and previous state"}
+            "model": "HistGradientBoostingRegressor(max_iter=300) per task, on the state and the previous frame's"}
 
 
 def ceiling_fraction(r2: float | None, ceiling: dict[str, Any] | None) -> float:
@@ -306,7 +319,8 @@ def embed_rows(encoder: nn.Module, data, index: torch.Tensor, *, batch: int = 25
     try:
         for i in range(0, len(index), batch):
             part = index[i : i + batch]
-            pixels = data["pixels"][stack_index(part, starts, k)].flatten(1, 2) if k > 1 else data["pixels"][part]
+            # read from the file, not through the map: no read-ahead window per frame (data/dataset.py)
+            pixels = read_rows(data["pixels"], stack_index(part, starts, k)).flatten(1, 2) if k > 1 else read_rows(data["pixels"], part)
             z.append(encoder(pixels).float())
     finally:
         encoder.train(was_training)
