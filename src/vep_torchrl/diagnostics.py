@@ -29,6 +29,7 @@ losses train. ``embed_frames`` draws the frames (seeded) and embeds them.
 
 from __future__ import annotations
 
+import itertools
 import math
 from typing import Any
 
@@ -219,12 +220,13 @@ def state_features(data, rows: torch.Tensor) -> torch.Tensor:
     return torch.cat([state[rows].reshape(len(rows), -1), state[previous].reshape(len(rows), -1)], 1).float()
 
 
-def state_ceiling(data, fit_rows: torch.Tensor, score_rows: torch.Tensor, *, max_fit: int = 100_000, seed: int = 0) -> dict[str, Any]:
+def state_ceiling(data, fit_rows: torch.Tensor, score_rows: torch.Tensor, *, max_fit: int = 50_000, seed: int = 0) -> dict[str, Any]:
     """R² on ``score_rows`` of gradient-boosted trees (scikit-learn's
     ``HistGradientBoostingRegressor``, seeded) fit to ``mc_value`` from
     :func:`state_features` of ``fit_rows``: one model per task, fit on that task's
     ``fit_rows`` (at most ``max_fit`` of them, drawn seeded), since a state's layout is the
-    task's own (two games' RAM bytes mean different things). ``r2`` pools every scored frame
+    task's own (two games' RAM bytes mean different things), and stopped early on whole
+    held-out episodes (:func:`_fit_trees`). ``r2`` pools every scored frame
     (each predicted by its task's model); ``r2_per_task`` gives each task's.
 
     Read a frame probe's R² on the same ``score_rows`` against this, not against 1: the
@@ -232,8 +234,6 @@ def state_ceiling(data, fit_rows: torch.Tensor, score_rows: torch.Tensor, *, max
     without ``state`` gives ``{"available": False, "reason": ...}``."""
     if STATE not in data.keys():
         return {"available": False, "reason": "the dataset records no simulator state (key 'state'); collect it again to get the ceiling."}
-    from sklearn.ensemble import HistGradientBoostingRegressor
-
     fit_rows, score_rows = torch.as_tensor(fit_rows).reshape(-1), torch.as_tensor(score_rows).reshape(-1)
     task, value = data["task"], data["mc_value"]
     fit_task, score_task = task[fit_rows], task[score_rows]
@@ -245,17 +245,44 @@ def state_ceiling(data, fit_rows: torch.Tensor, score_rows: torch.Tensor, *, max
             return {"available": False, "reason": f"too few frames of task {t} for the trees ({len(rows)} to fit)."}
         if len(rows) > max_fit:
             rows = torch.sort(rows[torch.randperm(len(rows), generator=torch.Generator().manual_seed(seed))[:max_fit]]).values
-        trees = HistGradientBoostingRegressor(max_iter=300, random_state=seed)
-        trees.fit(state_features(data, rows).numpy(), value[rows].double().numpy())
         here = score_task == t
-        pred[here] = torch.from_numpy(trees.predict(state_features(data, score_rows[here]).numpy()))
+        pred[here] = torch.from_numpy(_fit_trees(data, rows, score_rows[here], seed))
         per_task[int(t)] = _r2(pred[here], value[score_rows[here]].double())
         fitted += len(rows)
     if len(score_rows) < 2:
         return {"available": False, "reason": f"too few frames to score the trees on ({len(score_rows)})."}
     return {"available": True, "r2": _r2(pred, value[score_rows].double()), "r2_per_task": per_task, "frames_fit": fitted,
             "frames_scored": len(score_rows), "state_width": int(data[STATE][:1].reshape(1, -1).shape[1]),
-            "model": "HistGradientBoostingRegressor(max_iter=300) per task, on the state and the previous frame's"}
+            "model": "HistGradientBoostingRegressor per task on the state and the previous frame's, "
+                     "stopped early (<= 300 iterations) on 15% of the fit episodes"}
+
+
+def _fit_trees(data, rows: torch.Tensor, score_rows: torch.Tensor, seed: int):
+    """Trees fit on ``rows``, stopped early on whole held-out episodes of them, and their
+    predictions for ``score_rows``.
+
+    scikit-learn's own early stopping validates on random rows, which share episodes (and
+    so almost their values) with the rows fit: it never sees the trees memorise episodes.
+    Here 15% of the fit episodes are held out instead, the trees grow up to 300 iterations
+    on the rest, and the iteration count that scores best on those episodes is kept (none
+    at all, the mean, when no iteration beats it), so that the ceiling is not lowered by
+    overfitting."""
+    from sklearn.ensemble import HistGradientBoostingRegressor
+
+    episode, value = data["episode"][rows], data["mc_value"][rows].double()
+    valid = split_episodes(episode, torch.zeros_like(episode), torch.Generator().manual_seed(seed), 0.15)
+    x, x_score = state_features(data, rows).numpy(), state_features(data, score_rows).numpy()
+    trees = HistGradientBoostingRegressor(max_iter=300, early_stopping=False, random_state=seed)
+    trees.fit(x[~valid.numpy()], value[~valid].numpy())
+    target = value[valid]
+    best, best_r2 = None, _r2(torch.full_like(target, float(value[~valid].mean())), target)
+    for k, guess in enumerate(trees.staged_predict(x[valid.numpy()])):
+        r2 = _r2(torch.from_numpy(guess), target)
+        if r2 > best_r2:
+            best, best_r2 = k, r2
+    if best is None:
+        return torch.full((len(score_rows),), float(value[~valid].mean()), dtype=torch.float64).numpy()
+    return next(itertools.islice(trees.staged_predict(x_score), best, None))
 
 
 def ceiling_fraction(r2: float | None, ceiling: dict[str, Any] | None) -> float:
