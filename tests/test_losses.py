@@ -15,9 +15,9 @@ from vep_torchrl.models import ConvEncoder
 class Lookup(nn.Module):
     """An "encoder" returning fixed embeddings: frame k (a 1x1x1 uint8 image holding k) -> table[k]."""
 
-    def __init__(self, table):
+    def __init__(self, table, dtype=torch.float32):
         super().__init__()
-        self.table = nn.Parameter(torch.as_tensor(table, dtype=torch.float32))
+        self.table = nn.Parameter(torch.as_tensor(table, dtype=dtype))
         self.embed_dim = self.table.shape[1]
 
     def forward(self, pixels):
@@ -154,6 +154,8 @@ def test_losses_check_the_tuple_size():
 
 @pytest.mark.parametrize("make_loss,shape", [
     (lambda e: TripletLoss(e), (4, 3)),
+    (lambda e: TripletLoss(e, mining="batch_all", v_thresh=0.3, normalize=True, margin=0.2), (4, 3)),
+    (lambda e: TripletLoss(e, mining="hardest", v_thresh=0.3), (2, 2, 3)),
     (lambda e: InfoNCELoss(e), (4, 3)),
     (lambda e: ContrastiveLoss(e), (4, 2, 3)),
     (lambda e: VIPLoss(e), (4, 4)),

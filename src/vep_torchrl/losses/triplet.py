@@ -2,15 +2,22 @@
 
 from __future__ import annotations
 
+import numbers
+from dataclasses import dataclass
 from typing import Literal
 
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
 
+from ..data.schema import PIXELS, VALUE
 from .base import EmbeddingLoss
 
-__all__ = ["TripletLoss", "pair_distance"]
+__all__ = ["MINING", "TripletLoss", "pair_distance", "pairwise_distance"]
+
+#: the in-batch mining choices of :class:`TripletLoss` ("none": the sampler's triplets only)
+MINING = ("none", "batch_all", "semi_hard", "hardest")
 
 
 def pair_distance(a: torch.Tensor, b: torch.Tensor, distance: str) -> torch.Tensor:
@@ -24,28 +31,207 @@ def pair_distance(a: torch.Tensor, b: torch.Tensor, distance: str) -> torch.Tens
     raise ValueError(f"distance must be 'squared_euclidean', 'euclidean' or 'cosine', got {distance!r}.")
 
 
+def pairwise_distance(z: torch.Tensor, distance: str) -> torch.Tensor:
+    """``[N, N]`` distances between all rows of ``z [N, D]``, as :func:`pair_distance` defines them.
+
+    Never builds ``[N, N, D]``. Euclidean distances come from differences, not from the
+    Gram matrix, whose cancellation loses the small distances between near frames (squared
+    ones are within a rounding of :func:`pair_distance`'s); at a zero distance (a frame
+    with itself) the gradient is 0, as for ``norm``.
+    """
+    if distance == "cosine":
+        unit = F.normalize(z, dim=-1, eps=1e-8)
+        return 1.0 - unit @ unit.T
+    d = torch.cdist(z, z, compute_mode="donot_use_mm_for_euclid_dist")
+    if distance == "squared_euclidean":
+        return d.pow(2)
+    if distance == "euclidean":
+        return d
+    raise ValueError(f"distance must be 'squared_euclidean', 'euclidean' or 'cosine', got {distance!r}.")
+
+
+def _count_below(keys: torch.Tensor, member: torch.Tensor, queries: torch.Tensor, *, or_equal: bool) -> torch.Tensor:
+    """``out[a, k]``: how many ``j`` with ``member[a, j]`` have ``keys[a, j] < queries[a, k]``
+    (``<=`` with ``or_equal``), by binary search in each row's sorted keys: O(N^2 log N)."""
+    ordered = torch.where(member, keys, torch.inf).sort(dim=1).values  # non-members sort last, never below
+    return torch.searchsorted(ordered, queries.contiguous(), right=or_equal, out_int32=True)
+
+
+@dataclass
+class _Mined:
+    """What a mining rule selected: the hinge sum (with its graph) and detached figures."""
+
+    hinge_sum: torch.Tensor
+    mined: torch.Tensor  # triplets selected
+    active: torch.Tensor  # of those, with a hinge > 0
+    positive_sum: torch.Tensor  # sum of d(a, p) over the selected triplets
+    negative_sum: torch.Tensor
+
+
+def _batch_all(d: torch.Tensor, pos: torch.Tensor, neg: torch.Tensor, margin: float) -> _Mined:
+    """Every valid ``(a, p, n)``, without building them.
+
+    The hinge is linear in ``d`` where it is positive, so the sum of the active hinges is
+    ``sum_ap c_ap d_ap - sum_an c_an d_an + margin * K``: ``c_ap`` counts the negatives
+    that make ``(a, p, n)`` active, ``c_an`` the positives. Both counts compare the same
+    two floats, ``d_an < d_ap + margin``, so they add up to the same ``K``; the gradient is
+    that of the cube's hinges.
+    """
+    dd = d.detach()
+    upper = dd + margin
+    n_pos, n_neg = pos.sum(1, keepdim=True), neg.sum(1, keepdim=True)
+    per_positive = torch.where(pos, _count_below(dd, neg, upper, or_equal=False), 0)
+    per_negative = torch.where(neg, n_pos - _count_below(upper, pos, dd, or_equal=True), 0)
+    active = per_positive.sum()
+    hinge_sum = ((per_positive - per_negative).to(d.dtype) * d).sum() + margin * active.to(d.dtype)
+    # every positive pair meets every negative of its anchor
+    return _Mined(hinge_sum, (n_pos * n_neg).sum(), active,
+                  (dd * pos * n_neg).sum(), (dd * neg * n_pos).sum())
+
+
+def _semi_hard(d: torch.Tensor, pos: torch.Tensor, neg: torch.Tensor, margin: float) -> _Mined:
+    """FaceNet's semi-hard negatives, ``d_ap < d_an < d_ap + margin``, of every positive
+    pair; a pair with none takes its anchor's nearest negative.
+
+    Semi-hard triplets are active by definition, so their hinges sum as in
+    :func:`_batch_all`, with counts from two binary searches per side.
+    """
+    dd = d.detach()
+    upper = dd + margin
+    # where d_ap + margin rounds to d_ap the band is empty; leaving such pairs out of both
+    # sides keeps each side's count of a triplet exact, so both sides count the same ones
+    banded = pos & (upper > dd)
+    per_positive = torch.where(
+        banded, _count_below(dd, neg, upper, or_equal=False) - _count_below(dd, neg, dd, or_equal=True), 0
+    )
+    per_negative = torch.where(
+        neg, _count_below(dd, banded, dd, or_equal=False) - _count_below(upper, banded, dd, or_equal=True), 0
+    )
+    semi_hard = per_positive.sum()
+    hinge_sum = ((per_positive - per_negative).to(d.dtype) * d).sum() + margin * semi_hard.to(d.dtype)
+    alone = pos & (per_positive == 0) & neg.any(1, keepdim=True)
+    nearest = torch.where(neg, d, torch.inf).min(1, keepdim=True).values
+    fallback_ap, fallback_an = d[alone], nearest.expand_as(d)[alone]
+    fallback = (fallback_ap - fallback_an + margin).clamp_min(0.0)
+    return _Mined(
+        hinge_sum + fallback.sum(),
+        semi_hard + alone.sum(),
+        semi_hard + (fallback > 0).sum(),
+        (dd * per_positive).sum() + fallback_ap.detach().sum(),
+        (dd * per_negative).sum() + fallback_an.detach().sum(),
+    )
+
+
+def _hardest(d: torch.Tensor, pos: torch.Tensor, neg: torch.Tensor, margin: float) -> _Mined:
+    """Batch-hard (Hermans et al. 2017): per anchor, its farthest positive and nearest negative."""
+    anchors = pos.any(1) & neg.any(1)
+    farthest = torch.where(pos, d, -torch.inf).max(1).values[anchors]
+    nearest = torch.where(neg, d, torch.inf).min(1).values[anchors]
+    hinge = (farthest - nearest + margin).clamp_min(0.0)
+    return _Mined(hinge.sum(), anchors.sum(), (hinge > 0).sum(), farthest.detach().sum(), nearest.detach().sum())
+
+
+_MINERS = {"batch_all": _batch_all, "semi_hard": _semi_hard, "hardest": _hardest}
+
+
 class TripletLoss(EmbeddingLoss):
     """``mean(max(0, d(z_an, z_ps) - d(z_an, z_ng) + margin))`` over ``[B, 3]`` triplets (Eq. 1).
 
     Eq. 1 sums over the batch; the mean keeps the learning rate independent of the batch
     size. ``distance``: ``"squared_euclidean"`` (Eq. 1, default), ``"euclidean"`` or
     ``"cosine"`` (``1 - cos``, the "other metrics" the paper mentions). A ``[B, S, 3]``
-    batch counts as ``B * S`` triplets.
+    batch counts as ``B * S`` triplets. ``normalize=True`` L2-normalises the embeddings
+    first (FaceNet's choice, which bounds squared distances by 4, so a margin of 0.2 means
+    the same on every encoder).
 
-    Returns ``loss_triplet`` and the mean anchor-positive / anchor-negative distances and
-    the share of triplets that still violate the margin.
+    **In-batch mining by value** (``mining`` other than ``"none"``). Eq. 1 over the sampler's
+    ``B`` triplets gives ``B`` terms a step, and on Atari frames it barely learned its own
+    objective (held-out triplet accuracy 53%, chance 50%). Mining forms Eq. 1's terms among
+    *all* frames of the batch (about 130,000 for ``B = 32``), matched by their Monte Carlo
+    values (``"mc_value"``, which the samplers' batches carry) rather than by the sampler's
+    roles: ``(a, p)`` is a positive pair when ``|v_a - v_p| <= v_thresh`` (``a != p``), ``n``
+    a negative of ``a`` when ``|v_a - v_n| > v_thresh`` (Hermans et al. 2017, "In defense
+    of the triplet loss", with value distance in place of labels). The sampler's own triplet
+    need not be one: its anchor and positive lie within ``v_thresh`` of ``g``, so up to
+    ``2 * v_thresh`` of each other.
+
+    - ``"batch_all"``: every valid ``(a, p, n)``; the loss is the mean hinge over the
+      *active* ones (hinge > 0, Hermans et al.'s BA+), so the gradient does not fade as most
+      triplets become easy. ``mean_hinge`` is the mean over all valid ones.
+    - ``"semi_hard"``: for each positive pair, its negatives with
+      ``d(a, p) < d(a, n) < d(a, p) + margin`` (FaceNet), each a triplet, or, when it has
+      none, its anchor's nearest negative; the loss is the mean hinge over these triplets.
+    - ``"hardest"``: per anchor, its farthest positive and nearest negative (batch-hard);
+      the loss is the mean hinge over the anchors that have both.
+
+    Memory is O(N^2) for ``N`` frames, in the forward and the backward pass: the ``N x N``
+    distances are computed once, and the cube of ``(a, p, n)`` is never built. The active
+    hinges sum to a linear function of the distances whose weights (how many active triplets
+    each pair takes part in) come from binary searches in each anchor's sorted distances,
+    O(N^2 log N); the loss and its gradient equal those of the cube's hinges.
+
+    Returns ``loss_triplet``, the mean anchor-positive / anchor-negative distances and the
+    share of triplets that still violate the margin. With mining, these are over the mined
+    triplets, and the outputs add ``valid_triplets`` (valid ``(a, p, n)`` in the batch),
+    ``mined_triplets``, ``active_triplets`` (mined with hinge > 0) and ``mean_hinge`` (over
+    the mined triplets). A batch with no triplet to mine gives a zero loss that keeps its
+    graph (a zero gradient, so the optimiser step runs), ``mined_triplets`` 0 and NaN for
+    the means and the share.
+
+    Args:
+        margin: the hinge's margin (>= 0).
+        distance: see above.
+        mining: ``"none"`` (the sampler's triplets, default), ``"batch_all"``,
+            ``"semi_hard"`` or ``"hardest"``.
+        v_thresh: the largest value distance of a positive pair, in (0, 1); used by mining
+            only. 0.1 is the VEP sampler's window in the registered methods; set it with the
+            sampler's (``loss.v_thresh`` beside ``sampler.v_thresh``), they do not follow each other.
+        normalize: L2-normalise the embeddings before distances.
     """
 
-    def __init__(self, encoder, *, margin: float = 1.0, distance: Literal["squared_euclidean", "euclidean", "cosine"] = "squared_euclidean"):
+    @dataclass
+    class _AcceptedKeys:
+        pixels: NestedKey = PIXELS
+        value: NestedKey = VALUE
+
+    def __init__(
+        self,
+        encoder,
+        *,
+        margin: float = 1.0,
+        distance: Literal["squared_euclidean", "euclidean", "cosine"] = "squared_euclidean",
+        mining: Literal["none", "batch_all", "semi_hard", "hardest"] = "none",
+        v_thresh: float = 0.1,
+        normalize: bool = False,
+    ):
         super().__init__(encoder)
         if margin < 0:
             raise ValueError(f"margin must be >= 0, got {margin}.")
         pair_distance(torch.zeros(1, 1), torch.zeros(1, 1), distance)  # validates the name
+        if mining not in MINING:
+            raise ValueError(f"mining must be one of {MINING}, got {mining!r}.")
+        if mining != "none" and not (
+            isinstance(v_thresh, numbers.Real) and not isinstance(v_thresh, bool) and 0.0 < v_thresh < 1.0
+        ):
+            raise ValueError(
+                f"mining={mining!r} needs v_thresh in (0, 1): frames within v_thresh of each other in value "
+                f"are positives, frames farther apart negatives (values lie in (0, 1]). Set it, e.g. "
+                f"v_thresh=0.1 (loss.v_thresh=0.1 in a config); got {v_thresh!r}."
+            )
+        if not isinstance(normalize, bool):
+            raise ValueError(f"normalize must be true or false, got {normalize!r}.")
         self.margin = float(margin)
         self.distance = distance
+        self.mining = mining
+        self.v_thresh = v_thresh
+        self.normalize = normalize
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         z = self.embed(tensordict, 3)
+        if self.normalize:
+            z = F.normalize(z, dim=-1)
+        if self.mining != "none":
+            return self._mine(z, self._values(tensordict, z.shape[:-1].numel()))
         anchor, positive, negative = z.unbind(-2)
         d_pos = pair_distance(anchor, positive, self.distance)
         d_neg = pair_distance(anchor, negative, self.distance)
@@ -56,6 +242,41 @@ class TripletLoss(EmbeddingLoss):
                 "distance_positive": d_pos.mean().detach(),
                 "distance_negative": d_neg.mean().detach(),
                 "active_share": (hinge > 0).float().mean().detach(),
+            },
+            batch_size=[],
+        )
+
+    def _values(self, tensordict: TensorDictBase, frames: int) -> torch.Tensor:
+        key = self.tensor_keys.value
+        if key not in tensordict.keys(include_nested=True):
+            raise ValueError(
+                f"TripletLoss(mining={self.mining!r}) matches the batch's frames by their Monte Carlo values "
+                f"and the batch has no {key!r}: the dataset holds no values. Add them "
+                "(`vep values DATA --gamma 0.95 --reset-on-reward`, or OfflineDataset.add_values(gamma=0.95, "
+                "reset_on_reward=True)), or train with mining='none' (loss.mining=none)."
+            )
+        return tensordict.get(key).reshape(frames)
+
+    def _mine(self, z: torch.Tensor, values: torch.Tensor) -> TensorDict:
+        z = z.reshape(-1, z.shape[-1])
+        d = pairwise_distance(z, self.distance)
+        gap = (values[:, None] - values[None, :]).abs()
+        positive = (gap <= self.v_thresh) & ~torch.eye(len(values), dtype=torch.bool, device=gap.device)
+        negative = gap > self.v_thresh
+        found = _MINERS[self.mining](d, positive, negative, self.margin)
+        # an empty selection divides a zero sum (with its graph) by 1
+        terms = found.active if self.mining == "batch_all" else found.mined
+        mined = found.mined.to(d.dtype)
+        return TensorDict(
+            {
+                "loss_triplet": found.hinge_sum / terms.clamp_min(1),
+                "distance_positive": found.positive_sum / mined,
+                "distance_negative": found.negative_sum / mined,
+                "active_share": found.active / mined,
+                "mean_hinge": found.hinge_sum.detach() / mined,
+                "valid_triplets": (positive.sum(1) * negative.sum(1)).sum(),
+                "mined_triplets": found.mined,
+                "active_triplets": found.active,
             },
             batch_size=[],
         )

@@ -29,7 +29,7 @@ class PretrainConfig(YamlConfig):
 
     #: an OfflineDataset folder (with Monte Carlo values for the value-matched methods)
     dataset: str = ""
-    #: the pretraining method: vep, vep_eq1, vep_infonce, vep_l2, vep_temporal, tcn, vip, som, vr (vep pretrain --list)
+    #: the pretraining method: vep, vep_eq1, vep_infonce, vep_mined, vep_temporal, tcn, vip, som, vr (vep pretrain --list)
     method: str = "vep"
     #: the run folder: new or empty, or this run with --resume
     run_dir: str = "runs/pretrain"

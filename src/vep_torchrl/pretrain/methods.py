@@ -1,9 +1,10 @@
 """Pretraining methods: a sampler, a loss and their defaults, registered by name.
 
-``vep`` (paper Sec. IV), ``vep_temporal`` (the authors' code), ``tcn``, ``vip``, ``som`` and
-``vr`` (value regression). Add one with :func:`register_method`; every default can be
-overridden from a config (``sampler:`` and ``loss:`` sections) and is recorded in the
-checkpoint.
+``vep`` (paper Sec. IV), ``vep_mined`` (Eq. 1 over every value-matched triplet of the
+batch), ``vep_temporal`` (the authors' code), ``tcn``, ``vip``, ``som`` and ``vr`` (value
+regression). Add one with :func:`register_method`; every default can be overridden from a
+config (``sampler:`` and ``loss:`` sections, e.g. ``loss.mining=batch_all`` for any method
+built on :class:`~vep_torchrl.losses.TripletLoss`) and is recorded in the checkpoint.
 """
 
 from __future__ import annotations
@@ -80,6 +81,12 @@ for _method in (
            "value-matched triplets across tasks + triplet loss (paper Sec. IV, Eq. 1)"),
     Method("vep_eq1", ValueTripletSampler, TripletLoss, {"v_thresh": 0.1}, {"margin": 1.0}, True,
            "paper Eq. 1 as written: value-matched triplets + squared-Euclidean triplet loss, margin 1"),
+    # Eq. 1 over the sampler's 32 triplets barely learned its own objective on Atari frames
+    # (held-out triplet accuracy 53%); every valid triplet among the batch's frames, FaceNet's
+    # normalised embeddings and margin, overtook value regression on the same budget
+    Method("vep_mined", ValueTripletSampler, TripletLoss, {"v_thresh": 0.1},
+           {"mining": "batch_all", "normalize": True, "margin": 0.2, "v_thresh": 0.1}, True,
+           "value-matched triplets + Eq. 1 over every valid triplet of the batch's frames (mined by value)"),
     Method("vep_infonce", ValueTripletSampler, InfoNCELoss, {"v_thresh": 0.1}, {"temperature": 0.1}, True,
            "value-matched triplets across tasks + InfoNCE with in-batch negatives (paper Eq. 2)"),
     Method("vep_temporal", TemporalValueSampler, ContrastiveLoss, {"v_thresh": 0.1, "max_len": 1}, {}, True,

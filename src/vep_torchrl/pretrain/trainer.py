@@ -125,9 +125,12 @@ class Pretrainer:
         if not self.config.dataset:
             raise ValueError("no dataset given: set dataset=PATH (an OfflineDataset folder).")
         dataset = OfflineDataset.load(self.config.dataset)
-        if self.method.needs_values and not dataset.has_values:
+        # mining by value (loss.mining) reads values too, whatever the method's sampler
+        mining = self.config.loss.get("mining", "none") != "none"
+        if (self.method.needs_values or mining) and not dataset.has_values:
+            what = f"method {self.method.name!r}" + ("" if self.method.needs_values else f" with loss.mining={self.config.loss['mining']}")
             raise ValueError(
-                f"method {self.method.name!r} needs Monte Carlo values, and {self.config.dataset} has none: "
+                f"{what} needs Monte Carlo values, and {self.config.dataset} has none: "
                 f"run `vep values {self.config.dataset} --gamma 0.95 --reset-on-reward` "
                 "(or OfflineDataset.add_values(gamma=0.95, reset_on_reward=True))."
             )
