@@ -218,9 +218,10 @@ def main() -> None:
     p.add_argument("--behaviour", choices=["agents", "random"], default="agents", help="Atari: who plays the source games")
     p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    p.add_argument("--steps", type=int, default=2000)
+    p.add_argument("--steps", type=int, default=8000, help="pretraining steps (value regression still rises at 8-10k on 300k frames)")
     p.add_argument("--lr", type=float, default=1e-3)
-    p.add_argument("--frames", type=int, default=40_000, help="frames per source game")
+    p.add_argument("--frames", type=int, default=300_000,
+                   help="frames per source game (value becomes readable from 300k on; 40-60k overfit, docs/study_atari.md)")
     p.add_argument("--heldout-frames", type=int, default=6000, help="frames per game of the held-out data")
     p.add_argument("--frames-per-task", type=int, default=1000, help="frames per game the measures use")
     p.add_argument("--behaviour-frames", type=int, default=0, help="with agents: frames per game and policy to measure each behaviour's returns")
