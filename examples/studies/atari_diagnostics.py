@@ -14,7 +14,7 @@ and extended):
 3. vr: value regression with and without random-shift augmentation at both data sizes,
    the online probe every ``--probe-every`` steps (held-out probe R² and its fraction of
    the ceiling, on the same held-out frames);
-4. triplets: the held-out triplet accuracy of vep, tcn, vr and a random encoder on the
+4. triplets: the held-out triplet accuracy of vep, vep_mined, tcn, vr and a random encoder on the
    large dataset (the online probe's fixed held-out triplets).
 
 Writes ``OUT/results.json``, ``OUT/results.md`` and ``OUT/probe_curves.png``.
@@ -129,7 +129,7 @@ def table(results: dict) -> str:
     for name, c in results["ceiling"].items():
         per = c["r2_per_task"]
         lines.append(f"| {name} | {c['r2']:.3f} | {per['0']:.3f} | {per['1']:.3f} | {c['frames_fit']} | {c['frames_scored']} |")
-    lines += ["", "## Value regression: data size and augmentation (online probe, held-out episodes)", "",
+    lines += ["", "## Pretraining runs: data size, augmentation, objectives (online probe, held-out episodes)", "",
               "| run | best probe R² (step) | of ceiling | last probe R² | probe ceiling | minutes |", "|---|---|---|---|---|---|"]
     for name, r in results["pretrain"].items():
         best, last = r["best"], r["last"]
@@ -185,7 +185,7 @@ def main() -> None:
                 save()
     if "triplets" in args.stages:
         results["triplets"] = {"random": random_encoder(out / large)}
-        for method in ("vep", "tcn"):
+        for method in ("vep", "vep_mined", "tcn"):
             run = f"{method}_{large}_none"
             results["pretrain"][run] = pretrain(out / large, out / "runs" / run, method, args.steps, args.probe_every, {"kind": "none"})
             results["triplets"][method] = results["pretrain"][run]["last"]
