@@ -38,6 +38,7 @@ import torch
 from vep_torchrl.collect import collect_atari
 from vep_torchrl.data import OfflineDataset
 from vep_torchrl.data.schema import package_versions, write_json_atomic
+from vep_torchrl.data.validation import episode_returns
 from vep_torchrl.diagnostics import split_episodes, state_ceiling
 from vep_torchrl.models import build_encoder
 from vep_torchrl.pretrain import PretrainConfig, Pretrainer
@@ -59,15 +60,7 @@ def collect(path: Path, policy: dict, frames: int, workers: int, seed: int) -> d
         collect_atari(str(path), GAMES, frames, policy=policy, num_envs=2 * workers, workers=workers, seed=seed)
         seconds = time.perf_counter() - start
         ds = OfflineDataset.load(path).add_values(**VALUES)
-        data = ds.data
-        returns = {}
-        ends = data["next", "done"].reshape(-1).nonzero().squeeze(1)
-        episode_return = torch.zeros(int(data["episode"].max()) + 1).index_add_(
-            0, data["episode"], data["next", "reward"].reshape(-1).float())
-        for t, name in enumerate(ds.task_names):
-            r = episode_return[data["episode"][ends][data["task"][ends] == t]]
-            returns[name] = {"episodes": len(r), "mean": float(r.mean()), "median": float(r.median()),
-                             "min": float(r.min()), "max": float(r.max())}
+        returns = episode_returns(ds.summary())
         write_json_atomic(info, {"frames": len(ds), "seconds": seconds, "frames_per_s": len(ds) / seconds,
                                  "workers": workers, "policy": policy, "returns": returns})
     return json.loads(info.read_text())

@@ -126,6 +126,7 @@ def cmd_collect(args) -> int:
 
     from ..config import _parse
     from ..data import OfflineDataset
+    from ..data.validation import episode_returns
     from ..suite import get_suite
 
     suite = get_suite(args.benchmark)
@@ -157,11 +158,7 @@ def cmd_collect(args) -> int:
     for task in summary["tasks"]:  # goals reached (navigation, ant mazes) or games over (Atari)
         print(f"{task['task']}: {task['terminated_episodes']}/{task['episodes']} episodes terminated "
               f"({task['terminated_episodes'] / max(task['episodes'], 1):.0%}), mean length {task['episode_length_mean']:.0f} steps")
-    # the policy's quality at a glance (the summary tables above print the same per task):
-    # raw episode returns, the sums of unclipped rewards
-    returns = {t["task"]: {"episodes": t["episodes"], "mean": t["episode_return_mean"],
-                           **{k: t["episode_return_quantiles"][k] for k in ("median", "min", "max")}}
-               for t in summary["tasks"] if t["episodes"]}
+    returns = episode_returns(summary)  # the summary tables above print the same per task
     # a resumed run wrote only part of the frames it finds: its rate would be meaningless
     speed = None if args.resume else len(ds) / seconds
     print(f"policy {json.dumps(policy)}: collected in {seconds:.1f} s"

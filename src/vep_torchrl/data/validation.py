@@ -27,7 +27,7 @@ from .schema import (
 )
 from .values import monte_carlo_values, normalize_per_task
 
-__all__ = ["DatasetProblem", "summarize_dataset", "validate_dataset"]
+__all__ = ["DatasetProblem", "episode_returns", "summarize_dataset", "validate_dataset"]
 
 
 @dataclass(frozen=True)
@@ -268,3 +268,12 @@ def summarize_dataset(data: TensorDictBase, metadata: DatasetMetadata, bins: int
         "state": None if state is None else {"width": math.prod(state.shape[1:]), "dtype": str(state.dtype).removeprefix("torch.")},
         "tasks": tasks,
     }
+
+
+def episode_returns(summary: dict[str, Any]) -> dict[str, dict[str, float]]:
+    """A behaviour policy's quality at a glance, per task of a :func:`summarize_dataset`
+    summary: its raw episode returns (sums of unclipped rewards): episodes, mean, median,
+    min and max."""
+    return {t["task"]: {"episodes": t["episodes"], "mean": t["episode_return_mean"],
+                        **{k: t["episode_return_quantiles"][k] for k in ("median", "min", "max")}}
+            for t in summary["tasks"] if t["episodes"]}

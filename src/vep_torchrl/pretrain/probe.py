@@ -84,6 +84,8 @@ class OnlineProbe:
             raise ValueError(f"probe.held_out is the share of episodes held out, in (0, 1); got {held_out!r}.")
         if int(frames_per_task) != frames_per_task or frames_per_task < 10:
             raise ValueError(f"probe.frames_per_task must be an integer >= 10, got {frames_per_task!r}.")
+        if int(triplets) != triplets or triplets < 0:
+            raise ValueError(f"probe.triplets is how many held-out triplets to score (0: none), got {triplets!r}.")
         for name, ds in (("the pretraining dataset", dataset), ("probe.unseen", unseen)):
             if ds is not None and not ds.has_values:
                 raise ValueError(f"the online probe measures how embeddings carry mc_value, and {name} has none: "
@@ -104,8 +106,6 @@ class OnlineProbe:
             self.unseen_rows = _valued_frames(unseen.data, everything, int(frames_per_task), generator)
         self.held_out_episodes = int(torch.unique(data["episode"][held]).numel())
         self.v_thresh, self.triplets, self.triplet_problem = float(v_thresh), None, None
-        if int(triplets) != triplets or triplets < 0:
-            raise ValueError(f"probe.triplets is how many held-out triplets to score (0: none), got {triplets!r}.")
         if triplets:
             try:
                 self.triplets = held_out_triplets(dataset, held.nonzero().squeeze(1), int(triplets), v_thresh=self.v_thresh, seed=self.seed)
