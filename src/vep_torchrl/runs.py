@@ -22,7 +22,7 @@ from typing import Any
 
 import torch
 
-from .data.memmap_io import check_free_space
+from .data.memmap_io import write_atomic
 from .errors import CheckpointError
 from .locks import LOCK_FILE, FolderLock
 
@@ -111,24 +111,15 @@ def complete_checkpoints(run_dir: str | os.PathLike) -> list[Path]:
 
 
 def save_state(state: dict[str, Any], path: str | os.PathLike) -> None:
-    """Write ``state`` with ``torch.save`` through a temporary file and a rename; its
-    size is known before the file is opened, so a full disk is a clear
-    :class:`~vep_torchrl.errors.NoSpaceError` and the previous checkpoint stays whole."""
+    """Write ``state`` with ``torch.save`` through a temporary file and a rename
+    (:func:`~vep_torchrl.data.memmap_io.write_atomic`); its size is known before the file
+    is opened, so a full disk is a clear :class:`~vep_torchrl.errors.NoSpaceError` and the
+    previous checkpoint stays whole."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     buffer = io.BytesIO()
     torch.save(state, buffer)
-    check_free_space(path.parent, buffer.getbuffer().nbytes)
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(buffer.getbuffer())
-            f.flush()
-            os.fsync(f.fileno())
-    except OSError:
-        tmp.unlink(missing_ok=True)
-        raise
-    tmp.rename(path)
+    write_atomic(path, buffer.getbuffer())
 
 
 def load_state(path: str | os.PathLike) -> dict[str, Any]:

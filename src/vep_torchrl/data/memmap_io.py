@@ -22,6 +22,7 @@ import json
 import math
 import os
 import shutil
+import tempfile
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -37,8 +38,11 @@ __all__ = [
     "check_inside",
     "check_key",
     "file_digest",
+    "no_space_error",
     "read_memmap",
+    "umask_mode",
     "verify_manifest",
+    "write_atomic",
     "write_memmap",
 ]
 
@@ -208,6 +212,16 @@ def _mount_point(path: Path) -> Path:
     return path
 
 
+def no_space_error(where: str | os.PathLike, detail: str = "") -> NoSpaceError:
+    """The one documented line for a full disk: ``no space left on MOUNT<detail>; nothing
+    committed was lost: free some space and run it again (...)``."""
+    return NoSpaceError(
+        errno.ENOSPC,
+        f"no space left on {_mount_point(Path(where))}{detail}; nothing committed was lost: free some space and run it "
+        "again (--resume continues a collection or a run)",
+    )
+
+
 def check_free_space(directory: str | os.PathLike, needed: int) -> None:
     """Raise :class:`NoSpaceError` unless ``directory``'s file system has ``needed`` bytes
     (plus a margin) free."""
@@ -217,11 +231,45 @@ def check_free_space(directory: str | os.PathLike, needed: int) -> None:
         probe = probe.parent
     free = shutil.disk_usage(probe).free
     if free < needed + _MARGIN:
-        raise NoSpaceError(
-            errno.ENOSPC,
-            f"no space left on {_mount_point(probe)}: needed {math.ceil((needed + _MARGIN) / 2**20)} MB, free "
-            f"{free // 2**20} MB; nothing committed was lost: free some space and run it again (--resume continues a collection or a run)",
-        )
+        raise no_space_error(probe, f": needed {math.ceil((needed + _MARGIN) / 2**20)} MB, free {free // 2**20} MB")
+
+
+def umask_mode(*, folder: bool = False) -> int:
+    """The mode ``open()`` (``0o666``) or ``mkdir()`` (``0o777``) gives a new file or folder
+    under this process's umask: ``0o644`` / ``0o755`` under the usual ``0o022``."""
+    try:  # Linux names the umask without changing it (os.umask would, for a moment, for every thread)
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                umask = int(line.split()[1], 8)
+                break
+        else:
+            raise OSError
+    except (OSError, ValueError):
+        umask = os.umask(0o022)
+        os.umask(umask)
+    return (0o777 if folder else 0o666) & ~umask
+
+
+def write_atomic(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` so that a crash leaves the old file or the new one, never
+    half: a temporary file beside it (with the mode ``open()`` would give it under the
+    umask), synced, then renamed into place. Its size is known first, so a full disk is
+    the one :class:`NoSpaceError` line and the old file stays whole."""
+    path = Path(path)
+    check_free_space(path.parent, len(data))
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        os.fchmod(fd, umask_mode())  # mkstemp makes it 0600: readable by its writer alone
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException as err:
+        Path(tmp).unlink(missing_ok=True)
+        if isinstance(err, OSError) and err.errno == errno.ENOSPC and not isinstance(err, NoSpaceError):
+            raise no_space_error(path.parent, f" while writing {path}") from err
+        raise
 
 
 def _reserve(directory: Path) -> None:
@@ -281,11 +329,7 @@ def write_memmap(
     except OSError as err:
         shutil.rmtree(tmp, ignore_errors=True)
         if err.errno == errno.ENOSPC:
-            raise NoSpaceError(
-                errno.ENOSPC,
-                f"no space left on {_mount_point(directory.parent)} while writing {directory}: nothing committed was "
-                "lost: free some space and run it again (--resume continues a collection or a run)",
-            ) from err
+            raise no_space_error(directory.parent, f" while writing {directory}") from err
         raise
     os.rename(tmp, directory)
     return records

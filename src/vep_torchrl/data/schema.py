@@ -6,7 +6,6 @@ import dataclasses
 import json
 import numbers
 import os
-import tempfile
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -66,18 +65,11 @@ def package_versions() -> dict[str, str]:
 
 
 def write_json_atomic(path: str | os.PathLike, obj: Any) -> None:
-    """Write JSON so that a crash leaves either the old file or the new one, never half."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=2, sort_keys=True)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """Write JSON so that a crash leaves either the old file or the new one, never half
+    (:func:`~vep_torchrl.data.memmap_io.write_atomic`: the umask's mode, a full disk is one line)."""
+    from .memmap_io import write_atomic
+
+    write_atomic(path, json.dumps(obj, indent=2, sort_keys=True).encode())
 
 
 @dataclass

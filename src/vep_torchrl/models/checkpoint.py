@@ -15,8 +15,9 @@ from typing import Any
 
 import torch
 from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file, save
 
+from ..data.memmap_io import umask_mode, write_atomic
 from ..data.schema import package_versions
 from .encoders import ENCODERS, ImageEncoder
 
@@ -50,11 +51,13 @@ def save_encoder(encoder: ImageEncoder, path: str | os.PathLike, **extra: Any) -
         "versions": package_versions(),
         **extra,
     }
+    state = {k: v.detach().cpu().contiguous() for k, v in encoder.state_dict().items()}
+    weights = save(state)  # in memory first: its size is known, so a full disk is the one NoSpaceError line
     tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}."))
     try:
-        state = {k: v.detach().cpu().contiguous() for k, v in encoder.state_dict().items()}
-        save_file(state, str(tmp / WEIGHTS_FILE))
-        (tmp / CONFIG_FILE).write_text(json.dumps(config, indent=2, default=str))
+        os.chmod(tmp, umask_mode(folder=True))  # mkdtemp makes it 0700: readable by its writer alone
+        write_atomic(tmp / WEIGHTS_FILE, weights)
+        write_atomic(tmp / CONFIG_FILE, json.dumps(config, indent=2, default=str).encode())
         if path.exists():
             old = path.with_name(f".{path.name}.old")
             shutil.rmtree(old, ignore_errors=True)
