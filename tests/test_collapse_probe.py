@@ -228,6 +228,34 @@ def test_online_probe_reads_value_from_an_encoder_that_shows_it(tmp_path):
     assert good["probe_r2_unseen"] > 0.95
     assert bad["probe_r2"] < 0.1 and 0.8 < bad["probe_nn_ratio"] < 1.2
     assert probe(_Brightness()) == good  # the same frames every time
+    # a probe fit on the unseen tasks' own episodes, scored on their others
+    assert good["probe_r2_unseen_own"] > 0.95 and bad["probe_r2_unseen_own"] < 0.1
+    assert "probe_state_ceiling_unseen" not in good  # the unseen data records no state
+
+
+def test_online_probe_scores_the_unseen_ceiling_on_the_frames_of_its_own_probe(tmp_path, monkeypatch):
+    from test_diagnostics import _stateful
+
+    from vep_torchrl.diagnostics import probe_split
+    from vep_torchrl.pretrain import probe as probe_module
+
+    calls = []
+    real = probe_module.state_ceiling
+    monkeypatch.setattr(probe_module, "state_ceiling", lambda data, fit, scored, **kw: calls.append((fit, scored)) or real(data, fit, scored, **kw))
+    ds, unseen = _stateful(tmp_path / "ds", state_shows_value=True), _stateful(tmp_path / "unseen", state_shows_value=True)
+    probe = OnlineProbe(ds, held_out=0.3, frames_per_task=200, seed=0, unseen=unseen)
+    out = probe(_Brightness())
+    assert out["probe_state_ceiling_unseen"] > 0.9 and out["probe_state_ceiling"] > 0.9
+    assert out["probe_r2_unseen_own_of_ceiling"] == pytest.approx(out["probe_r2_unseen_own"] / out["probe_state_ceiling_unseen"])
+    assert len(calls) == 2
+    fit, scored = calls[0]  # the unseen ceiling is fitted first, when the unseen frames are measured
+    u = unseen.data
+    rows = probe.unseen_rows
+    _, own_scored = probe_split(u["task"][rows], u["episode"][rows], [0, 1], seed=0)
+    assert torch.equal(scored, rows[own_scored])  # the trees score exactly the frames the own-episode probe scores
+    assert not torch.isin(u["episode"][fit], u["episode"][scored]).any() and (u["mc_value"][fit] > 0).all()
+    OnlineProbe(ds, held_out=0.3, frames_per_task=200, seed=0, unseen=unseen)(_Brightness())
+    assert len(calls) == 2  # a second probe on the same frames reuses both fitted ceilings
 
 
 def test_online_probe_errors(tmp_path):

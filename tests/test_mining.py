@@ -1,6 +1,7 @@
 """In-batch mining by value in TripletLoss: against the naive N^3 cube of triplets, its
 gradient, the empty batch, validation, the default path and the registered methods."""
 
+import itertools
 import math
 
 import pytest
@@ -234,3 +235,120 @@ def test_mining_on_a_method_without_values_is_refused_before_the_run_starts(tmp_
     with pytest.raises(ValueError, match=r"method 'tcn' with loss.mining=batch_all needs Monte Carlo values"):
         Pretrainer(config)
     assert not (tmp_path / "run").exists()  # nothing written
+
+
+def time_masks(episode, step, d_thresh, neg_radius):
+    """Positive pairs and negatives by time, pair by pair in Python."""
+    n = len(episode)
+    pos = torch.zeros(n, n, dtype=torch.bool)
+    neg = torch.zeros(n, n, dtype=torch.bool)
+    for a, b in itertools.product(range(n), repeat=2):
+        same = int(episode[a]) == int(episode[b])
+        gap = abs(int(step[a]) - int(step[b]))
+        pos[a, b] = a != b and same and gap <= d_thresh
+        neg[a, b] = not same or gap > neg_radius
+    return pos, neg
+
+
+def masked_cube(z, pos, neg, margin, distance, mining):
+    """cube_reference with given masks: the values are made so that their gaps reproduce them
+    is impossible in general, so the cube is rebuilt here from the masks directly."""
+    d = pair_distance(z[:, None], z[None, :], distance)
+    hinge = (d[:, :, None] - d[:, None, :] + margin).clamp_min(0)
+    if mining == "batch_all":
+        triplets = (pos[:, :, None] & neg[:, None, :]).nonzero()
+        terms = hinge[triplets[:, 0], triplets[:, 1], triplets[:, 2]]
+        return terms[terms > 0].mean() if (terms > 0).any() else hinge.sum() * 0, terms
+    triplets = torch.tensor(
+        [(a, int(torch.where(pos[a], d[a], -math.inf).argmax()), int(torch.where(neg[a], d[a], math.inf).argmin()))
+         for a in range(len(z)) if pos[a].any() and neg[a].any()], dtype=torch.long).reshape(-1, 3)
+    terms = hinge[triplets[:, 0], triplets[:, 1], triplets[:, 2]]
+    return terms.mean(), terms
+
+
+@pytest.mark.parametrize("mining", ["batch_all", "hardest"])
+def test_mining_by_time_equals_the_cube_over_episode_and_step_pairs(mining):
+    for seed in range(12):
+        g = torch.Generator().manual_seed(seed)
+        table = torch.randn(18, 4, generator=g, dtype=torch.float64)
+        episode = torch.randint(0, 3, (6, 3), generator=g)
+        step = torch.randint(0, 8, (6, 3), generator=g)
+        d_thresh, neg_radius = 1 + seed % 3, [None, 4][seed % 2]
+        encoder = Lookup(table, dtype=torch.float64)
+        loss = TripletLoss(encoder, mining=mining, mine_by="time", d_thresh=d_thresh, neg_radius=neg_radius, margin=0.5)
+        out = loss(batch_of(torch.arange(18).reshape(6, 3), episode=episode, step=step))  # no values needed
+        out["loss_triplet"].backward()
+        z = table.clone().requires_grad_()
+        pos, neg = time_masks(episode.flatten(), step.flatten(), d_thresh, neg_radius or d_thresh)
+        reference, terms = masked_cube(z, pos, neg, 0.5, "squared_euclidean", mining)
+        reference.backward()
+        assert int(out["valid_triplets"]) == int((pos[:, :, None] & neg[:, None, :]).sum())
+        assert int(out["mined_triplets"]) == len(terms) > 0, seed
+        assert out["loss_triplet"].item() == pytest.approx(reference.item(), rel=1e-9), seed
+        torch.testing.assert_close(encoder.table.grad, z.grad, rtol=1e-8, atol=1e-10)
+
+
+def test_mining_by_time_settings_and_missing_keys_are_named():
+    for bad in (0, 1.5, True, None):
+        with pytest.raises(ValueError, match=r"mine_by='time' needs d_thresh.*an integer >= 1"):
+            TripletLoss(Lookup(TABLE), mining="batch_all", mine_by="time", d_thresh=bad)
+    with pytest.raises(ValueError, match=r"neg_radius must be an integer >= d_thresh=3"):
+        TripletLoss(Lookup(TABLE), mining="batch_all", mine_by="time", d_thresh=3, neg_radius=2)
+    with pytest.raises(ValueError, match=r"mine_by must be one of \('value', 'time'\), got 'episode'"):
+        TripletLoss(Lookup(TABLE), mining="batch_all", mine_by="episode")
+    loss = TripletLoss(Lookup(TABLE), mining="batch_all", mine_by="time", d_thresh=2)
+    with pytest.raises(ValueError, match=r"by their episodes and time steps and the batch has no 'step'.*loss\.mining=none"):
+        loss(batch_of([[0, 1, 2]], episode=torch.zeros(1, 3, dtype=torch.long)))
+
+
+def test_tcn_mined_by_time_trains_on_data_without_values(tmp_path):
+    from vep_torchrl import make_toy_dataset
+    from vep_torchrl.pretrain import Pretrainer
+
+    make_toy_dataset(num_tasks=2, episodes_per_task=3, size=36, path=tmp_path / "toy")
+    config = PretrainConfig(dataset=str(tmp_path / "toy"), method="tcn", run_dir=str(tmp_path / "run"), steps=3,
+                            batch_size=8, loss={"mining": "batch_all", "mine_by": "time", "d_thresh": 2, "normalize": True,
+                                                "margin": 0.2})
+    summary = Pretrainer(config).run()
+    assert summary["steps"] == 3 and math.isfinite(summary["final"]["loss_triplet"]) and summary["final"]["mined_triplets"] > 0
+
+
+def pair_loss_reference(table, values, v_thresh, pos_margin, neg_margin):
+    """The margin pair loss over every ordered pair of frames, labelled by value, in Python."""
+    norm = F.normalize(torch.as_tensor(table, dtype=torch.float64), dim=-1).tolist()
+    flat = values.flatten().tolist()
+    pos, neg = [], []
+    for i, j in itertools.permutations(range(len(flat)), 2):
+        d = math.dist(norm[i], norm[j])
+        if abs(flat[i] - flat[j]) <= v_thresh:
+            pos.append(max(0.0, d - pos_margin))
+        else:
+            neg.append(max(0.0, neg_margin - d))
+
+    def mean_nonzero(xs):
+        nz = [x for x in xs if x > 0]
+        return sum(nz) / max(len(nz), 1)
+
+    return mean_nonzero(pos), mean_nonzero(neg)
+
+
+def test_pair_loss_matched_by_value_equals_its_pairs():
+    from vep_torchrl.losses import ContrastiveLoss
+
+    for seed in range(6):
+        g = torch.Generator().manual_seed(seed)
+        shape = [(4, 3), (2, 2, 3)][seed % 2]
+        n = math.prod(shape)
+        table = torch.randn(n, 3, generator=g, dtype=torch.float64)
+        values = torch.randint(1, 11, shape, generator=g).double() / 10  # ties and gaps at v_thresh
+        out = ContrastiveLoss(Lookup(table, dtype=torch.float64), pos_margin=0.05, match="value", v_thresh=0.2)(
+            batch_of(torch.arange(n).reshape(shape), mc_value=values))
+        pos, neg = pair_loss_reference(table, values, 0.2, 0.05, 1.0)
+        assert out["loss_positive_pairs"].item() == pytest.approx(pos, rel=1e-9)
+        assert out["loss_negative_pairs"].item() == pytest.approx(neg, rel=1e-9)
+    with pytest.raises(ValueError, match="match must be 'sample'"):
+        ContrastiveLoss(Lookup(TABLE), match="values")
+    with pytest.raises(ValueError, match=r"match='value' needs v_thresh in \(0, 1\)"):
+        ContrastiveLoss(Lookup(TABLE), match="value", v_thresh=0)
+    with pytest.raises(ValueError, match=r"batch has no 'mc_value'.*loss\.match=sample"):
+        ContrastiveLoss(Lookup(TABLE), match="value")(batch_of([[0, 1, 2]]))

@@ -2,10 +2,16 @@
 
 from __future__ import annotations
 
+import numbers
+from dataclasses import dataclass
+from typing import Literal
+
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
 
+from ..data.schema import PIXELS, VALUE
 from .base import EmbeddingLoss
 
 __all__ = ["ContrastiveLoss"]
@@ -19,12 +25,34 @@ class ContrastiveLoss(EmbeddingLoss):
     a label of its own. Positive pairs contribute ``max(0, d - pos_margin)``, negative pairs
     ``max(0, neg_margin - d)``; each kind is averaged over its non-zero terms, and the two
     averages are added. Takes ``[B, 3]`` triplets or the temporal sampler's ``[B, S, 3]``.
+
+    ``match="value"`` labels pairs by Monte Carlo value instead, the in-batch mining of
+    :class:`~vep_torchrl.losses.TripletLoss` for the pair loss: two frames of the batch are a
+    positive pair when their values (``"mc_value"``) lie within ``v_thresh``, a negative pair
+    otherwise, whichever tuple they were drawn in.
+
+    Args:
+        pos_margin, neg_margin: the hinges' margins.
+        match: ``"sample"`` (the authors' labels, default) or ``"value"``.
+        v_thresh: with ``match="value"``, the largest value distance of a positive pair, in (0, 1).
     """
 
-    def __init__(self, encoder, *, pos_margin: float = 0.0, neg_margin: float = 1.0):
+    @dataclass
+    class _AcceptedKeys:
+        pixels: NestedKey = PIXELS
+        value: NestedKey = VALUE
+
+    def __init__(self, encoder, *, pos_margin: float = 0.0, neg_margin: float = 1.0,
+                 match: Literal["sample", "value"] = "sample", v_thresh: float = 0.1):
         super().__init__(encoder)
+        if match not in ("sample", "value"):
+            raise ValueError(f"match must be 'sample' (the authors' labels) or 'value' (pairs by value), got {match!r}.")
+        if match == "value" and not (isinstance(v_thresh, numbers.Real) and not isinstance(v_thresh, bool) and 0.0 < v_thresh < 1.0):
+            raise ValueError(f"match='value' needs v_thresh in (0, 1) (loss.v_thresh=0.1 in a config), got {v_thresh!r}.")
         self.pos_margin = float(pos_margin)
         self.neg_margin = float(neg_margin)
+        self.match = match
+        self.v_thresh = v_thresh
 
     @staticmethod
     def _mean_nonzero(terms: torch.Tensor) -> torch.Tensor:
@@ -32,17 +60,26 @@ class ContrastiveLoss(EmbeddingLoss):
         return terms.sum() / count.clamp_min(1)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        z = self.embed(tensordict, 3)
-        b = z.shape[0]
-        z = F.normalize(z.reshape(b, -1, 3, z.shape[-1]), dim=-1)  # [B, S, 3, D]
-        s = z.shape[1]
-        matched = z[:, :, :2].reshape(b * s * 2, -1)  # anchors and positives
-        negatives = z[:, :, 2].reshape(b * s, -1)
-        embeddings = torch.cat([matched, negatives])
-        labels = torch.cat([torch.arange(b).repeat_interleave(2 * s), b + torch.arange(b * s)]).to(z.device)
+        z = F.normalize(self.embed(tensordict, 3), dim=-1)
+        embeddings = z.reshape(-1, z.shape[-1])
+        if self.match == "value":
+            key = self.tensor_keys.value
+            if key not in tensordict.keys(include_nested=True):
+                raise ValueError(f"ContrastiveLoss(match='value') pairs the batch's frames by their Monte Carlo values and the "
+                                 f"batch has no {key!r}: add values (`vep values DATA --gamma 0.95 --reset-on-reward`) "
+                                 "or train with match='sample' (loss.match=sample).")
+            values = tensordict.get(key).reshape(-1)
+            same = (values[:, None] - values[None, :]).abs() <= self.v_thresh
+        else:
+            b = z.shape[0]
+            s = z[0].numel() // (3 * z.shape[-1])
+            # anchors and positives of one sample share a label, every negative has its own
+            labels = torch.arange(b * s * 3, device=z.device).reshape(b, s, 3)
+            labels[..., :2] = torch.arange(b, device=z.device)[:, None, None] - b
+            labels = labels.reshape(-1)
+            same = labels[:, None] == labels[None, :]
         dist = torch.cdist(embeddings, embeddings)
-        same = labels[:, None] == labels[None, :]
-        off_diagonal = ~torch.eye(len(labels), dtype=torch.bool, device=z.device)
+        off_diagonal = ~torch.eye(len(embeddings), dtype=torch.bool, device=z.device)
         pos = (dist - self.pos_margin).clamp_min(0)[same & off_diagonal]
         neg = (self.neg_margin - dist).clamp_min(0)[~same]
         loss_pos, loss_neg = self._mean_nonzero(pos), self._mean_nonzero(neg)

@@ -11,13 +11,15 @@ import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 
-from ..data.schema import PIXELS, VALUE
+from ..data.schema import EPISODE, PIXELS, STEP, VALUE
 from .base import EmbeddingLoss
 
-__all__ = ["MINING", "TripletLoss", "pair_distance", "pairwise_distance"]
+__all__ = ["MINE_BY", "MINING", "TripletLoss", "pair_distance", "pairwise_distance"]
 
 #: the in-batch mining choices of :class:`TripletLoss` ("none": the sampler's triplets only)
 MINING = ("none", "batch_all", "semi_hard", "hardest")
+#: what makes two frames of a batch a positive pair when mining: near values, or near time steps
+MINE_BY = ("value", "time")
 
 
 def pair_distance(a: torch.Tensor, b: torch.Tensor, distance: str) -> torch.Tensor:
@@ -134,6 +136,17 @@ def _hardest(d: torch.Tensor, pos: torch.Tensor, neg: torch.Tensor, margin: floa
 _MINERS = {"batch_all": _batch_all, "semi_hard": _semi_hard, "hardest": _hardest}
 
 
+def _check_radii(d_thresh, neg_radius) -> None:
+    def whole(x) -> bool:
+        return isinstance(x, numbers.Integral) and not isinstance(x, bool)
+
+    if not (whole(d_thresh) and d_thresh >= 1):
+        raise ValueError(f"mine_by='time' needs d_thresh, the largest step distance of a positive pair, an integer >= 1; got {d_thresh!r}.")
+    if neg_radius is not None and not (whole(neg_radius) and neg_radius >= d_thresh):
+        raise ValueError(f"neg_radius must be an integer >= d_thresh={d_thresh} (negatives lie farther than the positives) "
+                         f"or None (= d_thresh); got {neg_radius!r}.")
+
+
 class TripletLoss(EmbeddingLoss):
     """``mean(max(0, d(z_an, z_ps) - d(z_an, z_ng) + margin))`` over ``[B, 3]`` triplets (Eq. 1).
 
@@ -164,6 +177,12 @@ class TripletLoss(EmbeddingLoss):
     - ``"hardest"``: per anchor, its farthest positive and nearest negative (batch-hard);
       the loss is the mean hinge over the anchors that have both.
 
+    ``mine_by="time"`` mines the same way for the time-contrastive baseline (TCN), so it can
+    be compared with mined VEP on equal terms: ``(a, p)`` is a positive pair when both lie in
+    one episode at most ``d_thresh`` steps apart, ``n`` a negative of ``a`` when it lies in
+    another episode or more than ``neg_radius`` steps away in the same one (Sermanet et al.'s
+    TCN mines semi-hard negatives the same way, with ``pos_radius`` 6 and ``neg_radius`` 12).
+
     Memory is O(N^2) for ``N`` frames, in the forward and the backward pass: the ``N x N``
     distances are computed once, and the cube of ``(a, p, n)`` is never built. The active
     hinges sum to a linear function of the distances whose weights (how many active triplets
@@ -183,9 +202,14 @@ class TripletLoss(EmbeddingLoss):
         distance: see above.
         mining: ``"none"`` (the sampler's triplets, default), ``"batch_all"``,
             ``"semi_hard"`` or ``"hardest"``.
+        mine_by: ``"value"`` (default) or ``"time"``, see above.
         v_thresh: the largest value distance of a positive pair, in (0, 1); used by mining
-            only. 0.1 is the VEP sampler's window in the registered methods; set it with the
-            sampler's (``loss.v_thresh`` beside ``sampler.v_thresh``), they do not follow each other.
+            by value only. 0.1 is the VEP sampler's window in the registered methods; set it
+            with the sampler's (``loss.v_thresh`` beside ``sampler.v_thresh``), they do not
+            follow each other.
+        d_thresh: mining by time: the largest step distance of a positive pair (>= 1).
+        neg_radius: mining by time: negatives in the anchor's episode lie farther than this
+            many steps (``None``: ``d_thresh``).
         normalize: L2-normalise the embeddings before distances.
     """
 
@@ -193,6 +217,8 @@ class TripletLoss(EmbeddingLoss):
     class _AcceptedKeys:
         pixels: NestedKey = PIXELS
         value: NestedKey = VALUE
+        episode: NestedKey = EPISODE
+        step: NestedKey = STEP
 
     def __init__(
         self,
@@ -201,7 +227,10 @@ class TripletLoss(EmbeddingLoss):
         margin: float = 1.0,
         distance: Literal["squared_euclidean", "euclidean", "cosine"] = "squared_euclidean",
         mining: Literal["none", "batch_all", "semi_hard", "hardest"] = "none",
+        mine_by: Literal["value", "time"] = "value",
         v_thresh: float = 0.1,
+        d_thresh: int = 1,
+        neg_radius: int | None = None,
         normalize: bool = False,
     ):
         super().__init__(encoder)
@@ -210,7 +239,11 @@ class TripletLoss(EmbeddingLoss):
         pair_distance(torch.zeros(1, 1), torch.zeros(1, 1), distance)  # validates the name
         if mining not in MINING:
             raise ValueError(f"mining must be one of {MINING}, got {mining!r}.")
-        if mining != "none" and not (
+        if mine_by not in MINE_BY:
+            raise ValueError(f"mine_by must be one of {MINE_BY}, got {mine_by!r}.")
+        if mining != "none" and mine_by == "time":
+            _check_radii(d_thresh, neg_radius)
+        if mining != "none" and mine_by == "value" and not (
             isinstance(v_thresh, numbers.Real) and not isinstance(v_thresh, bool) and 0.0 < v_thresh < 1.0
         ):
             raise ValueError(
@@ -223,7 +256,10 @@ class TripletLoss(EmbeddingLoss):
         self.margin = float(margin)
         self.distance = distance
         self.mining = mining
+        self.mine_by = mine_by
         self.v_thresh = v_thresh
+        self.d_thresh = d_thresh
+        self.neg_radius = d_thresh if neg_radius is None else neg_radius
         self.normalize = normalize
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
@@ -231,7 +267,7 @@ class TripletLoss(EmbeddingLoss):
         if self.normalize:
             z = F.normalize(z, dim=-1)
         if self.mining != "none":
-            return self._mine(z, self._values(tensordict, z.shape[:-1].numel()))
+            return self._mine(z, *self._pairs(tensordict, z.shape[:-1].numel()))
         anchor, positive, negative = z.unbind(-2)
         d_pos = pair_distance(anchor, positive, self.distance)
         d_neg = pair_distance(anchor, negative, self.distance)
@@ -246,23 +282,36 @@ class TripletLoss(EmbeddingLoss):
             batch_size=[],
         )
 
-    def _values(self, tensordict: TensorDictBase, frames: int) -> torch.Tensor:
-        key = self.tensor_keys.value
+    def _entry(self, tensordict: TensorDictBase, key: NestedKey, frames: int, why: str) -> torch.Tensor:
         if key not in tensordict.keys(include_nested=True):
-            raise ValueError(
-                f"TripletLoss(mining={self.mining!r}) matches the batch's frames by their Monte Carlo values "
-                f"and the batch has no {key!r}: the dataset holds no values. Add them "
-                "(`vep values DATA --gamma 0.95 --reset-on-reward`, or OfflineDataset.add_values(gamma=0.95, "
-                "reset_on_reward=True)), or train with mining='none' (loss.mining=none)."
-            )
+            raise ValueError(f"TripletLoss(mining={self.mining!r}, mine_by={self.mine_by!r}) {why} and the batch has no {key!r}: {self._missing_hint(key)}")
         return tensordict.get(key).reshape(frames)
 
-    def _mine(self, z: torch.Tensor, values: torch.Tensor) -> TensorDict:
+    def _missing_hint(self, key: NestedKey) -> str:
+        if self.mine_by == "value":
+            return ("the dataset holds no values. Add them (`vep values DATA --gamma 0.95 --reset-on-reward`, or "
+                    "OfflineDataset.add_values(gamma=0.95, reset_on_reward=True)), or train with mining='none' (loss.mining=none).")
+        return f"batches must carry each frame's {key!r} (an OfflineDataset's do), or train with mining='none' (loss.mining=none)."
+
+    def _pairs(self, tensordict: TensorDictBase, frames: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """``[N, N]`` masks of the batch's positive pairs and of each anchor's negatives."""
+        if self.mine_by == "value":
+            values = self._entry(tensordict, self.tensor_keys.value, frames, "matches the batch's frames by their Monte Carlo values")
+            gap = (values[:, None] - values[None, :]).abs()
+            near, far = gap <= self.v_thresh, gap > self.v_thresh
+        else:
+            why = "matches the batch's frames by their episodes and time steps"
+            episode = self._entry(tensordict, self.tensor_keys.episode, frames, why)
+            step = self._entry(tensordict, self.tensor_keys.step, frames, why)
+            same = episode[:, None] == episode[None, :]
+            gap = (step[:, None] - step[None, :]).abs()
+            near, far = same & (gap <= self.d_thresh), ~same | (gap > self.neg_radius)
+        itself = torch.eye(frames, dtype=torch.bool, device=near.device)
+        return near & ~itself, far
+
+    def _mine(self, z: torch.Tensor, positive: torch.Tensor, negative: torch.Tensor) -> TensorDict:
         z = z.reshape(-1, z.shape[-1])
         d = pairwise_distance(z, self.distance)
-        gap = (values[:, None] - values[None, :]).abs()
-        positive = (gap <= self.v_thresh) & ~torch.eye(len(values), dtype=torch.bool, device=gap.device)
-        negative = gap > self.v_thresh
         found = _MINERS[self.mining](d, positive, negative, self.margin)
         # an empty selection divides a zero sum (with its graph) by 1
         terms = found.active if self.mining == "batch_all" else found.mined

@@ -22,8 +22,12 @@ set of their valued frames and measures what ``vep evaluate`` measures offline:
   ``probe_r2`` (:func:`~vep_torchrl.diagnostics.state_ceiling`, fit once on the training
   episodes), and ``probe_r2`` as a fraction of it;
 
-and, given a dataset of ``unseen`` tasks, the same on them (``probe_r2_unseen`` from the
-probe fit on the held-out source episodes, ``probe_nn_ratio_unseen`` among the unseen tasks).
+and, given a dataset of ``unseen`` tasks, the same on them: ``probe_r2_unseen`` from the
+probe fit on the held-out source episodes; ``probe_r2_unseen_own``, a probe fit on part of
+the unseen tasks' own episodes and scored on the others (are the frozen features useful on
+a new task?), with ``probe_state_ceiling_unseen`` and ``probe_r2_unseen_own_of_ceiling``
+where the unseen dataset records ``state`` (trees fit on its other episodes);
+``probe_nn_ratio_unseen`` among the unseen tasks.
 """
 
 from __future__ import annotations
@@ -48,6 +52,19 @@ from ..diagnostics import (
 )
 
 __all__ = ["OnlineProbe"]
+
+# the state ceiling depends on the data, the rows and the seed only: runs of one process
+# (a study's sweep) on the same probe frames fit the trees once
+_CEILINGS: dict[tuple, dict[str, Any]] = {}
+
+
+def _ceiling(dataset: OfflineDataset, fit_rows: torch.Tensor, score_rows: torch.Tensor, seed: int) -> dict[str, Any]:
+    if dataset.path is None:  # an in-memory dataset has no name to key it by
+        return state_ceiling(dataset.data, fit_rows, score_rows, seed=seed)
+    key = (str(dataset.path.resolve()), len(dataset), seed, fit_rows.numpy().tobytes(), score_rows.numpy().tobytes())
+    if key not in _CEILINGS:
+        _CEILINGS[key] = state_ceiling(dataset.data, fit_rows, score_rows, seed=seed)
+    return _CEILINGS[key]
 
 
 def _valued_frames(data, mask: torch.Tensor, per_task: int, generator: torch.Generator) -> torch.Tensor:
@@ -115,18 +132,35 @@ class OnlineProbe:
         _, scored = probe_split(data["task"][self.rows], data["episode"][self.rows], torch.unique(data["task"][self.rows]).tolist(), seed=self.seed)
         self._ceiling_rows = (self.train_rows[data["mc_value"][self.train_rows] > 0], self.rows[scored])
         self.ceiling: dict[str, Any] | None = None
+        if unseen is not None:
+            u = unseen.data
+            # unseen tasks and episodes get ids of their own, after the sources'
+            self._unseen_ids = (u["task"][self.unseen_rows] + int(data["task"][self.rows].max()) + 1,
+                                u["episode"][self.unseen_rows] + int(data["episode"][self.rows].max()) + 1)
+            # the unseen ceiling: trees fit on every valued frame outside the episodes the probe scores
+            _, scored = probe_split(*self._unseen_ids, torch.unique(self._unseen_ids[0]).tolist(), seed=self.seed)
+            outside = ~torch.isin(u["episode"], u["episode"][self.unseen_rows[scored]]) & (u["mc_value"] > 0)
+            self._unseen_ceiling_rows = (outside.nonzero().squeeze(1), self.unseen_rows[scored])
+        self.unseen_ceiling: dict[str, Any] | None = None
 
     def config(self) -> dict[str, Any]:
         return {"held_out_episodes": self.held_out_episodes, "frames": int(self.rows.numel()),
                 "unseen_frames": 0 if self.unseen_rows is None else int(self.unseen_rows.numel()), "seed": self.seed,
                 "triplets": 0 if self.triplets is None else len(self.triplets), "v_thresh": self.v_thresh,
-                "triplet_problem": self.triplet_problem, "state_ceiling": self.state_ceiling()}
+                "triplet_problem": self.triplet_problem, "state_ceiling": self.state_ceiling(),
+                **({"state_ceiling_unseen": self.state_ceiling_unseen()} if self.unseen is not None else {})}
 
     def state_ceiling(self) -> dict[str, Any]:
         """The state ceiling on the probe's scored frames (computed at the first call)."""
         if self.ceiling is None:
-            self.ceiling = state_ceiling(self.dataset.data, *self._ceiling_rows, seed=self.seed)
+            self.ceiling = _ceiling(self.dataset, *self._ceiling_rows, self.seed)
         return self.ceiling
+
+    def state_ceiling_unseen(self) -> dict[str, Any]:
+        """The state ceiling on the frames that ``probe_r2_unseen_own`` scores."""
+        if self.unseen_ceiling is None:
+            self.unseen_ceiling = _ceiling(self.unseen, *self._unseen_ceiling_rows, self.seed)
+        return self.unseen_ceiling
 
     def __call__(self, encoder: nn.Module) -> dict[str, float]:
         data = self.dataset.data
@@ -141,11 +175,15 @@ class OnlineProbe:
         if self.unseen_rows is not None:
             u = self.unseen.data
             zu = embed_rows(encoder, u, self.unseen_rows)
-            offset = int(task.max()) + 1  # unseen tasks and episodes get ids of their own
-            tu = u["task"][self.unseen_rows] + offset
-            eu = u["episode"][self.unseen_rows] + int(episode.max()) + 1
+            tu, eu = self._unseen_ids
             vu = u["mc_value"][self.unseen_rows].float()
             out["probe_nn_ratio_unseen"] = cross_task_alignment(zu, vu, tu, seed=self.seed)["mean_ratio"]
+            own = value_probe(zu, vu, tu, eu, torch.unique(tu).tolist(), seed=self.seed)["r2_fit_tasks"]
+            out["probe_r2_unseen_own"] = own
+            ceiling = self.state_ceiling_unseen()
+            if ceiling.get("available"):
+                out["probe_state_ceiling_unseen"] = ceiling["r2"]
+                out["probe_r2_unseen_own_of_ceiling"] = ceiling_fraction(own, ceiling)
             z, value, task, episode = torch.cat([z, zu]), torch.cat([value, vu]), torch.cat([task, tu]), torch.cat([episode, eu])
         probe = value_probe(z, value, task, episode, sources, seed=self.seed)
         out["probe_r2"] = probe["r2_fit_tasks"]

@@ -126,7 +126,7 @@ class Pretrainer:
             raise ValueError("no dataset given: set dataset=PATH (an OfflineDataset folder).")
         dataset = OfflineDataset.load(self.config.dataset)
         # mining by value (loss.mining) reads values too, whatever the method's sampler
-        mining = self.config.loss.get("mining", "none") != "none"
+        mining = self.config.loss.get("mining", "none") != "none" and self.config.loss.get("mine_by", "value") == "value"
         if (self.method.needs_values or mining) and not dataset.has_values:
             what = f"method {self.method.name!r}" + ("" if self.method.needs_values else f" with loss.mining={self.config.loss['mining']}")
             raise ValueError(
