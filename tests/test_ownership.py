@@ -52,3 +52,57 @@ def test_every_file_written_has_the_mode_the_umask_gives(tmp_path, umask, mask, 
     wrong = {str(p.relative_to(tmp_path)): oct(stat.S_IMODE(p.stat().st_mode)) for p in files
              if stat.S_IMODE(p.stat().st_mode) != (0o777 if p.is_dir() else 0o666) & ~mask}
     assert not wrong, wrong  # metadata, configs, summaries and encoders were 0600, their folders 0700
+
+
+# -- configs that cannot blow up: aliases bounded before expansion, config files bounded -------
+def _billion_laughs(levels: int = 9) -> str:
+    lines = ['l0: &l0 ["lol", "lol", "lol", "lol", "lol", "lol", "lol", "lol", "lol"]']
+    lines += [f"l{i}: &l{i} [{', '.join([f'*l{i - 1}'] * 9)}]" for i in range(1, levels)]
+    return "\n".join(lines) + "\n"
+
+
+def test_yaml_aliases_are_bounded_before_anything_is_built():
+    from vep_torchrl.config import MAX_YAML_VALUES, _parse
+
+    with pytest.raises(ValueError, match=r"^bomb.yaml: its aliases \(\*name\) expand to more than 100,000 values"):
+        _parse(_billion_laughs(), source="bomb.yaml")  # 9**9 values in nine lines
+    with pytest.raises(ValueError, match="refers to the value it is part of"):
+        _parse("a: &a [1, *a]")
+    with pytest.raises(ValueError, match="nests too deeply"):
+        _parse("[" * 5000 + "]" * 5000)
+    # what configs do with aliases still reads: shared values and merge keys
+    assert _parse("x: &x {k: 1}\ny: {<<: *x, z: 2}\nz: [*x, *x]") == {"x": {"k": 1}, "y": {"k": 1, "z": 2}, "z": [{"k": 1}] * 2}
+    assert len(_parse(_billion_laughs(levels=5))) == 5 and 9**5 < MAX_YAML_VALUES
+
+
+def test_an_alias_bomb_config_is_refused_at_once_and_claims_nothing(tmp_path):
+    import subprocess
+    import sys
+    import time
+
+    run = tmp_path / "exp"
+    bomb = tmp_path / "bomb.yaml"
+    bomb.write_text(f"run_dir: {run}\n" + "\n".join(f"# {line}" for line in _billion_laughs().splitlines())
+                    + "\ncollect:\n  notes: &n0 [x, x, x, x, x, x, x, x, x]\n"
+                    + "".join(f"  n{i}: &n{i} [{', '.join([f'*n{i - 1}'] * 9)}]\n" for i in range(1, 9)))
+    start = time.perf_counter()
+    # on the code before, this took over 60 s and 1.5 GB and grew, in dataclasses.asdict
+    proc = subprocess.run([sys.executable, "-m", "vep_torchrl.cli", "experiment", "--config", str(bomb)],
+                          capture_output=True, text=True, timeout=120)
+    seconds = time.perf_counter() - start
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.strip().splitlines() == [f"error: {bomb}: its aliases (*name) expand to more than 100,000 values; "
+                                               "write the values out, or use fewer aliases (a config needs a few hundred)."]
+    assert not run.exists() and seconds < 60
+
+
+def test_an_oversized_config_file_is_refused_before_it_is_read(tmp_path, capsys):
+    big = tmp_path / "big.yaml"
+    big.write_text("steps: 3\n" + "# padding\n" * 200_000)  # 2 MB of comments: valid YAML
+    assert main(["pretrain", "--config", str(big)]) == 2
+    err = _one_line_error(capsys)
+    assert err == (f"error: config file {big} is 1.9 MiB, more than the 1 MiB a config may take: give --config a YAML file "
+                   "of settings (data belongs in a dataset).")
+    big.write_bytes(b"steps: 3\n\xff\xfe")
+    assert main(["pretrain", "--config", str(big)]) == 2
+    assert "is not UTF-8 text" in _one_line_error(capsys)

@@ -17,8 +17,59 @@ from .config_help import HELP_TITLE, config_help, config_help_text, merge_sectio
 __all__ = ["YamlConfig", "YamlSyntaxError", "check_fields", "check_like", "check_type", "config_help", "config_help_text"]
 
 
+#: a config file larger than this is refused before it is read (configs are a few kB)
+MAX_CONFIG_BYTES = 1 << 20
+#: the most values a YAML text may stand for once its aliases are expanded
+MAX_YAML_VALUES = 100_000
+
+
+class _TooLarge(ValueError):
+    """A YAML text that stands for too much (an alias bomb, an alias inside itself)."""
+
+
+def _expanded_values(root: yaml.Node) -> int:
+    """How many values ``root`` stands for with every alias written out, counted once per
+    node (so a "billion laughs" costs its few lines, not its billion values); raises
+    :class:`_TooLarge` past :data:`MAX_YAML_VALUES` or on an alias inside its own anchor."""
+    sizes: dict[int, int] = {}
+    open_nodes: set[int] = set()
+    stack: list[tuple[yaml.Node, bool]] = [(root, False)]
+    while stack:  # depth-first without recursion: a deeply nested text cannot exhaust the stack
+        node, children_done = stack.pop()
+        if isinstance(node, yaml.MappingNode):
+            children = [n for pair in node.value for n in pair]
+        elif isinstance(node, yaml.SequenceNode):
+            children = list(node.value)
+        else:
+            children = []
+        if children_done:
+            open_nodes.discard(id(node))
+            sizes[id(node)] = 1 + sum(sizes[id(c)] for c in children)
+            if sizes[id(node)] > MAX_YAML_VALUES:
+                raise _TooLarge(
+                    f"its aliases (*name) expand to more than {MAX_YAML_VALUES:,} values; write the values out, or use "
+                    "fewer aliases (a config needs a few hundred)"
+                )
+            continue
+        if id(node) in sizes:
+            continue
+        if id(node) in open_nodes:
+            raise _TooLarge("an alias (*name) refers to the value it is part of, which would never end; remove it")
+        open_nodes.add(id(node))
+        stack.append((node, True))
+        stack.extend((c, False) for c in children if id(c) not in sizes)
+    return sizes[id(root)]
+
+
 class _Loader(yaml.SafeLoader):
-    """YAML with 1.2 floats: PyYAML follows YAML 1.1, which reads ``1e-3`` as a string."""
+    """YAML with 1.2 floats (PyYAML follows YAML 1.1, which reads ``1e-3`` as a string),
+    and aliases bounded before anything is built from them (:func:`_expanded_values`)."""
+
+    def compose_document(self):
+        node = super().compose_document()
+        if node is not None:
+            _expanded_values(node)
+        return node
 
 
 _Loader.yaml_implicit_resolvers = {k: list(v) for k, v in yaml.SafeLoader.yaml_implicit_resolvers.items()}
@@ -44,10 +95,14 @@ def _parse(text: str, source: str | None = None) -> Any:
 
     A syntax error raises :class:`YamlSyntaxError` naming ``source`` (a file name, or what
     the text is; default: the text itself), the line and the column (1-based)."""
+    where = source if source is not None else f"YAML {_short(text)}"
     try:
         return yaml.load(text, Loader=_Loader)
+    except _TooLarge as err:
+        raise ValueError(f"{where}: {err}.") from None
+    except RecursionError:
+        raise ValueError(f"{where}: nests too deeply to read; a config needs a few levels.") from None
     except yaml.YAMLError as err:
-        where = source if source is not None else f"YAML {_short(text)}"
         mark = getattr(err, "problem_mark", None) or getattr(err, "context_mark", None)
         if mark is not None:
             where = f"{where}:{mark.line + 1}:{mark.column + 1}"
@@ -85,7 +140,16 @@ class YamlConfig:
                     f"config file {path} " + ("is a folder" if file.is_dir() else "does not exist")
                     + ": give --config the path of a YAML file."
                 )
-            loaded = _parse(file.read_text(), source=str(path))
+            size = file.stat().st_size
+            if size > MAX_CONFIG_BYTES:
+                raise ValueError(f"config file {path} is {size / 2**20:.1f} MiB, more than the {MAX_CONFIG_BYTES >> 20} MiB a config "
+                                 "may take: give --config a YAML file of settings (data belongs in a dataset).")
+            try:
+                text = file.read_text()
+            except UnicodeDecodeError as err:
+                raise ValueError(f"config file {path} is not UTF-8 text ({err.reason} at byte {err.start}): give --config "
+                                 "a YAML file.") from None
+            loaded = _parse(text, source=str(path))
             if loaded is None:
                 loaded = {}
             if not isinstance(loaded, dict):
