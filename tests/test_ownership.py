@@ -5,6 +5,7 @@ swapped, task names that cannot spoof the output)."""
 
 import json
 import os
+import shutil
 import stat
 from pathlib import Path
 
@@ -106,3 +107,48 @@ def test_an_oversized_config_file_is_refused_before_it_is_read(tmp_path, capsys)
     big.write_bytes(b"steps: 3\n\xff\xfe")
     assert main(["pretrain", "--config", str(big)]) == 2
     assert "is not UTF-8 text" in _one_line_error(capsys)
+
+
+# -- values are owned data: vep collect --resume never rewrites what it did not write -------------
+def _tree(path: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(path)): p.read_bytes() for p in sorted(path.rglob("*")) if p.is_file() and p.name != ".lock"}
+
+
+def test_collect_resume_on_a_finished_toy_dataset_refuses_other_games_and_keeps_the_values(tmp_path, capsys):
+    data = tmp_path / "d"
+    assert main(["toy", str(data), "--tasks", "2", "--episodes", "6"]) == 0
+    assert main(["values", str(data), "--gamma", "0.7"]) == 0
+    before = _tree(data)
+    capsys.readouterr()
+    # the issue's reproduction: this returned 0, kept the toy tasks and rewrote the values with gamma 0.95
+    assert main(["collect", str(data), "--games", "DemonAttack", "--frames", "5000", "--resume"]) == 2
+    err = _one_line_error(capsys)
+    assert err.startswith(f"error: {data} holds a finished dataset, written for tasks ['toy_0', 'toy_1'], not ['DemonAttack']")
+    assert _tree(data) == before and OfflineDataset.load(data).value_config["gamma"] == 0.7
+
+
+def test_collect_resume_on_a_finished_collection_returns_at_once_or_names_what_differs(tmp_path, capsys):
+    data = tmp_path / "d"
+    args = ["collect", str(data), "--games", "DemonAttack", "--frames", "200", "--envs", "2"]
+    assert main(args) == 0
+    assert main(["values", str(data), "--gamma", "0.7", "--reset-on-reward"]) == 0
+    before = _tree(data)
+    capsys.readouterr()
+    assert main([*args, "--resume"]) == 2  # the default --gamma 0.95 would have replaced the user's values
+    assert _one_line_error(capsys) == (
+        f"error: --resume: {data / 'values'} holds values computed with gamma 0.7, and this request asks for gamma 0.95: "
+        f"pass the same --gamma to finish the collection, or recompute the values with `vep values {data}` "
+        "(nothing was changed).")
+    for extra, named in ((["--seed", "1"], "(seed was 0, now 1)"), (["--games", "SpaceInvaders"], "not ['SpaceInvaders']"),
+                         (["--policy", "{kind: sticky, repeat: 0.5}"], "policy was {'kind': 'random'}, now {'kind': 'sticky'")):
+        assert main([*args, "--resume", *extra]) == 2
+        assert named in _one_line_error(capsys)
+    assert main([*args, "--resume", "--gamma", "0.7"]) == 0  # the same request: nothing to do
+    assert "already complete: nothing was written" in capsys.readouterr().out
+    assert _tree(data) == before
+    # killed after the dataset was finished but before its values: the resume writes them
+    for name in ("values", "collect_summary.json"):
+        target = data / name
+        shutil.rmtree(target) if target.is_dir() else target.unlink()
+    assert main([*args, "--resume"]) == 0
+    assert OfflineDataset.load(data).value_config["gamma"] == 0.95 and (data / "collect_summary.json").exists()

@@ -126,7 +126,10 @@ def cmd_collect(args) -> int:
 
     from ..config import _parse
     from ..data import OfflineDataset
+    from ..data.dataset import VALUES_DIR
+    from ..data.schema import METADATA_FILE, write_json_atomic
     from ..data.validation import episode_returns
+    from ..data.values import MonteCarloValue
     from ..suite import get_suite
 
     suite = get_suite(args.benchmark)
@@ -144,15 +147,29 @@ def cmd_collect(args) -> int:
         if options[name] is not None and name not in takes:
             raise ValueError(f"{flag} is not a setting of the {suite.name} collector (it takes {takes}).")
     options = {k: v for k, v in options.items() if v is not None}
+    out = Path(args.path) / "collect_summary.json"
+    finished = args.resume and (Path(args.path) / METADATA_FILE).exists()  # by an earlier request
     start = time.perf_counter()
+    # a finished dataset is checked against this request (games, policy, seed, frames...): it returns at once or refuses
     suite.collect(args.path, args.tasks or list(suite.default_tasks), args.frames, policy=policy, workers=args.workers,
                   chunk_frames=args.chunk_frames, seed=args.seed, resume=args.resume, **options)
     seconds = time.perf_counter() - start
     ds = OfflineDataset.load(args.path)
-    try:
-        ds.add_values(gamma=args.gamma, reset_on_reward=True)  # the authors' values (docs/reference.md, The authors' code)
-    except ValueError as err:  # e.g. a task without a single reward: the data stays, without values
-        print(f"warning: no Monte Carlo values added: {err}", file=sys.stderr)
+    values = {"gamma": args.gamma, "reset_on_reward": True}  # the authors' values (docs/reference.md, The authors' code)
+    if finished and ds.has_values:  # values this request did not write are the user's: never recomputed
+        wanted = MonteCarloValue(**values).config()
+        changed = sorted(k for k in set(wanted) | set(ds.value_config) if wanted.get(k) != ds.value_config.get(k))
+        if changed:
+            detail = ", ".join(f"{k} {ds.value_config.get(k)!r}" for k in changed)
+            asked = ", ".join(f"{k} {wanted.get(k)!r}" for k in changed)
+            raise ValueError(f"--resume: {ds.path / VALUES_DIR} holds values computed with {detail}, and this request asks "
+                             f"for {asked}: pass the same --gamma to finish the collection, or recompute the values with "
+                             f"`vep values {ds.path}` (nothing was changed).")
+    else:
+        try:
+            ds.add_values(**values)
+        except ValueError as err:  # e.g. a task without a single reward: the data stays, without values
+            print(f"warning: no Monte Carlo values added: {err}", file=sys.stderr)
     summary = ds.summary(bins=10)
     _print_summary(summary, ds.value_config, sys.stdout)
     for task in summary["tasks"]:  # goals reached (navigation, ant mazes) or games over (Atari)
@@ -163,10 +180,12 @@ def cmd_collect(args) -> int:
     speed = None if args.resume else len(ds) / seconds
     print(f"policy {json.dumps(policy)}: collected in {seconds:.1f} s"
           + (f", {speed:.0f} frames/s" if speed else " (resumed: no frames/s)"))
-    out = Path(args.path) / "collect_summary.json"
+    if finished and out.exists():
+        print(f"{args.path} was already complete: nothing was written; summary in {out}")
+        return 0
     # "timing" is the one part of the file that differs between two runs of the same collection
-    out.write_text(json.dumps({"summary": summary, "values": ds.value_config, "policy": policy, "returns": returns,
-                               "timing": {"seconds": seconds, "frames_per_second": speed}}, indent=2))
+    write_json_atomic(out, {"summary": summary, "values": ds.value_config, "policy": policy, "returns": returns,
+                            "timing": {"seconds": seconds, "frames_per_second": speed}})
     print(f"wrote {args.path}; summary in {out}")
     return 0
 

@@ -117,6 +117,9 @@ class OfflineDatasetWriter:
         self._lock = FolderLock(self.path, "dataset path").acquire()
         try:
             if finished:  # resumed after close() wrote the metadata: only the chunks' removal was left
+                # ... of the same request: another one must not pass for finished with this one's data
+                metadata = DatasetMetadata.load(self.path)
+                self._check_request(f"{self.path} holds a finished dataset, written", metadata.task_names, metadata.extra)
                 self.finished = True
                 shutil.rmtree(self._chunk_root, ignore_errors=True)
                 return
@@ -135,19 +138,9 @@ class OfflineDatasetWriter:
         self._chunk_root.mkdir(parents=True, exist_ok=True)
         for stale in self._chunk_root.glob(".tmp_*"):
             shutil.rmtree(stale)  # a chunk that was being written when the writer died
-        names = [t.name for t in self.tasks]
         for chunk in chunks:
             info = json.loads((chunk / CHUNK_INFO).read_text())
-            if info["tasks"] != names:
-                raise ValueError(f"{chunk} was written for tasks {info['tasks']}, not {names}.")
-            before = info.get("extra_metadata", self.extra_metadata)
-            if not self.extra_metadata:  # finishing a dataset, e.g. OfflineDatasetWriter(path, tasks, resume=True).close()
-                self.extra_metadata = dict(before)
-            if before != self.extra_metadata:
-                changed = sorted(k for k in set(before) | set(self.extra_metadata) if before.get(k) != self.extra_metadata.get(k))
-                detail = "; ".join(f"{k} was {before.get(k)!r}, now {self.extra_metadata.get(k)!r}" for k in changed)
-                raise ValueError(f"{chunk} was written with other settings ({detail}): resume with the same ones, "
-                                 "or write a new dataset.")
+            self._check_request(f"{chunk} was written", info["tasks"], info.get("extra_metadata", self.extra_metadata))
             damage = self._damage(chunk)
             if damage:
                 aside = self.path / DAMAGED_DIR / chunk.name
@@ -162,6 +155,23 @@ class OfflineDatasetWriter:
             self._frames += info["frames"]
         if self._info:
             self._template = read_memmap(self._chunk_root / min(self._info))[:0].clone()
+
+    def _check_request(self, what: str, tasks: list[str], extra: Mapping[str, Any]) -> None:
+        """Raise unless the folder's data (``what``: where it lies) was written for this
+        writer's tasks and settings (``extra_metadata``: policy, seed, frames, ...). A writer
+        given no settings (``OfflineDatasetWriter(path, tasks, resume=True).close()``,
+        finishing a dataset) takes the folder's."""
+        names = [t.name for t in self.tasks]
+        if tasks != names:
+            raise ValueError(f"{what} for tasks {tasks}, not {names}: resume with the same ones, or write a new dataset "
+                             "(nothing was changed).")
+        if not self.extra_metadata:
+            self.extra_metadata = dict(extra)
+        if extra != self.extra_metadata:
+            changed = sorted(k for k in set(extra) | set(self.extra_metadata) if extra.get(k) != self.extra_metadata.get(k))
+            detail = "; ".join(f"{k} was {extra.get(k)!r}, now {self.extra_metadata.get(k)!r}" for k in changed)
+            raise ValueError(f"{what} with other settings ({detail}): resume with the same ones, or write a new dataset "
+                             "(nothing was changed).")
 
     @staticmethod
     def _damage(chunk: Path) -> str | None:
