@@ -47,9 +47,14 @@ def test_every_file_written_has_the_mode_the_umask_gives(tmp_path, umask, mask, 
     assert main(["values", str(data), "--gamma", "0.9"]) == 0
     assert main(["inspect", str(data), "--json", str(tmp_path / "inspect.json")]) == 0
     assert main(["pretrain", f"dataset={data}", f"run_dir={run}", "steps=2", *PRETRAIN]) == 0
-    files = [p for p in tmp_path.rglob("*") if p.name != ".lock"]
-    assert {p.name for p in files} >= {"metadata.json", "config.json", "summary.json", "encoder.safetensors",
-                                      "trainer_rank0.pt", "manifest.json", "inspect.json"}
+    assert main(["collect", str(tmp_path / "atari"), "--games", "Phoenix", "--frames", "100", "--envs", "2"]) == 0
+    assert main(["train", "env=atari:Phoenix", "encoder=random", f"run_dir={tmp_path / 'ppo'}", "ppo.num_envs=2",
+                 "ppo.frames_per_batch=128", "ppo.total_frames=128", "ppo.collector_workers=0", "eval_episodes=0",
+                 "encoder_arch.embed_dim=8", "checkpoint_every=128"]) == 0
+    files = list(tmp_path.rglob("*"))
+    assert {p.name for p in files} >= {"metadata.json", "config.json", "summary.json", "encoder.safetensors", ".lock",
+                                      "trainer_rank0.pt", "manifest.json", "inspect.json", "collect_summary.json",
+                                      "state.pt", "metrics.json"}
     wrong = {str(p.relative_to(tmp_path)): oct(stat.S_IMODE(p.stat().st_mode)) for p in files
              if stat.S_IMODE(p.stat().st_mode) != (0o777 if p.is_dir() else 0o666) & ~mask}
     assert not wrong, wrong  # metadata, configs, summaries and encoders were 0600, their folders 0700

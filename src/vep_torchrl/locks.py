@@ -74,7 +74,7 @@ class FolderLock:
         if self.held:
             return self
         self.folder.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.folder / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
+        fd = os.open(self.folder / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o666)  # the umask's mode, like open()
         try:
             locked = False
             if fcntl is not None:
