@@ -5,6 +5,7 @@ swapped, task names that cannot spoof the output)."""
 
 import json
 import os
+import re
 import shutil
 import stat
 from pathlib import Path
@@ -78,7 +79,7 @@ def test_yaml_aliases_are_bounded_before_anything_is_built():
         _parse("[" * 5000 + "]" * 5000)
     # what configs do with aliases still reads: shared values and merge keys
     assert _parse("x: &x {k: 1}\ny: {<<: *x, z: 2}\nz: [*x, *x]") == {"x": {"k": 1}, "y": {"k": 1, "z": 2}, "z": [{"k": 1}] * 2}
-    assert len(_parse(_billion_laughs(levels=5))) == 5 and 9**5 < MAX_YAML_VALUES
+    assert len(_parse(_billion_laughs(levels=5))) == 5 and MAX_YAML_VALUES > 9**5
 
 
 def test_an_alias_bomb_config_is_refused_at_once_and_claims_nothing(tmp_path):
@@ -157,3 +158,87 @@ def test_collect_resume_on_a_finished_collection_returns_at_once_or_names_what_d
         shutil.rmtree(target) if target.is_dir() else target.unlink()
     assert main([*args, "--resume"]) == 0
     assert OfflineDataset.load(data).value_config["gamma"] == 0.95 and (data / "collect_summary.json").exists()
+
+
+# -- a clean terminal: VEP_DEBUG, SIGTERM, full disks and long names ------------------------------
+def _failing(monkeypatch, err: BaseException) -> None:
+    def command(args):
+        raise err
+
+    monkeypatch.setattr("vep_torchrl.cli.commands.cmd_report", command)
+
+
+@pytest.mark.parametrize("value, debugging", [("0", False), ("false", False), ("no", False), ("on", False), ("", False),
+                                              ("1", True), ("true", True), ("YES", True)])
+def test_vep_debug_is_on_only_for_1_true_or_yes(monkeypatch, capsys, value, debugging):
+    monkeypatch.setenv("VEP_DEBUG", value)  # VEP_DEBUG=0 used to show the traceback
+    _failing(monkeypatch, ZeroDivisionError("boom"))
+    if debugging:
+        with pytest.raises(ZeroDivisionError):
+            main(["report", "runs/x"])
+    else:
+        assert main(["report", "runs/x"]) == 1
+        assert "unexpected ZeroDivisionError: boom" in _one_line_error(capsys)
+
+
+def test_a_full_disk_anywhere_is_the_one_documented_line(monkeypatch, capsys, tmp_path):
+    import errno
+
+    _failing(monkeypatch, OSError(errno.ENOSPC, "No space left on device", str(tmp_path / "run" / "encoder.safetensors")))
+    assert main(["report", "runs/x"]) == 1
+    err = _one_line_error(capsys)
+    assert err.startswith("error: no space left on /") and f"while writing {tmp_path / 'run' / 'encoder.safetensors'}" in err
+    assert err.endswith("; nothing committed was lost: free some space and run it again (--resume continues a collection "
+                        "or a run)")
+
+
+def test_a_full_disk_while_an_encoder_is_saved_is_the_no_space_line(monkeypatch, tmp_path):
+    from vep_torchrl.data import memmap_io
+    from vep_torchrl.errors import NoSpaceError
+    from vep_torchrl.models import build_encoder, save_encoder
+
+    encoder = build_encoder({"embed_dim": 8}, (3, 64, 64))
+    save_encoder(encoder, tmp_path / "enc")
+    before = _tree(tmp_path / "enc")
+    usage = shutil.disk_usage("/")
+    monkeypatch.setattr(memmap_io.shutil, "disk_usage", lambda _: usage._replace(free=1 << 20))
+    with pytest.raises(NoSpaceError, match=r"^no space left on .*: needed \d+ MB, free 1 MB; nothing committed was lost"):
+        save_encoder(encoder, tmp_path / "enc")  # was "unexpected SafetensorError"
+    assert _tree(tmp_path / "enc") == before and [p.name for p in tmp_path.iterdir()] == ["enc"]
+
+
+def test_a_file_name_too_long_is_one_short_line(monkeypatch, capsys, tmp_path):
+    long = "k" * 5000
+    assert main(["pretrain", f"dataset={tmp_path / long}", f"run_dir={tmp_path / 'run'}"]) in (1, 2)
+    err = _one_line_error(capsys)
+    assert len(err) < 300 and long not in err, err
+    from vep_torchrl.data.memmap_io import check_key
+
+    with pytest.raises(ValueError, match=r"is 5000 characters, more than the 200 a key may have"):
+        check_key(long)
+
+
+def test_sigterm_ends_a_pretraining_run_like_ctrl_c_and_the_resume_finishes_it(toy, tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    run = tmp_path / "run"
+    argv = [sys.executable, "-m", "vep_torchrl.cli", "pretrain", f"dataset={toy}", f"run_dir={run}", *PRETRAIN, "prefetch=2"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen([*argv, "steps=100000"], stderr=subprocess.PIPE, text=True, env=env)
+    deadline = time.time() + 120
+    while not list(run.glob("checkpoints/step_*/COMPLETE")) and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143, err
+    assert "Traceback" not in err and re.findall(r"error: .*", err) == [  # no traceback, no leaked-semaphore warning
+        "error: terminated (SIGTERM); what was committed is kept: pretrain, train and collect continue with --resume, "
+        "experiment by running it again"], err
+    assert "leaked" not in err and (run / ".lock").read_text() == ""  # the lock was released
+    step = int(sorted(run.glob("checkpoints/step_*/COMPLETE"))[-1].read_text())
+    done = subprocess.run([*argv, f"steps={step + 2}", "--resume"], capture_output=True, text=True, env=env, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert json.loads((run / "summary.json").read_text())["steps"] == step + 2

@@ -3,9 +3,14 @@ command line), and its error policy (:func:`main`)."""
 
 from __future__ import annotations
 
+import errno
 import os
+import signal
 import sys
+import threading
+from pathlib import Path
 
+from ..errors import NoSpaceError
 from .commands import DEMO
 from .parser import DEBUG_ENV, UsageError, build_parser, parse_args
 
@@ -34,7 +39,33 @@ def _message(err: BaseException) -> str:
 
 
 def _debugging(argv: list[str]) -> bool:
-    return os.environ.get(DEBUG_ENV, "").strip().lower() in ("1", "true", "yes", "on") or "--debug" in argv
+    """``--debug``, or ``VEP_DEBUG`` set to 1, true or yes (any case); ``VEP_DEBUG=0`` is off."""
+    return os.environ.get(DEBUG_ENV, "").strip().lower() in ("1", "true", "yes") or "--debug" in argv
+
+
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the program is, so that it ends a run as Ctrl-C does: every
+    ``finally`` and context manager runs (locks released, workers and prefetch threads
+    stopped), and what was committed is kept."""
+
+
+def _terminate(signum, frame) -> None:
+    raise _Terminated()
+
+
+def _os_message(err: OSError) -> str:
+    """The one line for an OSError: a full disk as the documented no-space line wherever it
+    happens, a file name too long without the name's thousands of characters."""
+    from ..data.memmap_io import no_space_error
+
+    name = err.filename if isinstance(err.filename, str) else None
+    if err.errno == errno.ENOSPC and not isinstance(err, NoSpaceError):
+        return str(no_space_error(Path(name).parent if name else Path.cwd(), f" while writing {name}" if name else ""))
+    if err.errno == errno.ENAMETOOLONG and name:
+        longest = max(Path(name).parts, key=len)
+        return (f"a file name is too long ({len(longest)} characters in {name[:60]!r}...; file systems take 255 bytes): "
+                "choose a shorter path, run_dir or key")
+    return _message(err)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -44,8 +75,9 @@ def main(argv: list[str] | None = None) -> int:
     bad arguments or config (argparse errors, ``ValueError``, ``KeyError``, ``TypeError``,
     ``FileNotFoundError``, ``FileExistsError``, YAML errors), 1 for failures while running
     (:mod:`vep_torchrl.errors`, other ``OSError`` and ``RuntimeError``, and anything
-    unexpected), 130 on Ctrl-C. ``--debug`` (before or after the subcommand) or
-    ``VEP_DEBUG=1`` re-raises instead, showing the traceback.
+    unexpected), 130 on Ctrl-C and 143 on SIGTERM (both end the run the same way, keeping
+    what was committed). ``--debug`` (before or after the subcommand) or ``VEP_DEBUG=1``
+    (``true``, ``yes``) re-raises instead, showing the traceback.
     """
     import yaml
 
@@ -57,14 +89,17 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {_message(err)}", file=sys.stderr)
         return 2
     debug = debug or bool(getattr(args, "debug", False))
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _terminate) if main_thread else None
     try:
         return args.func(args)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as err:
         if debug:
             raise
-        print("error: interrupted (Ctrl-C); what was committed is kept: pretrain, train and collect continue with "
+        how = "terminated (SIGTERM)" if isinstance(err, _Terminated) else "interrupted (Ctrl-C)"
+        print(f"error: {how}; what was committed is kept: pretrain, train and collect continue with "
               "--resume, experiment by running it again", file=sys.stderr)
-        return 130
+        return 128 + signal.SIGTERM if isinstance(err, _Terminated) else 130
     except (FileNotFoundError, FileExistsError, ValueError, KeyError, TypeError, yaml.YAMLError) as err:
         if debug:
             raise
@@ -73,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
     except (OSError, RuntimeError) as err:  # vep_torchrl.errors.*, a full disk, a lock held elsewhere...
         if debug:
             raise
-        print(f"error: {_message(err)}", file=sys.stderr)
+        print(f"error: {_os_message(err) if isinstance(err, OSError) else _message(err)}", file=sys.stderr)
         return 1
     except Exception as err:
         if debug:
@@ -81,3 +116,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: unexpected {type(err).__name__}: {_message(err)} (rerun with --debug for the traceback)",
               file=sys.stderr)
         return 1
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)

@@ -57,6 +57,8 @@ _DTYPES = {
         torch.float16, torch.bfloat16, torch.float32, torch.float64,
     )
 }
+#: the longest dataset key: ``<key>.memmap`` must fit a file name (255 bytes)
+_KEY_LENGTH = 200
 _KEY_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_-.")
 #: the entries of a meta.json that describe the folder, not a key
 _RESERVED = frozenset(("_type", "_class", "_format_version", "_names", "shape", "device"))
@@ -68,6 +70,9 @@ def check_key(key: str) -> str:
     """``key`` if it is a safe dataset key (letters, digits, ``_ - .``; it names a file)."""
     if not isinstance(key, str) or not key or key in (".", "..") or not set(key) <= _KEY_CHARS:
         raise ValueError(f"dataset key {key!r} must be letters, digits, '_', '-' or '.' (it names a file); rename it.")
+    if len(key) > _KEY_LENGTH:
+        raise ValueError(f"dataset key {key[:40]!r}... is {len(key)} characters, more than the {_KEY_LENGTH} a key may have "
+                         "(it names a file); rename it.")
     return key
 
 
