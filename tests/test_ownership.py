@@ -242,3 +242,30 @@ def test_sigterm_ends_a_pretraining_run_like_ctrl_c_and_the_resume_finishes_it(t
     done = subprocess.run([*argv, f"steps={step + 2}", "--resume"], capture_output=True, text=True, env=env, timeout=120)
     assert done.returncode == 0, done.stderr
     assert json.loads((run / "summary.json").read_text())["steps"] == step + 2
+
+
+# -- task names: validated when written, escaped when printed ---------------------------------------
+@pytest.mark.parametrize("name, why", [("\x1b[2Jvalid", r"holds 1 control or formatting character\(s\) \(\\x1b\)"),
+                                       ("ok\rspoofed", r"\(\\r\)"), ("abc\u202edef", r"\(\\u202e\)"),
+                                       ("   ", "is blank"), ("x" * 201, "is 201 characters, more than 200")])
+def test_a_task_name_that_could_spoof_the_terminal_is_refused_before_anything_is_written(tmp_path, name, why):
+    from vep_torchrl import OfflineDatasetWriter
+
+    with pytest.raises(ValueError, match=rf"^tasks\[1\]: task name .* {why}; task names are printed"):
+        OfflineDatasetWriter(tmp_path / "d", ["fine", name])
+    assert not (tmp_path / "d").exists()
+    with pytest.raises(ValueError, match=r"\['a'\] appear more than once"):
+        OfflineDatasetWriter(tmp_path / "d", ["a", "b", "a"])
+
+
+def test_task_names_read_from_a_file_are_escaped_when_printed(toy, capsys):
+    meta = json.loads((toy / "metadata.json").read_text())
+    meta["tasks"][0]["name"] = "\x1b[2J\x1b[32mall fine\u202e"  # written by hand: clears the screen, hides the rest
+    (toy / "metadata.json").write_text(json.dumps(meta))
+    assert main(["inspect", str(toy)]) == 0
+    out = capsys.readouterr().out
+    assert "\x1b" not in out and "\u202e" not in out and "\\x1b[2J\\x1b[32mall fine\\u202e" in out
+    meta["tasks"][1]["name"] = meta["tasks"][0]["name"]
+    (toy / "metadata.json").write_text(json.dumps(meta))
+    assert main(["inspect", str(toy)]) == 2  # two tasks of one name: which one a name means would be a guess
+    assert _one_line_error(capsys).startswith(f"error: {toy / 'metadata.json'}: field 'tasks' names ['\\x1b[2J")

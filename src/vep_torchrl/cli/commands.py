@@ -16,6 +16,9 @@ def _bar(count: int, peak: int, width: int = 30) -> str:
 
 
 def _print_summary(summary: dict, value_config: dict | None, out) -> None:
+    from ..data.schema import shown
+
+    summary = {**summary, "tasks": [{**t, "task": shown(t["task"])} for t in summary["tasks"]]}  # names from a file
     print(
         f"frames {summary['frames']}  episodes {summary['episodes']}  frame shape "
         f"{tuple(summary['frame_shape'])}",
@@ -127,7 +130,7 @@ def cmd_collect(args) -> int:
     from ..config import _parse
     from ..data import OfflineDataset
     from ..data.dataset import VALUES_DIR
-    from ..data.schema import METADATA_FILE, write_json_atomic
+    from ..data.schema import METADATA_FILE, shown, write_json_atomic
     from ..data.validation import episode_returns
     from ..data.values import MonteCarloValue
     from ..suite import get_suite
@@ -173,7 +176,7 @@ def cmd_collect(args) -> int:
     summary = ds.summary(bins=10)
     _print_summary(summary, ds.value_config, sys.stdout)
     for task in summary["tasks"]:  # goals reached (navigation, ant mazes) or games over (Atari)
-        print(f"{task['task']}: {task['terminated_episodes']}/{task['episodes']} episodes terminated "
+        print(f"{shown(task['task'])}: {task['terminated_episodes']}/{task['episodes']} episodes terminated "
               f"({task['terminated_episodes'] / max(task['episodes'], 1):.0%}), mean length {task['episode_length_mean']:.0f} steps")
     returns = episode_returns(summary)  # the summary tables above print the same per task
     # a resumed run wrote only part of the frames it finds: its rate would be meaningless

@@ -72,6 +72,35 @@ def write_json_atomic(path: str | os.PathLike, obj: Any) -> None:
     write_atomic(path, json.dumps(obj, indent=2, sort_keys=True).encode())
 
 
+#: the longest task name a dataset may be written with
+MAX_TASK_NAME = 200
+
+
+def shown(text: str) -> str:
+    """``text`` safe to print: every character that is not printable (control characters,
+    ANSI escapes, carriage returns, bidi overrides) written as its escape (``\\x1b``,
+    ``\\u202e``), so that a name read from a file cannot rewrite the terminal's output."""
+    return "".join(c if c.isprintable() else ascii(c)[1:-1] for c in str(text))
+
+
+def check_task_names(names: list[str], source: str = "tasks") -> None:
+    """Raise ``ValueError`` unless every task name is printable (no control or formatting
+    characters), not blank, at most :data:`MAX_TASK_NAME` characters, and unique: what a
+    dataset is written with (names read back are printed through :func:`shown`, or with
+    ``!r``, which escapes the same characters)."""
+    for i, name in enumerate(names):
+        bad = [c for c in name if not c.isprintable()]
+        if bad or not name.strip() or len(name) > MAX_TASK_NAME:
+            why = (f"holds {len(bad)} control or formatting character(s) ({shown(''.join(dict.fromkeys(bad)))})" if bad
+                   else "is blank" if not name.strip() else f"is {len(name)} characters, more than {MAX_TASK_NAME}")
+            raise ValueError(f"{source}[{i}]: task name {name[:60]!r} {why}; task names are printed, so they "
+                             "take letters, digits, spaces and punctuation: rename it.")
+    repeated = sorted({n for n in names if names.count(n) > 1})
+    if repeated:
+        raise ValueError(f"{source}: task names must be unique, and {repeated} appear more than once: "
+                         "rename them, or merge their frames into one task.")
+
+
 @dataclass
 class TaskInfo:
     """Where one task's frames come from."""
@@ -174,6 +203,10 @@ class DatasetMetadata:
                 coerced.append(TaskInfo.coerce(task))
             except (TypeError, ValueError) as err:
                 raise ValueError(f"{source}: tasks[{i}]: {err}") from None
+        names = [t.name for t in coerced]
+        repeated = sorted({n for n in names if names.count(n) > 1})
+        if repeated:  # which task a name means would depend on the reader
+            raise ValueError(f"{source}: field 'tasks' names {repeated} more than once; {corrupt}.")
         shape = d["frame_shape"]
         if not isinstance(shape, (list, tuple)) or not all(is_int(n) and n >= 1 for n in shape):
             raise bad("frame_shape", "a list of positive integers such as [3, 84, 84]")
@@ -190,6 +223,7 @@ class DatasetMetadata:
         return cls(**kwargs)
 
     def save(self, directory: str | os.PathLike) -> None:
+        check_task_names(self.task_names)
         write_json_atomic(Path(directory) / METADATA_FILE, self.to_dict())
 
     @classmethod

@@ -40,6 +40,7 @@ from .schema import (
     TASK,
     DatasetMetadata,
     TaskInfo,
+    check_task_names,
 )
 
 __all__ = ["OfflineDatasetWriter", "frames_to_tensordict"]  # frames_to_tensordict: re-exported from .frames
@@ -83,9 +84,7 @@ class OfflineDatasetWriter:
         if chunk_frames < 1:
             raise ValueError(f"chunk_frames must be >= 1, got {chunk_frames}.")
         self.tasks = [TaskInfo.coerce(t) for t in tasks]
-        names = [t.name for t in self.tasks]
-        if len(set(names)) != len(names):
-            raise ValueError(f"task names must be unique, got {names}.")
+        check_task_names([t.name for t in self.tasks])  # before any frame is collected
         self.path = Path(path) if path is not None else None
         self.chunk_frames = chunk_frames
         self.extra_metadata = dict(extra_metadata or {})
