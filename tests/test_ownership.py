@@ -269,3 +269,30 @@ def test_task_names_read_from_a_file_are_escaped_when_printed(toy, capsys):
     (toy / "metadata.json").write_text(json.dumps(meta))
     assert main(["inspect", str(toy)]) == 2  # two tasks of one name: which one a name means would be a guess
     assert _one_line_error(capsys).startswith(f"error: {toy / 'metadata.json'}: field 'tasks' names ['\\x1b[2J")
+
+
+# -- settings that imply absurd memory or data are refused before anything is allocated ------------
+@pytest.mark.parametrize("setting, message", [
+    ("encoder.embed_dim=1000000000", r"^error: encoder \{'class': 'ConvEncoder', 'embed_dim': 1000000000\} \(3,137,000,071,840 "
+     r"parameters, 16 bytes each to train\) with batch_size=4 \(3 x \[1, 84, 84\] float frames a sample\) needs at least "
+     r"45\.6 TB of memory, and this machine has [\d.]+ [KMGT]B available: lower encoder\.embed_dim or batch_size\.$"),
+    ("batch_size=100000", r"^error: batch_size=100000 is more than the 764 frames of .*: lower batch_size \(at most 764\)"),
+    ("frame_stack=500", r"^error: frame_stack=500 is longer than every episode of .* \(the longest has 100 frames\), so no "
+     r"stack could be drawn: lower frame_stack to at most 100\.$"),
+])
+def test_settings_the_dataset_or_machine_cannot_hold_are_refused_at_once(toy, tmp_path, capsys, setting, message):
+    import time
+
+    run = tmp_path / "run"
+    start = time.perf_counter()
+    assert main(["pretrain", f"dataset={toy}", f"run_dir={run}", "steps=2", *PRETRAIN, setting]) == 2
+    assert re.match(message, _one_line_error(capsys)) and time.perf_counter() - start < 30
+    assert not run.exists()  # nothing claimed
+
+
+def test_encoder_parameters_are_counted_without_allocating():
+    from vep_torchrl.models import build_encoder
+    from vep_torchrl.models.encoders import encoder_parameters
+
+    spec = {"class": "DMCVBEncoder", "embed_dim": 16}
+    assert encoder_parameters(spec, (3, 64, 64)) == sum(p.numel() for p in build_encoder(spec, (3, 64, 64)).parameters())

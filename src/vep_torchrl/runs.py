@@ -27,7 +27,9 @@ from .errors import CheckpointError
 from .locks import LOCK_FILE, FolderLock
 
 __all__ = [
+    "available_memory",
     "check_logger",
+    "check_memory",
     "check_run_dir",
     "checkpoint_dir",
     "complete_checkpoints",
@@ -96,6 +98,39 @@ def open_run_dir(run_dir: str | os.PathLike, kind: str, *, resume: bool) -> Fold
         lock.release()
         raise
     return lock
+
+
+def available_memory() -> int | None:
+    """Bytes of memory this machine can give a process now (``MemAvailable``), or ``None``
+    where the system does not say."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def _size(n: float) -> str:
+    for unit in ("B", "KB", "MB", "GB", "TB"):
+        if n < 1024 or unit == "TB":
+            return f"{n:.1f} {unit}" if unit != "B" else f"{int(n)} B"
+        n /= 1024
+    raise AssertionError  # the loop returns at TB
+
+
+def check_memory(needed: int, what: str, fix: str) -> None:
+    """Raise ``ValueError`` before anything is allocated when ``what`` (the settings and
+    the estimate's terms) needs more than the machine's available memory; ``fix`` says
+    which setting to lower."""
+    free = available_memory()
+    if free is not None and needed > free:
+        raise ValueError(f"{what} needs at least {_size(needed)} of memory, and this machine has {_size(free)} "
+                         f"available: {fix}.")
 
 
 def checkpoint_dir(run_dir: str | os.PathLike, step: int) -> Path:

@@ -13,7 +13,7 @@ from typing import Any
 import torch
 from torch import nn
 
-__all__ = ["ENCODERS", "ConvEncoder", "DMCVBEncoder", "ImageEncoder", "TEncoder", "build_encoder", "register_encoder"]
+__all__ = ["ENCODERS", "ConvEncoder", "DMCVBEncoder", "ImageEncoder", "TEncoder", "build_encoder", "encoder_parameters", "register_encoder"]
 
 
 class ImageEncoder(nn.Module):
@@ -153,6 +153,14 @@ def register_encoder(cls: type[ImageEncoder]) -> type[ImageEncoder]:
 
 for _cls in (ConvEncoder, DMCVBEncoder, TEncoder):
     register_encoder(_cls)
+
+
+def encoder_parameters(spec: dict[str, Any], frame_shape: Sequence[int], *, source: str = "the data") -> int:
+    """How many parameters :func:`build_encoder` would give this encoder, counted on
+    torch's ``meta`` device: nothing is allocated, so an absurd ``embed_dim`` costs nothing
+    to measure."""
+    with torch.device("meta"):
+        return sum(p.numel() for p in build_encoder(spec, frame_shape, source=source).parameters())
 
 
 def build_encoder(spec: dict[str, Any], frame_shape: Sequence[int], *, source: str = "the data") -> ImageEncoder:

@@ -26,10 +26,11 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from ..data.dataset import OfflineDataset
-from ..data.schema import PIXELS, package_versions, write_json_atomic
+from ..data.schema import EPISODE, PIXELS, package_versions, write_json_atomic
 from ..models.checkpoint import save_encoder
-from ..models.encoders import ImageEncoder, build_encoder
+from ..models.encoders import ImageEncoder, build_encoder, encoder_parameters
 from ..runs import (
+    check_memory,
     check_run_dir,
     checkpoint_dir,
     complete_checkpoints,
@@ -138,7 +139,27 @@ class Pretrainer:
 
     def _build_encoder(self) -> ImageEncoder:
         c, h, w = self.dataset.frame_shape
+        self._check_sizes((c * self.config.frame_stack, h, w))  # before anything is allocated
         return build_encoder(self.config.encoder, (c * self.config.frame_stack, h, w), source="the dataset")
+
+    def _check_sizes(self, shape: tuple[int, int, int]) -> None:
+        """Refuse settings the dataset cannot feed (a batch larger than its frames, a frame
+        stack longer than its episodes) or the machine cannot hold (the estimate: 16 bytes
+        per parameter for weights, gradients and Adam's moments, plus a batch of triplets of
+        float frames)."""
+        cfg, frames = self.config, len(self.dataset)
+        if cfg.batch_size > frames:
+            raise ValueError(f"batch_size={cfg.batch_size} is more than the {frames} frames of {cfg.dataset}: lower batch_size "
+                             f"(at most {frames}), or pretrain on more data.")
+        if cfg.frame_stack > 1:
+            longest = int(torch.bincount(self.dataset.data.get(EPISODE)).max())
+            if cfg.frame_stack > longest:
+                raise ValueError(f"frame_stack={cfg.frame_stack} is longer than every episode of {cfg.dataset} (the longest "
+                                 f"has {longest} frames), so no stack could be drawn: lower frame_stack to at most {longest}.")
+        params = encoder_parameters(cfg.encoder, shape, source="the dataset")
+        check_memory(16 * params + cfg.batch_size * 3 * math.prod(shape) * 4,
+                     f"encoder {cfg.encoder} ({params:,} parameters, 16 bytes each to train) with batch_size={cfg.batch_size} "
+                     f"(3 x {list(shape)} float frames a sample)", "lower encoder.embed_dim or batch_size")
 
     def _build_optimizer(self) -> torch.optim.Optimizer:
         spec = dict(self.config.optimizer)
