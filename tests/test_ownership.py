@@ -296,3 +296,115 @@ def test_encoder_parameters_are_counted_without_allocating():
 
     spec = {"class": "DMCVBEncoder", "embed_dim": 16}
     assert encoder_parameters(spec, (3, 64, 64)) == sum(p.numel() for p in build_encoder(spec, (3, 64, 64)).parameters())
+
+
+# -- values are owned data: runs record what they trained on, swaps are whole and locked ------------
+def test_a_run_records_the_fingerprints_and_resume_refuses_other_values(toy, tmp_path, capsys):
+    run = tmp_path / "run"
+    assert main(["pretrain", f"dataset={toy}", f"run_dir={run}", "steps=2", *PRETRAIN]) == 0
+    recorded = json.loads((run / "summary.json").read_text())["dataset_fingerprint"]
+    assert recorded == json.loads((run / "config.json").read_text())["dataset_fingerprint"] == OfflineDataset.load(toy).fingerprint
+    assert set(recorded) == {"frames", "values"} and all(len(v) == 64 for v in recorded.values())
+    assert main(["values", str(toy), "--gamma", "0.7"]) == 0  # someone recomputes the values the run trained on
+    changed = OfflineDataset.load(toy).fingerprint
+    assert changed["frames"] == recorded["frames"] and changed["values"] != recorded["values"]
+    capsys.readouterr()
+    for steps in (2, 4):  # the finished run, and continuing it: both would have gone on with the new values
+        assert main(["pretrain", f"dataset={toy}", f"run_dir={run}", f"steps={steps}", *PRETRAIN, "--resume"]) == 2
+        assert _one_line_error(capsys) == (
+            f"error: --resume: {run} trained on {toy} up to step 2: the dataset changed since (values fingerprint was "
+            f"{recorded['values'][:12]}, now {changed['values'][:12]}): restore the values it trained on (or recompute them "
+            "with the same settings), or start a new run_dir.")
+    assert main(["values", str(toy), "--gamma", "0.95"]) == 0  # the same settings give the same values, byte for byte
+    assert OfflineDataset.load(toy).fingerprint == recorded
+    assert main(["pretrain", f"dataset={toy}", f"run_dir={run}", "steps=4", *PRETRAIN, "--resume"]) == 0
+
+
+def test_a_reader_keeps_the_values_it_mapped_and_a_second_writer_is_locked_out(toy, capsys):
+    from vep_torchrl.locks import FolderLock
+
+    reader = OfflineDataset.load(toy)
+    old = reader.data["mc_value"].clone()
+    OfflineDataset.load(toy).add_values(0.5)  # vep values while a pretraining run reads the dataset
+    assert reader.data["mc_value"].equal(old) and reader.value_config["gamma"] == 0.95  # the old values, whole
+    assert not OfflineDataset.load(toy).data["mc_value"].equal(old)
+    assert not (toy / ".lock").exists()  # a finished dataset is left without a lock file
+    with FolderLock(toy, "dataset"):  # another process writing the dataset (a collection, vep values)
+        assert main(["values", str(toy), "--gamma", "0.7"]) == 1
+        assert re.match(rf"error: {toy} is in use by process {os.getpid()} on .*: wait for it to finish, or choose another "
+                        "dataset\\.$", _one_line_error(capsys))
+    assert OfflineDataset.load(toy).value_config["gamma"] == 0.5
+
+
+_KILL_AT = """
+import os, sys
+from vep_torchrl import OfflineDataset
+from vep_torchrl.data import dataset, memmap_io
+point, renames = sys.argv[2], []
+real_rename, real_write, real_digest = os.rename, memmap_io.write_memmap, memmap_io.file_digest
+def rename(a, b):  # os.rename itself: the swap's two renames, values -> .old_values and .new_values -> values
+    swap = os.path.basename(b) in (".old_values", "values")
+    renames.extend([b] if swap else [])
+    if swap and point == "between the renames" and len(renames) == 2:
+        os._exit(9)  # as SIGKILL: no cleanup runs
+    real_rename(a, b)
+    if swap and point == "after the swap" and len(renames) == 2:
+        os._exit(9)
+def write(parts, directory, **kw):
+    out = real_write(parts, directory, **kw)
+    if point == "before the swap":  # the new folder is complete, not yet swapped in
+        os._exit(9)
+    return out
+def digest(path, *args):
+    if point == "while writing":  # the new values' files are written, their manifest is not
+        os._exit(9)
+    return real_digest(path, *args)
+dataset.os.rename, dataset.write_memmap, memmap_io.file_digest = rename, write, digest
+OfflineDataset.load(sys.argv[1]).add_values(0.5)
+"""
+
+
+@pytest.mark.parametrize("point", ["while writing", "before the swap", "between the renames", "after the swap"])
+def test_a_kill_while_values_are_rewritten_loses_nothing_and_mixes_nothing(toy, point):
+    import subprocess
+    import sys
+
+    old = OfflineDataset.load(toy)
+    new = OfflineDataset(old.data.exclude("mc_value").clone(), old.metadata).add_values(0.5)  # in memory: written nowhere
+    proc = subprocess.run([sys.executable, "-c", _KILL_AT, str(toy), point], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 9, proc.stderr
+    left = {p.name for p in toy.iterdir()}
+    assert ("values" in left, ".old_values" in left) == {"while writing": (True, False), "before the swap": (True, False),
+                                                         "between the renames": (False, True), "after the swap": (True, True)}[point]
+    after = OfflineDataset.load(toy)  # a reader, then: the old values or the new ones, whole
+    swapped = point == "after the swap"
+    assert after.value_config == (new if swapped else old).value_config and after.validate() == [] and after.verify() == []
+    assert after.data["mc_value"].equal((new if swapped else old).data["mc_value"])
+    assert (after.fingerprint["values"] == old.fingerprint["values"]) is not swapped
+    OfflineDataset.load(toy).add_values(0.5)  # the next writer finds the folder as the kill left it, and finishes
+    final = OfflineDataset.load(toy)
+    assert final.data["mc_value"].equal(new.data["mc_value"]) and final.verify() == []
+    assert sorted(p.name for p in toy.iterdir()) == ["data", "metadata.json", "values"]
+
+
+def test_the_experiment_reuses_a_finished_pretraining_only_on_the_values_it_trained_on(tmp_path, capsys):
+    args = ["experiment", "train_games=[SpaceInvaders]", "test_games=[Phoenix]", "methods=[vep]", "seeds=[0]",
+            "collect={frames_per_game: 300, num_envs: 2, chunk_frames: 100}", "diagnostics={}",
+            "pretrain={steps: 2, batch_size: 8, checkpoint_every: 2, log_every: 1}",
+            "train={ppo: {num_envs: 2, frames_per_batch: 64, total_frames: 64, minibatch: 32, collector_workers: 0}, "
+            "eval_episodes: 0, checkpoint_every: 64}", f"run_dir={tmp_path}"]
+    assert main(args) == 0
+    data = tmp_path / "data"
+    trained = json.loads((tmp_path / "pretrain" / "vep" / "summary.json").read_text())["dataset_fingerprint"]
+    assert main(["values", str(data), "--gamma", "0.7", "--reset-on-reward"]) == 0
+    capsys.readouterr()
+    assert main(args) == 2  # it recomputed them with its own settings and went on, without a word
+    assert _one_line_error(capsys).startswith(f"error: {data / 'values'} holds values computed with {{'gamma': 0.7}}, not "
+                                              "the experiment's")
+    ds = OfflineDataset.load(data)
+    ds._write_values(data, ds.data["mc_value"] * 0.5, {**ds.value_config, "gamma": 0.95})  # other values, same settings
+    now = OfflineDataset.load(data).fingerprint
+    assert main(args) == 2
+    assert _one_line_error(capsys) == (
+        f"error: {tmp_path / 'pretrain' / 'vep'} is finished: the dataset changed since (values fingerprint was "
+        f"{trained['values'][:12]}, now {now['values'][:12]}): restore the values it trained on, or use a new run_dir.")

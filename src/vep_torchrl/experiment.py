@@ -336,7 +336,10 @@ def run_experiment(config: ExperimentConfig) -> dict[str, Any]:
 
 
 def _run_steps(config: ExperimentConfig, root: Path) -> dict[str, Any]:
+    import json
+
     from .data import OfflineDataset
+    from .data.dataset import check_fingerprint
     from .pretrain import Pretrainer, get_method
     from .report import make_report
     from .rl.train import run_training
@@ -354,7 +357,12 @@ def _run_steps(config: ExperimentConfig, root: Path) -> dict[str, Any]:
     wanted = {"binarize": True, "normalize": False, **config.values}
     # values only where a method samples by them (the diagnostics probe them too)
     needed = bool(config.diagnostics) or any(get_method(m).needs_values for m in config.pretrain_methods)
-    if needed and (not dataset.has_values or any(dataset.value_config.get(k) != v for k, v in wanted.items())):
+    changed = dataset.has_values and {k: dataset.value_config.get(k) for k, v in wanted.items() if dataset.value_config.get(k) != v}
+    if needed and changed and _started(root)["values"]:  # values a begun step used, changed by someone else
+        raise ValueError(f"{data / 'values'} holds values computed with {changed}, not the experiment's {wanted}, and steps "
+                         f"that read them have begun: restore them (`vep values {data}` with the experiment's settings), or "
+                         "use a new run_dir (nothing was changed).")
+    if needed and (not dataset.has_values or changed):
         print(f"[values] {wanted}")
         dataset.add_values(**config.values)
 
@@ -362,7 +370,10 @@ def _run_steps(config: ExperimentConfig, root: Path) -> dict[str, Any]:
         run = root / "pretrain" / method
         done, started = (run / "summary.json").exists(), (run / "config.json").exists()
         print(f"[pretrain] {method} -> {run}: {_status(done, started)}")
-        if not done:
+        if done:  # reused only on the frames and values it was trained on
+            check_fingerprint(json.loads((run / "summary.json").read_text()).get("dataset_fingerprint"), dataset.fingerprint,
+                              f"{run} is finished", "restore the values it trained on, or use a new run_dir")
+        else:
             Pretrainer(_pretrain_config(config, root, method), resume=started).run()
 
     architecture, frame_stack = _architecture(config)

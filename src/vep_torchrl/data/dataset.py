@@ -10,6 +10,10 @@ read through a TorchRL ``TensorStorage``. On disk::
 
 Raw frames are never rewritten; values live in their own folder so that recomputing them
 (another gamma, another mode) replaces that folder atomically and leaves the frames alone.
+Values are written under the dataset's lock, and a reader sees the old values or the new
+ones whole, never a mix or none (:meth:`OfflineDataset._write_values`). A loaded dataset
+knows the :attr:`~OfflineDataset.fingerprint` of the frames and values it mapped, which runs
+record so that a resume on other values is refused (:func:`check_fingerprint`).
 
 Sampled frames are read from the files with positional reads (:class:`DatasetStorage`,
 :func:`read_rows`), not through the memory map: a page fault on a map reads the kernel's
@@ -22,6 +26,7 @@ maps nothing (docs/design.md, Performance targets).
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
 import shutil
@@ -39,15 +44,40 @@ from torchrl.data import (
 )
 
 from ..errors import DatasetError
-from .memmap_io import check_inside, read_memmap, verify_manifest, write_memmap
+from ..locks import LOCK_FILE, FolderLock
+from .memmap_io import MANIFEST, check_inside, read_memmap, verify_manifest, write_memmap
 from .schema import EPISODE, METADATA_FILE, PIXELS, TASK, VALUE, DatasetMetadata, TaskInfo
 from .values import MonteCarloValue
 from .writer import CHUNKS_DIR, DATA_DIR, OfflineDatasetWriter
 
-__all__ = ["DatasetStorage", "OfflineDataset", "read_rows"]
+__all__ = ["DatasetStorage", "OfflineDataset", "check_fingerprint", "read_rows"]
 
 VALUES_DIR = "values"
 VALUES_CONFIG = "config.json"
+#: where the values being replaced wait, between the two renames of a swap
+OLD_VALUES_DIR = f".old_{VALUES_DIR}"
+
+
+def _manifest_digest(folder: Path) -> str | None:
+    """The SHA-256 of ``folder``'s manifest (which holds every file's SHA-256): one string
+    that changes whenever a byte of the folder does; ``None`` for a folder from before
+    manifests."""
+    try:
+        return hashlib.sha256((folder / MANIFEST).read_bytes()).hexdigest()
+    except FileNotFoundError:
+        return None
+
+
+def check_fingerprint(before: Mapping[str, Any] | None, now: Mapping[str, Any] | None, what: str, fix: str) -> None:
+    """Raise ``ValueError`` when a dataset's fingerprint (:attr:`OfflineDataset.fingerprint`)
+    differs from the one ``what`` recorded, naming both (12 hex digits of each); a side that
+    is unknown (``None``: no record, or a folder without a manifest) is not compared."""
+    if not before or not now:
+        return
+    changed = [k for k in ("values", "frames") if before.get(k) and now.get(k) != before.get(k)]
+    if changed:
+        detail = "; ".join(f"{k} fingerprint was {str(before.get(k))[:12]}, now {str(now.get(k))[:12]}" for k in changed)
+        raise ValueError(f"{what}: the dataset changed since ({detail}): {fix}.")
 
 
 def _row_file(tensor: torch.Tensor) -> tuple[str, int, int] | None:
@@ -196,6 +226,10 @@ class OfflineDataset:
         self.metadata = metadata
         self.path = Path(path) if path is not None else None
         self.value_config = dict(value_config) if value_config is not None else None
+        #: ``{"frames": ..., "values": ...}``: the SHA-256 of the manifests of the frames and
+        #: values this dataset holds (set by :meth:`load` and :meth:`add_values`; ``None``
+        #: in memory or for folders from before manifests)
+        self.fingerprint: dict[str, str | None] | None = None
 
     # -- construction ---------------------------------------------------------------
     @classmethod
@@ -282,18 +316,35 @@ class OfflineDataset:
         if data.numel() != metadata.num_frames:
             raise DatasetError(f"{data_dir} holds {data.numel()} frames where {path / METADATA_FILE} says "
                                f"{metadata.num_frames}; the dataset is damaged.")
-        value_config = None
-        values_dir = path / VALUES_DIR
-        if values_dir.exists():
-            values = read_memmap(values_dir, root=path)
+        value_config, values_digest = None, None
+        for _ in range(3):  # a swap between reading the manifest and mapping the folder: read them again
+            values_dir = path / VALUES_DIR
+            if not values_dir.exists() and (path / OLD_VALUES_DIR).exists():
+                values_dir = path / OLD_VALUES_DIR  # mid-swap (or killed there): the old values are the current ones
+            if not values_dir.exists():
+                break
+            try:
+                values_digest = _manifest_digest(values_dir)
+                values = read_memmap(values_dir, root=path)
+                value_config = json.loads(check_inside(values_dir / VALUES_CONFIG, path).read_text())
+            except (DatasetError, FileNotFoundError):
+                if values_dir.exists():
+                    raise
+                continue  # renamed away as it was read
+            if _manifest_digest(values_dir) == values_digest:
+                break
+        else:
+            raise DatasetError(f"{path / VALUES_DIR} kept changing while it was read: wait for `vep values` to finish.")
+        if value_config is not None:
             if values.batch_size != data.batch_size:
                 raise DatasetError(
                     f"{values_dir} holds {values.numel()} values for {data.numel()} frames; "
                     "recompute them with add_values()."
                 )
             data.update(values)
-            value_config = json.loads(check_inside(values_dir / VALUES_CONFIG, path).read_text())
-        return cls(data, metadata, path=path, value_config=value_config)
+        dataset = cls(data, metadata, path=path, value_config=value_config)
+        dataset.fingerprint = {"frames": _manifest_digest(data_dir), "values": values_digest}
+        return dataset
 
     def verify(self, *, checksums: bool = True) -> list[str]:
         """Compare the dataset's files with the manifests written beside them: one line per
@@ -401,24 +452,40 @@ class OfflineDataset:
         values = transform.compute(self.data)
         config = transform.config()
         if self.path is not None:
-            self._write_values(self.path, values, config)
+            digest = self._write_values(self.path, values, config)
+            self.fingerprint = {**(self.fingerprint or {}), "values": digest}
         self.data.set(VALUE, values)
         self.value_config = config
         return self
 
     @staticmethod
-    def _write_values(path: Path, values: torch.Tensor, config: Mapping[str, Any]) -> None:
-        # the new values appear in one rename; the frames beside them are never touched
-        target, new, old = path / VALUES_DIR, path / f".new_{VALUES_DIR}", path / f".old_{VALUES_DIR}"
-        for stale in (new, old):
-            if stale.exists():
-                shutil.rmtree(stale)
-        write_memmap([TensorDict({VALUE: values}, batch_size=values.shape)], new, files={VALUES_CONFIG: dict(config)})
-        if target.exists():
-            os.rename(target, old)
-        os.rename(new, target)
-        if old.exists():
-            shutil.rmtree(old)
+    def _write_values(path: Path, values: torch.Tensor, config: Mapping[str, Any]) -> str | None:
+        """Replace ``path``'s values under the dataset's lock (a second writer, or a
+        collection still writing the folder, is refused); returns their fingerprint.
+
+        The new values are written whole beside the old ones, then swapped in by two
+        renames: ``values`` -> ``.old_values``, then the new folder -> ``values``. A
+        reader between the two reads ``.old_values``; a writer killed between them leaves
+        the old values in ``.old_values``, which the next writer puts back first. So a
+        reader sees the old values or the new ones, whole, whatever moment a kill comes;
+        and a reader that has mapped the old files keeps them until it closes (the frames
+        beside them are never touched)."""
+        target, new, old = path / VALUES_DIR, path / f".new_{VALUES_DIR}", path / OLD_VALUES_DIR
+        with FolderLock(path, "dataset"):
+            if not target.exists() and old.exists():  # a writer killed between its two renames
+                os.rename(old, target)
+            for stale in (new, old):
+                if stale.exists():
+                    shutil.rmtree(stale)
+            write_memmap([TensorDict({VALUE: values}, batch_size=values.shape)], new, files={VALUES_CONFIG: dict(config)})
+            if target.exists():
+                os.rename(target, old)
+            os.rename(new, target)
+            if old.exists():
+                shutil.rmtree(old)
+            digest = _manifest_digest(target)
+        (path / LOCK_FILE).unlink(missing_ok=True)  # a finished dataset holds no lock file (nor the one a kill left)
+        return digest
 
     def value_index(self, value_key: str = VALUE):
         """A :class:`ValueIndex` over this dataset's values (computed with :meth:`add_values`)."""

@@ -25,7 +25,7 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
-from ..data.dataset import OfflineDataset
+from ..data.dataset import OfflineDataset, check_fingerprint
 from ..data.schema import EPISODE, PIXELS, package_versions, write_json_atomic
 from ..models.checkpoint import save_encoder
 from ..models.encoders import ImageEncoder, build_encoder, encoder_parameters
@@ -211,7 +211,11 @@ class Pretrainer:
         file = latest / f"trainer_rank{self.rank}.pt"
         if not file.exists():
             raise FileNotFoundError(f"{latest} has no state for rank {self.rank}: resume with the same number of processes.")
-        saved = json.loads((latest / "config.json").read_text()).get("training", {})
+        provenance = json.loads((latest / "config.json").read_text())
+        check_fingerprint(provenance.get("dataset", {}).get("fingerprint"), self.dataset.fingerprint,
+                          f"--resume: {self.run_dir} trained on {self.config.dataset} up to step {provenance.get('step')}",
+                          "restore the values it trained on (or recompute them with the same settings), or start a new run_dir")
+        saved = provenance.get("training", {})
         if "probe" in saved:  # checkpoints from before the probe had none: it was off
             saved["probe"] = {**PROBE_DEFAULTS, **saved["probe"]}
         saved.setdefault("probe", dict(PROBE_DEFAULTS))
@@ -258,6 +262,7 @@ class Pretrainer:
                 "frames": len(self.dataset),
                 "tasks": self.dataset.task_names,
                 "values": self.dataset.value_config,
+                "fingerprint": self.dataset.fingerprint,  # what --resume compares
             },
             "world_size": self.world,
         }
@@ -318,7 +323,8 @@ class Pretrainer:
                 return summary
         if self.rank == 0:
             self.run_dir.mkdir(parents=True, exist_ok=True)
-            write_json_atomic(self.run_dir / "config.json", {"kind": "pretrain", "config": cfg.to_dict(), "versions": package_versions()})
+            write_json_atomic(self.run_dir / "config.json", {"kind": "pretrain", "config": cfg.to_dict(), "versions": package_versions(),
+                                                             "dataset_fingerprint": self.dataset.fingerprint})
         logger = self._logger()
         bar = tqdm(total=cfg.steps, initial=self.step, desc=f"pretrain {self.method.name}", disable=self.rank != 0)
         start, t0 = self.step, time.perf_counter()
@@ -374,6 +380,7 @@ class Pretrainer:
             "stopped": stopped,
             "collapse": self.monitor.summary(),
             "probe": self._probe_summary(),
+            "dataset_fingerprint": self.dataset.fingerprint,  # the frames and values it trained on
         }
         if self.rank == 0:
             save_encoder(self.encoder, self.run_dir / "encoder", **self._provenance())
