@@ -408,3 +408,74 @@ def test_the_experiment_reuses_a_finished_pretraining_only_on_the_values_it_trai
     assert _one_line_error(capsys) == (
         f"error: {tmp_path / 'pretrain' / 'vep'} is finished: the dataset changed since (values fingerprint was "
         f"{trained['values'][:12]}, now {now['values'][:12]}): restore the values it trained on, or use a new run_dir.")
+
+
+# -- one validation path: what vep inspect rejects, no command uses --------------------------------
+def _damage(dataset: Path, how: str) -> str:
+    """Damage ``dataset`` as a hand edit or a bad copy would; returns what the refusal names."""
+    meta_file, data_meta = dataset / "metadata.json", dataset / "data" / "meta.json"
+    meta, data = json.loads(meta_file.read_text()), json.loads(data_meta.read_text())
+    if how == "device":
+        data["device"] = "cuda:0"
+        named = f"{data_meta}: field 'device' is 'cuda:0'; dataset files are mapped on the CPU"
+    elif how == "no pixels":
+        del data["pixels"]
+        (dataset / "data" / "pixels.memmap").unlink()
+        named = f"{dataset} fails the dataset checks (1 problem(s): pixels: missing)"
+    elif how == "task ids":
+        meta["tasks"] = meta["tasks"][:1]
+        named = f"{dataset} fails the dataset checks (1 problem(s): task: ids must lie in 0..0 (the tasks in metadata.json))"
+    else:
+        meta["frame_shape"] = [3, 84, 84]
+        named = f"{dataset} fails the dataset checks (1 problem(s): pixels: frames are (1, 84, 84) but metadata.json says (3, 84, 84))"
+    meta_file.write_text(json.dumps(meta))
+    data_meta.write_text(json.dumps(data))
+    return named
+
+
+@pytest.mark.parametrize("how", ["device", "no pixels", "task ids", "frame shape"])
+def test_every_command_refuses_a_dataset_that_vep_inspect_rejects(toy, tmp_path, capsys, how):
+    from vep_torchrl.models import build_encoder, save_encoder
+
+    save_encoder(build_encoder({"embed_dim": 8}, (1, 84, 84)), tmp_path / "enc")
+    named = _damage(toy, how)
+    before = _tree(toy)
+    for argv in (["inspect", str(toy)], ["values", str(toy)], ["evaluate", str(tmp_path / "enc"), str(toy)],
+                 ["pretrain", f"dataset={toy}", f"run_dir={tmp_path / 'run'}", "steps=2", *PRETRAIN]):
+        code = main(argv)
+        out, err = capsys.readouterr()
+        if argv[0] == "inspect" and how != "device":  # inspect lists the problems, one a line
+            assert code == 1 and named.split("(1 problem(s): ")[1].rstrip(")") in err
+            continue
+        assert code == 1 and len(err.strip().splitlines()) == 1 and err.startswith(f"error: {named}"), (argv, err)
+    assert not (tmp_path / "run").exists() and _tree(toy) == before  # nothing claimed, nothing written
+
+
+def test_damaged_checkpoints_are_refused_with_their_path_whatever_their_bytes(toy, tmp_path, capsys):
+    import torch
+
+    from vep_torchrl.models import build_encoder, load_encoder, save_encoder
+
+    run, ppo = tmp_path / "run", tmp_path / "ppo"
+    assert main(["pretrain", f"dataset={toy}", f"run_dir={run}", "steps=2", *PRETRAIN]) == 0
+    state = run / "checkpoints" / "step_00000002" / "trainer_rank0.pt"
+    torch.save({"step": 2}, state)  # a dict without its keys: was "missing key 'model'", no file named
+    capsys.readouterr()
+    assert main(["pretrain", f"dataset={toy}", f"run_dir={run}", "steps=4", *PRETRAIN, "--resume"]) == 1
+    assert _one_line_error(capsys).startswith(f"error: {state} does not hold what a vep-torchrl checkpoint holds (no entry "
+                                              "'model'); it is damaged or from another version.")
+    train = ["train", "env=atari:Phoenix", "encoder=random", f"run_dir={ppo}", "ppo.num_envs=2", "ppo.frames_per_batch=64",
+             "ppo.minibatch=32", "ppo.collector_workers=0", "eval_episodes=0", "encoder_arch.embed_dim=8", "checkpoint_every=64"]
+    assert main([*train, "ppo.total_frames=64"]) == 0
+    capsys.readouterr()
+    ppo_state = ppo / "checkpoints" / "step_00000064" / "state.pt"
+    for junk in (os.urandom(4096), b"PK\x03\x04" + os.urandom(200), b""):  # random bytes, a broken zip, nothing
+        ppo_state.write_bytes(junk)
+        assert main([*train, "ppo.total_frames=128", "--resume"]) == 1
+        assert _one_line_error(capsys).startswith(f"error: {ppo_state} is corrupt or not a vep-torchrl checkpoint (")
+    encoder = save_encoder(build_encoder({"embed_dim": 8}, (1, 84, 84)), tmp_path / "enc")
+    for junk, named in ((b"\xff\xfe" + os.urandom(64), "is corrupted"), (b'"just a string"', "holds a JSON str"),
+                        (b'{"class": "ConvEncoder", "kwargs": {"embed_dim": "x"}}', "cannot be built from its kwargs")):
+        (encoder / "config.json").write_bytes(junk)
+        with pytest.raises(ValueError, match=rf"^{encoder / 'config.json'}:? .*{named}"):
+            load_encoder(encoder)

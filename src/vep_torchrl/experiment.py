@@ -353,7 +353,7 @@ def _run_steps(config: ExperimentConfig, root: Path) -> dict[str, Any]:
         settings["policy"] = _with_behaviour(settings.get("policy"), root)
         frames = settings.pop("frames_per_task")
         config.suite.collect(str(data), config.train_games, frames, resume=started, **settings)
-    dataset = OfflineDataset.load(data)
+    dataset = OfflineDataset.load(data).check(values=False)  # the values are checked below, and by pretraining
     wanted = {"binarize": True, "normalize": False, **config.values}
     # values only where a method samples by them (the diagnostics probe them too)
     needed = bool(config.diagnostics) or any(get_method(m).needs_values for m in config.pretrain_methods)

@@ -12,10 +12,10 @@ files go through a temporary name and a rename, and are read back with
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import os
-import pickle
 import shutil
 from pathlib import Path
 from typing import Any
@@ -31,6 +31,7 @@ __all__ = [
     "check_logger",
     "check_memory",
     "check_run_dir",
+    "checkpoint_contents",
     "checkpoint_dir",
     "complete_checkpoints",
     "finish_checkpoint",
@@ -159,17 +160,37 @@ def save_state(state: dict[str, Any], path: str | os.PathLike) -> None:
 
 def load_state(path: str | os.PathLike) -> dict[str, Any]:
     """Read a state written by :func:`save_state`: tensors and plain containers only
-    (``weights_only=True``), never code."""
+    (``weights_only=True``), never code; whatever its bytes, a file that is not such a
+    mapping is a :class:`CheckpointError` naming it."""
     try:
-        return torch.load(path, weights_only=True)
+        state = torch.load(path, weights_only=True)
     except FileNotFoundError:
         raise
-    except (RuntimeError, pickle.UnpicklingError, EOFError, ValueError, OSError) as err:
+    except Exception as err:  # random bytes raise whatever the zip and unpickling code meet first
         # torch's own message advises weights_only=False, which would run the file's code
         raise CheckpointError(
             f"{path} is corrupt or not a vep-torchrl checkpoint ({type(err).__name__}); it holds more than tensors and "
             "plain containers, or was cut short. Delete this checkpoint folder to resume from the one before it."
         ) from None
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{path} holds a {type(state).__name__}, not a vep-torchrl checkpoint's mapping. Delete this "
+                              "checkpoint folder to resume from the one before it.")
+    return state
+
+
+@contextlib.contextmanager
+def checkpoint_contents(path: str | os.PathLike):
+    """Around code that applies a state read with :func:`load_state`: an entry missing or
+    of the wrong kind (a ``KeyError``, a shape mismatch...) becomes a :class:`CheckpointError`
+    naming the file, not "missing key 'model'"."""
+    try:
+        yield
+    except CheckpointError:
+        raise
+    except (KeyError, TypeError, ValueError, IndexError, AttributeError, RuntimeError) as err:
+        what = f"no entry {err.args[0]!r}" if isinstance(err, KeyError) and err.args else f"{type(err).__name__}: {err}"
+        raise CheckpointError(f"{path} does not hold what a vep-torchrl checkpoint holds ({what}); it is damaged or from "
+                              "another version. Delete this checkpoint folder to resume from the one before it.") from None
 
 
 def finish_checkpoint(path: Path, step: int, keep: int) -> None:

@@ -82,7 +82,7 @@ def cmd_inspect(args) -> int:
 def cmd_values(args) -> int:
     from ..data import OfflineDataset
 
-    ds = OfflineDataset.load(args.path)
+    ds = OfflineDataset.load(args.path).check(values=False)  # the values are about to be replaced
     ds.add_values(
         args.gamma,
         reset_on_reward=args.reset_on_reward,
@@ -198,7 +198,7 @@ def cmd_evaluate(args) -> int:
     from ..diagnostics import evaluate_encoders
     from ..models import load_encoder
 
-    ds = OfflineDataset.load(args.dataset)
+    ds = OfflineDataset.load(args.dataset).check()
     names = ds.task_names
     for name in args.fit_tasks or []:
         if name not in names:

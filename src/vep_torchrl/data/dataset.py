@@ -543,6 +543,19 @@ class OfflineDataset:
             **kwargs,
         )
 
+    def check(self, *, values: bool = True) -> OfflineDataset:
+        """Raise :class:`DatasetError` (one line: the folder, the first problems, how to
+        see them all) unless :meth:`validate` finds nothing: the checks of ``vep inspect``,
+        which every command that reads a dataset runs before using it (``values=False``:
+        not the values, for a command about to replace them). Returns the dataset."""
+        problems = [p for p in self.validate() if values or p.key != VALUE]
+        if problems:
+            shown = "; ".join(map(str, problems[:3])) + ("; ..." if len(problems) > 3 else "")
+            where = self.path or "the dataset"
+            raise DatasetError(f"{where} fails the dataset checks ({len(problems)} problem(s): {shown}): `vep inspect {where}` "
+                               "lists them; fix metadata.json or re-create the dataset.")
+        return self
+
     def validate(self):
         """Every problem found, each a :class:`DatasetProblem` with its key and cause."""
         from .validation import validate_dataset

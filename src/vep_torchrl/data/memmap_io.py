@@ -114,6 +114,10 @@ def _check_tree(directory: Path, root: Path, prefix: tuple[str, ...], rows: int 
     shape = meta.get("shape")
     if not isinstance(shape, list) or not shape or not all(isinstance(s, int) and s >= 0 for s in shape):
         raise DatasetError(f"{where} gives the batch size {shape!r}; a dataset folder is flat, [N] frames.")
+    device = meta.get("device")
+    if device not in (None, "cpu"):  # tensordict would move every file there as it maps them
+        raise DatasetError(f"{where}: field 'device' is {device!r}; dataset files are mapped on the CPU: set it to \"cpu\" "
+                           "(or remove it).")
     n = shape[0]
     if rows is not None and n != rows:
         raise DatasetError(f"{where} holds {n} rows where its parent holds {rows}; the dataset is damaged.")
@@ -166,8 +170,9 @@ def read_memmap(directory: str | os.PathLike, *, root: str | os.PathLike | None 
     _check_tree(directory, root, (), None)
     try:
         return TensorDict.load_memmap(directory, mode="r", allow_pickle=False)
-    except (RuntimeError, ValueError, OSError) as err:  # what the checks above cannot foresee
-        raise DatasetError(f"{directory} cannot be mapped: {err}") from err
+    except Exception as err:  # what the checks above cannot foresee: whatever the bytes, the folder is named
+        raise DatasetError(f"{directory} cannot be mapped ({type(err).__name__}: {err}); the dataset is damaged: "
+                           "re-collect or restore it.") from err
 
 
 def file_digest(path: Path, block: int = 8 << 20) -> str:

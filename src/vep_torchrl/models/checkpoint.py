@@ -83,11 +83,16 @@ def read_checkpoint_config(path: str | os.PathLike) -> dict[str, Any]:
         )
     try:
         config = json.loads(file.read_text())
-    except json.JSONDecodeError as err:
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise ValueError(f"{file} is corrupted ({err}); re-export the checkpoint.") from err
+    if not isinstance(config, dict):
+        raise ValueError(f"{file} holds a JSON {type(config).__name__}, not an encoder's settings; it was not written by save_encoder.")
     for key in ("class", "kwargs"):
         if key not in config:
             raise ValueError(f"{file} has no {key!r} entry; it was not written by save_encoder.")
+    if not isinstance(config["class"], str) or not isinstance(config["kwargs"], dict):
+        raise ValueError(f"{file}: 'class' must be a name and 'kwargs' a mapping, got {config['class']!r} and "
+                         f"{type(config['kwargs']).__name__}; the checkpoint is corrupted (re-export it).")
     return config
 
 
@@ -106,7 +111,11 @@ def load_encoder(
             f"{path} holds a {name}, which is not a registered encoder (known: {sorted(ENCODERS)}); "
             "import the module that registers it first."
         )
-    encoder = ENCODERS[name](**config["kwargs"])
+    try:
+        encoder = ENCODERS[name](**config["kwargs"])
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{Path(path) / CONFIG_FILE}: a {name} cannot be built from its kwargs {config['kwargs']} ({err}); "
+                         "the checkpoint is corrupted (re-export it).") from None
     try:
         state = load_file(str(Path(path) / WEIGHTS_FILE), device=map_location)
     except (SafetensorError, OSError) as err:

@@ -32,6 +32,7 @@ from ..models.encoders import ImageEncoder, build_encoder, encoder_parameters
 from ..runs import (
     check_memory,
     check_run_dir,
+    checkpoint_contents,
     checkpoint_dir,
     complete_checkpoints,
     finish_checkpoint,
@@ -125,7 +126,7 @@ class Pretrainer:
     def _load_dataset(self) -> OfflineDataset:
         if not self.config.dataset:
             raise ValueError("no dataset given: set dataset=PATH (an OfflineDataset folder).")
-        dataset = OfflineDataset.load(self.config.dataset)
+        dataset = OfflineDataset.load(self.config.dataset).check()  # what vep inspect would reject is refused
         # mining by value (loss.mining) reads values too, whatever the method's sampler
         mining = self.config.loss.get("mining", "none") != "none" and self.config.loss.get("mine_by", "value") == "value"
         if (self.method.needs_values or mining) and not dataset.has_values:
@@ -225,7 +226,9 @@ class Pretrainer:
                     "on_collapse", "collapse_spread", "collapse_patience"):
             if key in saved and saved[key] != json.loads(json.dumps(now[key])):
                 raise ValueError(f"--resume: {key} was {saved[key]!r} in {latest}, now {now[key]!r}.")
-        self.load_state_dict(load_state(file))
+        state = load_state(file)
+        with checkpoint_contents(file):  # an entry missing names the file
+            self.load_state_dict(state)
 
     def _any_rank(self, flag: bool) -> bool:
         """Whether ``flag`` holds on any rank (every rank must leave the loop together)."""

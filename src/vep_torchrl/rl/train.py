@@ -32,6 +32,7 @@ from ..models import build_encoder, load_encoder
 from ..runs import (
     COMPLETE,
     check_logger,
+    checkpoint_contents,
     checkpoint_dir,
     complete_checkpoints,
     finish_checkpoint,
@@ -284,7 +285,9 @@ def load_trained(run_dir: str | Path, *, frames: int | None = None) -> tuple[PPO
             raise FileNotFoundError(f"{run_dir} has no checkpoint at {frames} frames; it keeps {sorted(kept)}.")
         found = [kept[int(frames)]]
     ppo, _ = _build(config)
-    ppo.load_state_dict(load_state(found[-1] / "state.pt")["ppo"])
+    state = load_state(found[-1] / "state.pt")
+    with checkpoint_contents(found[-1] / "state.pt"):
+        ppo.load_state_dict(state["ppo"])
     return ppo, config
 
 
@@ -299,7 +302,8 @@ def _resume(config: TrainConfig, ppo: PPO) -> dict[str, Any]:
     if not found:  # killed before its first checkpoint: it starts over
         return {"curve": [], "evaluations": [], "seconds": 0.0}
     state = load_state(found[-1] / "state.pt")
-    saved = TrainConfig.from_dict(state["config"])
+    with checkpoint_contents(found[-1] / "state.pt"):
+        saved = TrainConfig.from_dict(state["config"])
     for key in ("env", "encoder", "encoder_arch", "seed"):
         if getattr(saved, key) != getattr(config, key):
             raise ValueError(f"--resume: {key} was {getattr(saved, key)!r} in {found[-1]}, now {getattr(config, key)!r}.")
@@ -309,6 +313,7 @@ def _resume(config: TrainConfig, ppo: PPO) -> dict[str, Any]:
     changed = sorted(k for k in now if k != "total_frames" and before[k] != now[k])
     if changed:
         raise ValueError(f"--resume: ppo settings {changed} differ from {found[-1]}; only ppo.total_frames may change.")
-    ppo.load_state_dict(state["ppo"])
-    torch.set_rng_state(state["torch_rng"])
-    return state["history"]
+    with checkpoint_contents(found[-1] / "state.pt"):
+        ppo.load_state_dict(state["ppo"])
+        torch.set_rng_state(state["torch_rng"])
+        return state["history"]
