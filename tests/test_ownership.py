@@ -443,7 +443,7 @@ def test_every_command_refuses_a_dataset_that_vep_inspect_rejects(toy, tmp_path,
     for argv in (["inspect", str(toy)], ["values", str(toy)], ["evaluate", str(tmp_path / "enc"), str(toy)],
                  ["pretrain", f"dataset={toy}", f"run_dir={tmp_path / 'run'}", "steps=2", *PRETRAIN]):
         code = main(argv)
-        out, err = capsys.readouterr()
+        err = capsys.readouterr().err
         if argv[0] == "inspect" and how != "device":  # inspect lists the problems, one a line
             assert code == 1 and named.split("(1 problem(s): ")[1].rstrip(")") in err
             continue
