@@ -24,6 +24,13 @@ def _one_line_error(capsys) -> str:
     return err
 
 
+def _error_after_bars(err: str) -> str:
+    """The one error line of a command that drew progress bars: the last line, on its own."""
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert "Traceback" not in err and [line for line in lines if "error:" in line] == lines[-1:], err
+    return lines[-1]
+
+
 @pytest.fixture
 def toy(tmp_path):
     ds = make_toy_dataset(2, 6, seed=0, path=tmp_path / "toy")
@@ -234,9 +241,9 @@ def test_sigterm_ends_a_pretraining_run_like_ctrl_c_and_the_resume_finishes_it(t
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 143, err
-    assert "Traceback" not in err and re.findall(r"error: .*", err) == [  # no traceback, no leaked-semaphore warning
+    assert _error_after_bars(err) == (  # no traceback, no leaked-semaphore warning
         "error: terminated (SIGTERM); what was committed is kept: pretrain, train and collect continue with --resume, "
-        "experiment by running it again"], err
+        "experiment by running it again")
     assert "leaked" not in err and (run / ".lock").read_text() == ""  # the lock was released
     step = int(sorted(run.glob("checkpoints/step_*/COMPLETE"))[-1].read_text())
     done = subprocess.run([*argv, f"steps={step + 2}", "--resume"], capture_output=True, text=True, env=env, timeout=120)
@@ -479,3 +486,53 @@ def test_damaged_checkpoints_are_refused_with_their_path_whatever_their_bytes(to
         (encoder / "config.json").write_bytes(junk)
         with pytest.raises(ValueError, match=rf"^{encoder / 'config.json'}:? .*{named}"):
             load_encoder(encoder)
+
+
+# -- nothing claimed before it is real -------------------------------------------------------------
+def test_a_run_that_fails_before_its_first_checkpoint_leaves_nothing_behind(toy, tmp_path, capsys, monkeypatch):
+    from vep_torchrl.pretrain import Pretrainer
+
+    run, argv = tmp_path / "run", ["pretrain", f"dataset={toy}", f"run_dir={tmp_path / 'run'}", "steps=4", *PRETRAIN]
+    real = Pretrainer.train_step
+
+    def failing_at(step):
+        def train_step(self, batch):
+            if self.step + 1 == step:
+                raise RuntimeError(f"failed at step {step}")
+            return real(self, batch)
+        return train_step
+
+    monkeypatch.setattr(Pretrainer, "train_step", failing_at(1))
+    assert main(argv) == 1 and _error_after_bars(capsys.readouterr().err) == "error: failed at step 1"  # on its own line
+    assert not run.exists()  # it wrote config.json and claimed the folder: the same command then asked for --resume
+    run.mkdir()  # a folder the user made stays, empty
+    assert main(argv) == 1 and sorted(run.iterdir()) == []
+    monkeypatch.setattr(Pretrainer, "train_step", failing_at(3))  # after the checkpoint at step 2: kept for --resume
+    assert main(argv) == 1
+    assert [p.name for p in (run / "checkpoints").iterdir()] == ["step_00000002"]
+    monkeypatch.undo()
+    capsys.readouterr()
+    assert main([*argv, "--resume"]) == 0 and json.loads((run / "summary.json").read_text())["steps"] == 4
+
+
+@pytest.mark.parametrize("resume", [False, True])
+def test_a_run_in_use_is_reported_as_in_use_with_or_without_resume(toy, tmp_path, capsys, resume):
+    import signal
+    import subprocess
+    import sys
+
+    run = tmp_path / "run"
+    assert main(["pretrain", f"dataset={toy}", f"run_dir={run}", "steps=2", *PRETRAIN]) == 0
+    (run / "summary.json").unlink()  # an unfinished run, as while it trains
+    code = f"from vep_torchrl.locks import FolderLock\nimport time\nlock = FolderLock({str(run)!r}).acquire()\nprint('locked', flush=True)\ntime.sleep(120)\n"
+    holder = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        capsys.readouterr()
+        # it was told to pass --resume (without it), as if the run were free
+        assert main(["pretrain", f"dataset={toy}", f"run_dir={run}", "steps=4", *PRETRAIN, *(["--resume"] if resume else [])]) == 1
+        assert re.match(rf"error: {run} is in use by process {holder.pid} on .*: wait for it to finish, or choose another "
+                        "run_dir\\.$", _one_line_error(capsys))
+    finally:
+        holder.send_signal(signal.SIGKILL)
+        holder.wait()

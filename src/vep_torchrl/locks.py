@@ -51,6 +51,8 @@ class FolderLock:
         self.folder = Path(folder)
         self.what = what
         self._fd: int | None = None
+        #: whether :meth:`acquire` made the folder (so that a run failing before it began can remove it)
+        self.created = False
 
     @property
     def held(self) -> bool:
@@ -70,9 +72,34 @@ class FolderLock:
             f"wait for it to finish, or choose another {self.what}."
         )
 
+    def check_free(self) -> None:
+        """Raise :class:`RunLockedError`, naming the holder, when another live process holds
+        the lock; reads only (no folder or file is made), so a command can say "in use"
+        before it judges what the folder holds."""
+        if self.held:
+            return
+        try:
+            fd = os.open(self.folder / LOCK_FILE, os.O_RDONLY)
+        except OSError:
+            return  # no lock file: no one holds it
+        try:
+            if fcntl is not None:
+                try:
+                    fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)  # dropped when fd closes
+                    return
+                except OSError as err:
+                    if err.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                        raise self._refuse(self._holder()) from None
+            holder = self._holder()  # flock unsupported here: the pid rule
+            if holder.get("host") == socket.gethostname() and holder.get("pid") not in (None, os.getpid()) and _alive(int(holder["pid"])):
+                raise self._refuse(holder)
+        finally:
+            os.close(fd)
+
     def acquire(self) -> FolderLock:
         if self.held:
             return self
+        self.created = not self.folder.exists()
         self.folder.mkdir(parents=True, exist_ok=True)
         fd = os.open(self.folder / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o666)  # the umask's mode, like open()
         try:

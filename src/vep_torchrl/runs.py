@@ -35,6 +35,7 @@ __all__ = [
     "checkpoint_dir",
     "complete_checkpoints",
     "finish_checkpoint",
+    "forget_unstarted",
     "load_state",
     "make_logger",
     "open_run_dir",
@@ -66,13 +67,16 @@ def run_kind(run_dir: str | os.PathLike) -> str | None:
     return "pretrain" if "method" in config else "train" if "ppo" in config else None
 
 
-def check_run_dir(run_dir: str | os.PathLike, kind: str, *, resume: bool) -> None:
+def check_run_dir(run_dir: str | os.PathLike, kind: str, *, resume: bool, in_use: bool = True) -> None:
     """Raise unless ``run_dir`` may hold a ``kind`` run: without ``resume`` it must be new
     or empty; with it, it must hold a ``kind`` run (one with no checkpoint yet starts
-    over). Reads only; :func:`open_run_dir` also takes the lock."""
+    over). With ``in_use``, a folder another process holds is refused as in use first,
+    whatever it holds. Reads only; :func:`open_run_dir` also takes the lock."""
     run_dir = Path(run_dir)
     if run_dir.exists() and not run_dir.is_dir():
         raise FileExistsError(f"run_dir {run_dir} is a file; choose a folder.")
+    if in_use:
+        FolderLock(run_dir, "run_dir").check_free()
     entries = sorted(p.name for p in run_dir.iterdir() if p.name != LOCK_FILE) if run_dir.exists() else []
     held = run_kind(run_dir)
     if (not entries and not resume) or (held == kind and resume):
@@ -94,7 +98,7 @@ def open_run_dir(run_dir: str | os.PathLike, kind: str, *, resume: bool) -> Fold
     check_run_dir(run_dir, kind, resume=resume)  # before the folder is created
     lock = FolderLock(run_dir, "run_dir").acquire()
     try:
-        check_run_dir(run_dir, kind, resume=resume)  # again, now that no one else can write it
+        check_run_dir(run_dir, kind, resume=resume, in_use=False)  # again, now that no one else can write it
     except BaseException:
         lock.release()
         raise
@@ -132,6 +136,23 @@ def check_memory(needed: int, what: str, fix: str) -> None:
     if free is not None and needed > free:
         raise ValueError(f"{what} needs at least {_size(needed)} of memory, and this machine has {_size(free)} "
                          f"available: {fix}.")
+
+
+def forget_unstarted(lock: FolderLock, kind: str) -> None:
+    """After a run failed before its first complete checkpoint: remove what it wrote (its
+    config, logs, half-written checkpoints), then the lock, then the folder if the run made
+    it, so the same command starts afresh instead of asking for ``--resume``. A run with a
+    complete checkpoint or finished is left whole, for ``--resume``."""
+    run_dir = lock.folder
+    if not lock.held or complete_checkpoints(run_dir) or (run_dir / FINISHED[kind]).exists():
+        return
+    for entry in run_dir.iterdir():
+        if entry.name != LOCK_FILE:
+            shutil.rmtree(entry) if entry.is_dir() and not entry.is_symlink() else entry.unlink()
+    lock.release()
+    (run_dir / LOCK_FILE).unlink(missing_ok=True)
+    if lock.created:
+        run_dir.rmdir()
 
 
 def checkpoint_dir(run_dir: str | os.PathLike, step: int) -> Path:

@@ -3,6 +3,7 @@ command line), and its error policy (:func:`main`)."""
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import os
 import signal
@@ -53,6 +54,15 @@ def _terminate(signum, frame) -> None:
     raise _Terminated()
 
 
+def _end_progress_bars() -> None:
+    """Close the progress bars a failed command left open (tqdm's, if it is loaded), so
+    that the error starts a line of its own instead of trailing the bar."""
+    tqdm = sys.modules.get("tqdm")
+    for bar in list(getattr(getattr(tqdm, "tqdm", None), "_instances", ())):
+        with contextlib.suppress(Exception):
+            bar.close()
+
+
 def _os_message(err: OSError) -> str:
     """The one line for an OSError: a full disk as the documented no-space line wherever it
     happens, a file name too long without the name's thousands of characters."""
@@ -97,22 +107,26 @@ def main(argv: list[str] | None = None) -> int:
         if debug:
             raise
         how = "terminated (SIGTERM)" if isinstance(err, _Terminated) else "interrupted (Ctrl-C)"
+        _end_progress_bars()
         print(f"error: {how}; what was committed is kept: pretrain, train and collect continue with "
               "--resume, experiment by running it again", file=sys.stderr)
         return 128 + signal.SIGTERM if isinstance(err, _Terminated) else 130
     except (FileNotFoundError, FileExistsError, ValueError, KeyError, TypeError, yaml.YAMLError) as err:
         if debug:
             raise
+        _end_progress_bars()
         print(f"error: {_message(err)}", file=sys.stderr)
         return 2
     except (OSError, RuntimeError) as err:  # vep_torchrl.errors.*, a full disk, a lock held elsewhere...
         if debug:
             raise
+        _end_progress_bars()
         print(f"error: {_os_message(err) if isinstance(err, OSError) else _message(err)}", file=sys.stderr)
         return 1
     except Exception as err:
         if debug:
             raise
+        _end_progress_bars()
         print(f"error: unexpected {type(err).__name__}: {_message(err)} (rerun with --debug for the traceback)",
               file=sys.stderr)
         return 1

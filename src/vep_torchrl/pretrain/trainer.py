@@ -36,6 +36,7 @@ from ..runs import (
     checkpoint_dir,
     complete_checkpoints,
     finish_checkpoint,
+    forget_unstarted,
     load_state,
     make_logger,
     open_run_dir,
@@ -76,7 +77,7 @@ class Pretrainer:
         self.method = get_method(config.method)
         # every rank refuses a folder holding another run (so every rank exits with the
         # message), before anything is built; rank 0 then owns it, locked until run() ends
-        check_run_dir(self.run_dir, "pretrain", resume=resume)
+        check_run_dir(self.run_dir, "pretrain", resume=resume, in_use=self.rank == 0)  # rank 0 holds it, soon
         self._lock = None
         self._setup()
         if self.rank == 0:
@@ -314,6 +315,10 @@ class Pretrainer:
         is released when it returns."""
         try:
             return self._run()
+        except Exception:  # failed before its first checkpoint: nothing is left that asks for --resume
+            if self._lock is not None:
+                forget_unstarted(self._lock, "pretrain")
+            raise
         finally:
             self._release()
 

@@ -36,6 +36,7 @@ from ..runs import (
     checkpoint_dir,
     complete_checkpoints,
     finish_checkpoint,
+    forget_unstarted,
     load_state,
     make_logger,
     open_run_dir,
@@ -181,9 +182,14 @@ def run_training(config: TrainConfig, *, resume: bool = False) -> dict[str, Any]
     """Train, evaluate and write the run directory; returns what ``metrics.json`` holds.
 
     The run directory must be new or empty (or, with ``resume``, hold this run); it is
-    locked while the run goes."""
-    with open_run_dir(config.run_dir, "train", resume=resume):
-        return _run_training(config, resume)
+    locked while the run goes; one that fails before its first checkpoint leaves nothing
+    behind (:func:`~vep_torchrl.runs.forget_unstarted`)."""
+    with open_run_dir(config.run_dir, "train", resume=resume) as lock:
+        try:
+            return _run_training(config, resume)
+        except Exception:
+            forget_unstarted(lock, "train")
+            raise
 
 
 def _run_training(config: TrainConfig, resume: bool) -> dict[str, Any]:
