@@ -536,3 +536,13 @@ def test_a_run_in_use_is_reported_as_in_use_with_or_without_resume(toy, tmp_path
     finally:
         holder.send_signal(signal.SIGKILL)
         holder.wait()
+
+
+@pytest.mark.parametrize("setting, named", [("encoder_arch.embed_dim=1000000000", r"\(3,137,000,071,840 parameters"),
+                                            ("ppo.frames_per_batch=1000000000000", r"ppo\.frames_per_batch=1000000000000 ")])
+def test_ppo_settings_the_machine_cannot_hold_are_refused_with_the_estimate(tmp_path, capsys, setting, named):
+    run = tmp_path / "ppo"
+    assert main(["train", "env=atari:Phoenix", "encoder=random", f"run_dir={run}", setting]) == 2
+    err = _one_line_error(capsys)
+    assert re.search(named, err) and re.search(r"needs at least [\d.]+ TB of memory, and this machine has [\d.]+ [KMGT]B available", err)
+    assert not run.exists()  # claimed while the env was probed, and given back

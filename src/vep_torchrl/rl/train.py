@@ -29,9 +29,11 @@ from tqdm import tqdm
 from ..config import YamlConfig
 from ..data.schema import PIXELS, package_versions, write_json_atomic
 from ..models import build_encoder, load_encoder
+from ..models.encoders import encoder_parameters
 from ..runs import (
     COMPLETE,
     check_logger,
+    check_memory,
     checkpoint_contents,
     checkpoint_dir,
     complete_checkpoints,
@@ -152,7 +154,13 @@ def _build(config: TrainConfig) -> tuple[PPO, dict[str, Any]]:
         probe.close(raise_if_closed=False)
         torch.manual_seed(config.seed)
         # the encoder sees frame_stack observations stacked on channels
-        encoder = build_encoder(config.encoder_arch, (c * ppo_config.frame_stack, h, w), source=config.env)
+        shape = (c * ppo_config.frame_stack, h, w)
+        params = encoder_parameters(config.encoder_arch, shape, source=config.env)  # before anything is allocated
+        check_memory(16 * params + ppo_config.frames_per_batch * math.prod(shape),
+                     f"encoder_arch {config.encoder_arch} ({params:,} parameters, 16 bytes each to train) with "
+                     f"ppo.frames_per_batch={ppo_config.frames_per_batch} ({list(shape)} uint8 frames each)",
+                     "lower encoder_arch.embed_dim or ppo.frames_per_batch")
+        encoder = build_encoder(config.encoder_arch, shape, source=config.env)
     ppo = PPO(make_env, encoder, ppo_config, trainable_encoder=config.encoder == "e2e", name=config.env)
     return ppo, env_kwargs
 
