@@ -546,3 +546,12 @@ def test_ppo_settings_the_machine_cannot_hold_are_refused_with_the_estimate(tmp_
     err = _one_line_error(capsys)
     assert re.search(named, err) and re.search(r"needs at least [\d.]+ TB of memory, and this machine has [\d.]+ [KMGT]B available", err)
     assert not run.exists()  # claimed while the env was probed, and given back
+
+
+def test_an_experiment_refused_by_its_checks_leaves_no_folder_and_no_lock(tmp_path, capsys):
+    run = tmp_path / "exp"
+    assert main(["experiment", f"run_dir={run}", "pretrain.stepz=5"]) == 2
+    assert "stepz" in _one_line_error(capsys) and not run.exists()  # it was left holding only its .lock
+    run.mkdir()
+    assert main(["experiment", f"run_dir={run}", "collect.frames_per_gaem=5"]) == 2
+    assert "frames_per_gaem" in _one_line_error(capsys) and list(run.iterdir()) == []  # the user's folder stays, empty

@@ -36,7 +36,7 @@ from typing import Any
 
 from .config import YamlConfig
 from .data.schema import package_versions, write_json_atomic
-from .runs import open_run_dir
+from .runs import give_back, open_run_dir
 from .suite import Suite, get_suite, suite_names
 
 __all__ = ["BASELINE_ENCODERS", "ExperimentConfig", "check_steps", "run_experiment"]
@@ -77,7 +77,7 @@ class ExperimentConfig(YamlConfig):
     #: Monte Carlo value settings (OfflineDataset.add_values: gamma, reset_on_reward, ...)
     values: dict[str, Any] = field(default_factory=lambda: {"gamma": 0.95, "reset_on_reward": True})
     #: PretrainConfig settings for every method (dataset, method, run_dir and seed are set)
-    pretrain: dict[str, Any] = field(default_factory=lambda: {"steps": 300, "batch_size": 32, "checkpoint_every": 100, "optimizer": {"lr": 1e-3}})
+    pretrain: dict[str, Any] = field(default_factory=lambda: {"steps": 300, "batch_size": 64, "checkpoint_every": 100, "optimizer": {"lr": 1e-3}})
     #: TrainConfig settings for every PPO run (env, encoder, run_dir and seed are set)
     train: dict[str, Any] = field(default_factory=lambda: {"ppo": {"total_frames": 16_384}, "eval_episodes": 4, "eval_every": 8192})
     #: held-out encoder diagnostics: frames_per_game, frames_per_task, policy; {} turns them off
@@ -328,9 +328,13 @@ def run_experiment(config: ExperimentConfig) -> dict[str, Any]:
     Every step's settings are checked first; ``run_dir`` is locked while it runs and must
     be new, empty or an experiment's."""
     root = Path(config.run_dir)
-    with open_run_dir(root, "experiment", resume=(root / "experiment.json").exists()):
-        check_steps(config, root)
-        _check_unchanged(root, config)
+    with open_run_dir(root, "experiment", resume=(root / "experiment.json").exists()) as lock:
+        try:
+            check_steps(config, root)
+            _check_unchanged(root, config)
+        except Exception:
+            give_back(lock)  # refused before anything was written: no folder or lock is left
+            raise
         write_json_atomic(root / "experiment.json", {"config": config.to_dict(), "versions": package_versions()})
         return _run_steps(config, root)
 

@@ -36,6 +36,7 @@ __all__ = [
     "complete_checkpoints",
     "finish_checkpoint",
     "forget_unstarted",
+    "give_back",
     "load_state",
     "make_logger",
     "open_run_dir",
@@ -149,10 +150,16 @@ def forget_unstarted(lock: FolderLock, kind: str) -> None:
     for entry in run_dir.iterdir():
         if entry.name != LOCK_FILE:
             shutil.rmtree(entry) if entry.is_dir() and not entry.is_symlink() else entry.unlink()
+    give_back(lock)
+
+
+def give_back(lock: FolderLock) -> None:
+    """Release a run folder claimed by a command that failed before writing to it: the lock,
+    its file, and the folder itself if the command made it and it is empty."""
     lock.release()
-    (run_dir / LOCK_FILE).unlink(missing_ok=True)
-    if lock.created:
-        run_dir.rmdir()
+    (lock.folder / LOCK_FILE).unlink(missing_ok=True)
+    if lock.created and not any(lock.folder.iterdir()):
+        lock.folder.rmdir()
 
 
 def checkpoint_dir(run_dir: str | os.PathLike, step: int) -> Path:
