@@ -106,7 +106,7 @@ class Pretrainer:
         self.probe, self.probe_curve = None, []
         probe = config.probe_settings
         if probe["every"]:
-            unseen = OfflineDataset.load(probe["unseen"]) if probe["unseen"] else None
+            unseen = OfflineDataset.load(probe["unseen"]).check() if probe["unseen"] else None
             self.probe = OnlineProbe(self.dataset, held_out=probe["held_out"], frames_per_task=probe["frames_per_task"],
                                      seed=probe["seed"], unseen=unseen, triplets=probe["triplets"], v_thresh=config.triplet_v_thresh)
             drawing = SubsetSampler(drawing, self.probe.train_rows)  # held-out episodes are never drawn
