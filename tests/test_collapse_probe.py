@@ -115,22 +115,22 @@ LITERAL = {"sampler": {"positive_task": "other", "negative_task": "same"},
 
 def test_vep_on_frames_unrelated_to_values_collapses_and_is_told(unrelated, tmp_path):
     with pytest.warns(CollapseWarning, match=r"pretraining collapsed at step \d+: .* what they were at step 0"):
-        summary = Pretrainer(_config(unrelated, tmp_path / "vep", "vep", **LITERAL)).run()
+        summary = Pretrainer(_config(unrelated, tmp_path / "vep_eq1", "vep_eq1", **LITERAL)).run()
     collapse = summary["collapse"]
     assert collapse["collapsed"] and min(collapse["figures"]["spread_ratio"], collapse["figures"]["direction_ratio"]) < 0.2
     assert summary["steps"] == 300 and summary["stopped"] is None  # warn: the run goes on
-    assert json.loads((tmp_path / "vep" / "summary.json").read_text())["collapse"]["step"] == collapse["step"]
+    assert json.loads((tmp_path / "vep_eq1" / "summary.json").read_text())["collapse"]["step"] == collapse["step"]
 
     with pytest.warns(CollapseWarning):
-        stopped = Pretrainer(_config(unrelated, tmp_path / "stop", "vep", on_collapse="stop", **LITERAL)).run()
+        stopped = Pretrainer(_config(unrelated, tmp_path / "stop", "vep_eq1", on_collapse="stop", **LITERAL)).run()
     assert stopped["stopped"] == "collapse" and stopped["steps"] == collapse["step"]  # the same run, cut short
     weights = (tmp_path / "stop" / "encoder" / "encoder.safetensors").read_bytes()
     # resuming a run that stopped on its collapse does not train it further
-    again = Pretrainer(_config(unrelated, tmp_path / "stop", "vep", on_collapse="stop", **LITERAL), resume=True).run()
+    again = Pretrainer(_config(unrelated, tmp_path / "stop", "vep_eq1", on_collapse="stop", **LITERAL), resume=True).run()
     assert again == json.loads(json.dumps(stopped))
     assert (tmp_path / "stop" / "encoder" / "encoder.safetensors").read_bytes() == weights
     with pytest.raises(ValueError, match="--resume: on_collapse was 'stop'"):
-        Pretrainer(_config(unrelated, tmp_path / "stop", "vep", on_collapse="warn", **LITERAL), resume=True)
+        Pretrainer(_config(unrelated, tmp_path / "stop", "vep_eq1", on_collapse="warn", **LITERAL), resume=True)
 
 
 def test_tcn_on_the_same_frames_is_healthy(unrelated, tmp_path):

@@ -193,22 +193,25 @@ def test_without_mining_the_loss_is_eq1_on_the_sampler_triplets(normalize):
     assert torch.equal(out["active_share"], (hinge > 0).float().mean())
 
 
-def test_vep_mined_and_mining_overrides_of_the_triplet_methods(capsys):
-    method = get_method("vep_mined")
+def test_default_vep_mines_and_vep_eq1_keeps_the_paper_loss(capsys):
+    method = get_method("vep")
     assert method.needs_values and method.sampler_kwargs == {"v_thresh": 0.1}
     loss = method.make_loss(Lookup(TABLE))
-    assert (loss.mining, loss.normalize, loss.margin, loss.v_thresh, loss.distance) == ("batch_all", True, 0.2, 0.1, "squared_euclidean")
+    assert (loss.mining, loss.mine_by, loss.normalize, loss.margin, loss.v_thresh, loss.distance) == (
+        "batch_all", "value", True, 0.2, 0.1, "euclidean")
+    eq1 = get_method("vep_eq1").make_loss(Lookup(TABLE))
+    assert (eq1.mining, eq1.normalize, eq1.margin) == ("none", False, 1.0)  # the paper's Eq. 1 as written
     for name in ("vep", "vep_eq1", "tcn", "som"):
-        loss = METHODS[name].make_loss(Lookup(TABLE), mining="semi_hard", v_thresh=0.05)
+        loss = METHODS[name].make_loss(Lookup(TABLE), mining="semi_hard", v_thresh=0.05, margin=1.0)
         assert (loss.mining, loss.v_thresh, loss.margin) == ("semi_hard", 0.05, 1.0), name
-    assert get_method("vep").make_loss(Lookup(TABLE)).mining == "none"  # the existing methods are unchanged
+    assert get_method("tcn").make_loss(Lookup(TABLE)).mining == "none"  # the baselines mine only when asked
     config = PretrainConfig.load(None, ["dataset=data", "method=tcn", "loss.mining=hardest", "loss.normalize=true"])
     config.validate()
     assert config.loss == {"mining": "hardest", "normalize": True}
     from vep_torchrl.cli import main
 
     assert main(["pretrain", "--list"]) == 0
-    assert "TripletLoss({'mining': 'batch_all', 'normalize': True, 'margin': 0.2, 'v_thresh': 0.1})" in capsys.readouterr().out
+    assert "TripletLoss({'mining': 'batch_all', 'distance': 'euclidean', 'normalize': True, 'margin': 0.2, 'v_thresh': 0.1})" in capsys.readouterr().out
 
 
 def test_tcn_with_mining_needs_values_in_its_batch():

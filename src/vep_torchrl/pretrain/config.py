@@ -29,14 +29,15 @@ class PretrainConfig(YamlConfig):
 
     #: an OfflineDataset folder (with Monte Carlo values for the value-matched methods)
     dataset: str = ""
-    #: the pretraining method: vep, vep_eq1, vep_infonce, vep_mined, vep_temporal, tcn, vip, som, vr (vep pretrain --list)
+    #: the pretraining method: vep, vep_eq1, vep_infonce, vep_temporal, tcn, vip, som, vr (vep pretrain --list)
     method: str = "vep"
     #: the run folder: new or empty, or this run with --resume
     run_dir: str = "runs/pretrain"
     #: optimiser steps
     steps: int = 1000
-    #: triplets (or pairs) per step
-    batch_size: int = 32
+    #: samples (triplets, tuples or frames) per step; 64, not the authors' 32: in-batch mining
+    #: forms its triplets among the batch's frames, and 64 learned faster per frame seen
+    batch_size: int = 64
     #: seeds the weights, the sampler's generator (per rank) and torch's RNG
     seed: int = 0
     #: the encoder: a registered class and its arguments (in_channels, image_size come from the dataset)

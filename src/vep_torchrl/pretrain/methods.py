@@ -1,10 +1,11 @@
 """Pretraining methods: a sampler, a loss and their defaults, registered by name.
 
-``vep`` (paper Sec. IV), ``vep_mined`` (Eq. 1 over every value-matched triplet of the
-batch), ``vep_temporal`` (the authors' code), ``tcn``, ``vip``, ``som`` and ``vr`` (value
-regression). Add one with :func:`register_method`; every default can be overridden from a
+``vep`` (paper Sec. IV, Eq. 1 over every value-matched triplet of the batch), ``vep_eq1``
+(Eq. 1 over the sampler's triplets, as written), ``vep_infonce`` (Eq. 2), ``vep_temporal``
+(the authors' code), ``tcn``, ``vip``, ``som`` and ``vr`` (value regression). Add one with :func:`register_method`; every default can be overridden from a
 config (``sampler:`` and ``loss:`` sections, e.g. ``loss.mining=batch_all`` for any method
-built on :class:`~vep_torchrl.losses.TripletLoss`) and is recorded in the checkpoint.
+built on :class:`~vep_torchrl.losses.TripletLoss`, ``loss.mine_by=time`` for TCN,
+``loss.match=value`` for ``vep_temporal``) and is recorded in the checkpoint.
 """
 
 from __future__ import annotations
@@ -76,17 +77,18 @@ def get_method(name: str) -> Method:
 
 
 for _method in (
-    # v_thresh 0.1: the authors' Oct 2023 runs, inside the paper's ablation range 0.03-0.15
-    Method("vep", ValueTripletSampler, TripletLoss, {"v_thresh": 0.1}, {"margin": 1.0}, True,
-           "value-matched triplets across tasks + triplet loss (paper Sec. IV, Eq. 1)"),
-    Method("vep_eq1", ValueTripletSampler, TripletLoss, {"v_thresh": 0.1}, {"margin": 1.0}, True,
-           "paper Eq. 1 as written: value-matched triplets + squared-Euclidean triplet loss, margin 1"),
+    # v_thresh 0.1: the authors' Oct 2023 runs, inside the paper's ablation range 0.03-0.15.
     # Eq. 1 over the sampler's 32 triplets barely learned its own objective on Atari frames
-    # (held-out triplet accuracy 53%); every valid triplet among the batch's frames, FaceNet's
-    # normalised embeddings and margin, overtook value regression on the same budget
-    Method("vep_mined", ValueTripletSampler, TripletLoss, {"v_thresh": 0.1},
-           {"mining": "batch_all", "normalize": True, "margin": 0.2, "v_thresh": 0.1}, True,
-           "value-matched triplets + Eq. 1 over every valid triplet of the batch's frames (mined by value)"),
+    # (held-out triplet accuracy 53%); Eq. 1 over every value-matched triplet among the
+    # batch's frames, on FaceNet's normalised embeddings and margin, overtook value
+    # regression on the same budget. Unsquared distances (Hermans et al. 2017) learned as
+    # well and, unlike squared ones, did not collapse on a few thousand frames with Adam at
+    # beta1 0.5 (docs/study_atari.md has the search)
+    Method("vep", ValueTripletSampler, TripletLoss, {"v_thresh": 0.1},
+           {"mining": "batch_all", "distance": "euclidean", "normalize": True, "margin": 0.2, "v_thresh": 0.1}, True,
+           "value-matched triplets + Eq. 1 over every value-matched triplet among the batch's frames (mined by value)"),
+    Method("vep_eq1", ValueTripletSampler, TripletLoss, {"v_thresh": 0.1}, {"margin": 1.0}, True,
+           "paper Eq. 1 as written: the sampler's value-matched triplets + squared-Euclidean triplet loss, margin 1"),
     Method("vep_infonce", ValueTripletSampler, InfoNCELoss, {"v_thresh": 0.1}, {"temperature": 0.1}, True,
            "value-matched triplets across tasks + InfoNCE with in-batch negatives (paper Eq. 2)"),
     Method("vep_temporal", TemporalValueSampler, ContrastiveLoss, {"v_thresh": 0.1, "max_len": 1}, {}, True,
