@@ -458,6 +458,18 @@ def test_every_command_refuses_a_dataset_that_vep_inspect_rejects(toy, tmp_path,
     assert not (tmp_path / "run").exists() and _tree(toy) == before  # nothing claimed, nothing written
 
 
+def test_a_device_in_any_meta_json_entry_is_named(toy):
+    from vep_torchrl.errors import DatasetError
+
+    file = toy / "data" / "next" / "meta.json"  # a nested folder's entry, not only the top folder
+    meta = json.loads(file.read_text())
+    meta["reward"]["device"] = "cuda:0"
+    file.write_text(json.dumps(meta))
+    with pytest.raises(DatasetError, match=rf"^{file}: entry 'next/reward': field 'device' is 'cuda:0'; dataset files are "
+                                           "mapped on the CPU"):
+        OfflineDataset.load(toy)
+
+
 def test_damaged_checkpoints_are_refused_with_their_path_whatever_their_bytes(toy, tmp_path, capsys):
     import torch
 

@@ -102,6 +102,12 @@ def _read_meta(directory: Path, root: Path) -> dict[str, Any]:
     return meta
 
 
+def _check_device(where: Path, what: str, device: Any) -> None:
+    if device not in (None, "cpu"):  # tensordict would move the files there as it maps them
+        raise DatasetError(f"{where}: {what} is {device!r}; dataset files are mapped on the CPU: set it to \"cpu\" (or "
+                           "remove it).")
+
+
 def _check_tree(directory: Path, root: Path, prefix: tuple[str, ...], rows: int | None) -> None:
     """Check one folder of the tree (and its nested folders), before anything is mapped."""
     meta = _read_meta(directory, root)
@@ -114,10 +120,7 @@ def _check_tree(directory: Path, root: Path, prefix: tuple[str, ...], rows: int 
     shape = meta.get("shape")
     if not isinstance(shape, list) or not shape or not all(isinstance(s, int) and s >= 0 for s in shape):
         raise DatasetError(f"{where} gives the batch size {shape!r}; a dataset folder is flat, [N] frames.")
-    device = meta.get("device")
-    if device not in (None, "cpu"):  # tensordict would move every file there as it maps them
-        raise DatasetError(f"{where}: field 'device' is {device!r}; dataset files are mapped on the CPU: set it to \"cpu\" "
-                           "(or remove it).")
+    _check_device(where, "field 'device'", meta.get("device"))
     n = shape[0]
     if rows is not None and n != rows:
         raise DatasetError(f"{where} holds {n} rows where its parent holds {rows}; the dataset is damaged.")
@@ -137,6 +140,7 @@ def _check_tree(directory: Path, root: Path, prefix: tuple[str, ...], rows: int 
                 f"{where}: entry {name!r} is a {kind or 'non-tensor entry'}, which vep-torchrl datasets do not hold "
                 "(loading it could unpickle code); remove it, or rebuild the dataset from its tensors."
             )
+        _check_device(where, f"entry {name!r}: field 'device'", entry.get("device"))
         dtype = _DTYPES.get(entry["dtype"])
         dims = entry.get("shape")
         if dtype is None:
