@@ -320,8 +320,8 @@ def test_a_run_records_the_fingerprints_and_resume_refuses_other_values(toy, tmp
         assert main(["pretrain", f"dataset={toy}", f"run_dir={run}", f"steps={steps}", *PRETRAIN, "--resume"]) == 2
         assert _one_line_error(capsys) == (
             f"error: --resume: {run} trained on {toy} up to step 2: the dataset changed since (values fingerprint was "
-            f"{recorded['values'][:12]}, now {changed['values'][:12]}): restore the values it trained on (or recompute them "
-            "with the same settings), or start a new run_dir.")
+            f"{recorded['values'][:12]}, now {changed['values'][:12]}; frames fingerprint {recorded['frames'][:12]}, "
+            "unchanged): restore the values it trained on (or recompute them with the same settings), or start a new run_dir.")
     assert main(["values", str(toy), "--gamma", "0.95"]) == 0  # the same settings give the same values, byte for byte
     assert OfflineDataset.load(toy).fingerprint == recorded
     assert main(["pretrain", f"dataset={toy}", f"run_dir={run}", "steps=4", *PRETRAIN, "--resume"]) == 0
@@ -414,7 +414,8 @@ def test_the_experiment_reuses_a_finished_pretraining_only_on_the_values_it_trai
     assert main(args) == 2
     assert _one_line_error(capsys) == (
         f"error: {tmp_path / 'pretrain' / 'vep'} is finished: the dataset changed since (values fingerprint was "
-        f"{trained['values'][:12]}, now {now['values'][:12]}): restore the values it trained on, or use a new run_dir.")
+        f"{trained['values'][:12]}, now {now['values'][:12]}; frames fingerprint {trained['frames'][:12]}, unchanged): "
+        "restore the values it trained on, or use a new run_dir.")
 
 
 # -- one validation path: what vep inspect rejects, no command uses --------------------------------
@@ -567,3 +568,16 @@ def test_an_experiment_refused_by_its_checks_leaves_no_folder_and_no_lock(tmp_pa
     run.mkdir()
     assert main(["experiment", f"run_dir={run}", "collect.frames_per_gaem=5"]) == 2
     assert "frames_per_gaem" in _one_line_error(capsys) and list(run.iterdir()) == []  # the user's folder stays, empty
+
+
+def test_resume_on_a_dataset_recreated_at_the_same_path_names_the_frames(toy, tmp_path, capsys):
+    run = tmp_path / "run"
+    assert main(["pretrain", f"dataset={toy}", f"run_dir={run}", "steps=2", *PRETRAIN]) == 0
+    before = OfflineDataset.load(toy).fingerprint
+    shutil.rmtree(toy)
+    make_toy_dataset(2, 6, seed=1, path=toy).add_values(0.95)  # other episodes under the same name
+    now = OfflineDataset.load(toy).fingerprint
+    capsys.readouterr()
+    assert main(["pretrain", f"dataset={toy}", f"run_dir={run}", "steps=4", *PRETRAIN, "--resume"]) == 2
+    assert (f"(values fingerprint was {before['values'][:12]}, now {now['values'][:12]}; frames fingerprint was "
+            f"{before['frames'][:12]}, now {now['frames'][:12]})") in _one_line_error(capsys)

@@ -70,13 +70,15 @@ def _manifest_digest(folder: Path) -> str | None:
 
 def check_fingerprint(before: Mapping[str, Any] | None, now: Mapping[str, Any] | None, what: str, fix: str) -> None:
     """Raise ``ValueError`` when a dataset's fingerprint (:attr:`OfflineDataset.fingerprint`)
-    differs from the one ``what`` recorded, naming both (12 hex digits of each); a side that
-    is unknown (``None``: no record, or a folder without a manifest) is not compared."""
+    differs from the one ``what`` recorded, naming both the values' and the frames'
+    fingerprints, then and now (12 hex digits of each); a side that is unknown (``None``:
+    no record, or a folder without a manifest) is not compared."""
     if not before or not now:
         return
     changed = [k for k in ("values", "frames") if before.get(k) and now.get(k) != before.get(k)]
     if changed:
-        detail = "; ".join(f"{k} fingerprint was {str(before.get(k))[:12]}, now {str(now.get(k))[:12]}" for k in changed)
+        detail = "; ".join(f"{k} fingerprint was {str(before.get(k))[:12]}, now {str(now.get(k))[:12]}" if k in changed
+                           else f"{k} fingerprint {str(now.get(k))[:12]}, unchanged" for k in ("values", "frames"))
         raise ValueError(f"{what}: the dataset changed since ({detail}): {fix}.")
 
 
