@@ -361,7 +361,9 @@ def _run_steps(config: ExperimentConfig, root: Path) -> dict[str, Any]:
     wanted = {"binarize": True, "normalize": False, **config.values}
     # values only where a method samples by them (the diagnostics probe them too)
     needed = bool(config.diagnostics) or any(get_method(m).needs_values for m in config.pretrain_methods)
-    changed = dataset.has_values and {k: dataset.value_config.get(k) for k, v in wanted.items() if dataset.value_config.get(k) != v}
+    # the settings values/config.json records (allow_open_end is not one: it allows, it does not change values)
+    changed = dataset.has_values and {k: dataset.value_config[k] for k, v in wanted.items()
+                                      if k in dataset.value_config and dataset.value_config[k] != v}
     if needed and changed and _started(root)["values"]:  # values a begun step used, changed by someone else
         raise ValueError(f"{data / 'values'} holds values computed with {changed}, not the experiment's {wanted}, and steps "
                          f"that read them have begun: restore them (`vep values {data}` with the experiment's settings), or "
