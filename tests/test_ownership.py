@@ -343,6 +343,29 @@ def test_a_reader_keeps_the_values_it_mapped_and_a_second_writer_is_locked_out(t
     assert OfflineDataset.load(toy).value_config["gamma"] == 0.5
 
 
+def test_vep_values_is_refused_while_another_process_reads_the_dataset(toy, capsys):
+    import signal
+    import subprocess
+    import sys
+
+    code = ("import time\nfrom vep_torchrl import OfflineDataset\n"
+            f"ds = OfflineDataset.load({str(toy)!r})\nprint('reading', flush=True)\ntime.sleep(120)\n")
+    reader = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)  # as a pretraining run
+    try:
+        assert reader.stdout.readline().strip() == "reading"
+        before = _tree(toy)
+        assert main(["values", str(toy), "--gamma", "0.7"]) == 1  # it swapped the values under the reader
+        assert _one_line_error(capsys) == (f"error: {toy} is being read by process(es) {reader.pid} (a pretraining or "
+                                           "evaluation): wait for it to finish, or copy the dataset and write there; "
+                                           "nothing was changed.")
+        assert _tree(toy) == before
+        OfflineDataset.load(toy)  # other readers read on meanwhile
+    finally:
+        reader.send_signal(signal.SIGKILL)
+        reader.wait()
+    assert main(["values", str(toy), "--gamma", "0.7"]) == 0  # the reader is gone: its lock went with it
+
+
 _KILL_AT = """
 import os, sys
 from vep_torchrl import OfflineDataset
@@ -373,11 +396,15 @@ OfflineDataset.load(sys.argv[1]).add_values(0.5)
 
 @pytest.mark.parametrize("point", ["while writing", "before the swap", "between the renames", "after the swap"])
 def test_a_kill_while_values_are_rewritten_loses_nothing_and_mixes_nothing(toy, point):
+    import gc
     import subprocess
     import sys
 
-    old = OfflineDataset.load(toy)
-    new = OfflineDataset(old.data.exclude("mc_value").clone(), old.metadata).add_values(0.5)  # in memory: written nowhere
+    loaded = OfflineDataset.load(toy)
+    new = OfflineDataset(loaded.data.exclude("mc_value").clone(), loaded.metadata).add_values(0.5)  # in memory only
+    old = {"values": loaded.data["mc_value"].clone(), "config": loaded.value_config, "fingerprint": loaded.fingerprint}
+    del loaded  # a reader here would hold the writer off (see the next test)
+    gc.collect()
     proc = subprocess.run([sys.executable, "-c", _KILL_AT, str(toy), point], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 9, proc.stderr
     left = {p.name for p in toy.iterdir()}
@@ -385,9 +412,9 @@ def test_a_kill_while_values_are_rewritten_loses_nothing_and_mixes_nothing(toy, 
                                                          "between the renames": (False, True), "after the swap": (True, True)}[point]
     after = OfflineDataset.load(toy)  # a reader, then: the old values or the new ones, whole
     swapped = point == "after the swap"
-    assert after.value_config == (new if swapped else old).value_config and after.validate() == [] and after.verify() == []
-    assert after.data["mc_value"].equal((new if swapped else old).data["mc_value"])
-    assert (after.fingerprint["values"] == old.fingerprint["values"]) is not swapped
+    assert after.value_config == (new.value_config if swapped else old["config"]) and after.validate() == [] and after.verify() == []
+    assert after.data["mc_value"].equal(new.data["mc_value"] if swapped else old["values"])
+    assert (after.fingerprint["values"] == old["fingerprint"]["values"]) is not swapped
     OfflineDataset.load(toy).add_values(0.5)  # the next writer finds the folder as the kill left it, and finishes
     final = OfflineDataset.load(toy)
     assert final.data["mc_value"].equal(new.data["mc_value"]) and final.verify() == []

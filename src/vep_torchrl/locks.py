@@ -24,7 +24,7 @@ try:
 except ImportError:  # Windows: the pid rule alone
     fcntl = None
 
-__all__ = ["LOCK_FILE", "FolderLock"]
+__all__ = ["LOCK_FILE", "FolderLock", "exclusive_over_readers", "hold_shared"]
 
 LOCK_FILE = ".lock"
 
@@ -140,3 +140,100 @@ class FolderLock:
 
     def __del__(self) -> None:
         self.release()
+
+
+#: this process's shared locks on files that readers hold, by (device, inode): [fd, readers]
+_READERS: dict[tuple[int, int], list[int]] = {}
+
+
+def _readers_of(fd: int) -> list[int]:
+    """The pids that hold a shared ``flock`` on ``fd``'s file (from ``/proc/locks``, where
+    the system has one), this process aside."""
+    inode = os.fstat(fd).st_ino
+    try:
+        lines = Path("/proc/locks").read_text().splitlines()
+    except OSError:
+        return []
+    pids = {int(f[4]) for f in (line.split() for line in lines)
+            if len(f) > 5 and f[1] == "FLOCK" and f[3] == "READ" and f[5].rsplit(":", 1)[-1] == str(inode)}
+    return sorted(pids - {os.getpid()})
+
+
+def hold_shared(file: str | os.PathLike, *, wait: float = 60.0):
+    """Hold a shared ``flock`` on ``file`` for as long as the returned ``release`` is not
+    called (a reader of a dataset holds one on its ``metadata.json``): writers that take
+    :func:`exclusive_over_readers` on it are refused meanwhile. Opened read-only, so reading
+    still writes nothing. One descriptor per file and process, shared by its readers; while
+    a writer holds the file it waits up to ``wait`` seconds, then reads on unlocked (as on
+    file systems without ``flock``). Returns ``None`` when no lock could be taken."""
+    if fcntl is None:
+        return None
+    try:
+        fd = os.open(file, os.O_RDONLY)
+    except OSError:
+        return None
+    key = (os.fstat(fd).st_dev, os.fstat(fd).st_ino)
+    if key in _READERS:
+        os.close(fd)
+        _READERS[key][1] += 1
+    else:
+        deadline = time.monotonic() + wait
+        while True:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+                break
+            except OSError as err:
+                if err.errno not in (errno.EWOULDBLOCK, errno.EAGAIN) or time.monotonic() > deadline:
+                    os.close(fd)
+                    return None
+                time.sleep(0.05)
+        _READERS[key] = [fd, 1]
+    released = False
+
+    def release() -> None:
+        nonlocal released
+        if released or key not in _READERS:
+            return
+        released = True
+        _READERS[key][1] -= 1
+        if _READERS[key][1] == 0:
+            os.close(_READERS.pop(key)[0])  # closing drops the lock
+
+    return release
+
+
+@contextlib.contextmanager
+def exclusive_over_readers(file: str | os.PathLike, what: str):
+    """Hold an exclusive ``flock`` on ``file`` inside the block, refusing at once with
+    :class:`RunLockedError` (naming the readers' pids) while another process reads ``what``
+    (holds :func:`hold_shared` on it). This process's own readers do not count: their lock
+    is the one taken over, and given back after."""
+    if fcntl is None:
+        yield
+        return
+    try:
+        fd = os.open(file, os.O_RDONLY)
+    except OSError:
+        yield
+        return
+    key = (os.fstat(fd).st_dev, os.fstat(fd).st_ino)
+    if key in _READERS:  # flock is per open file: take over this process's shared one
+        os.close(fd)
+        fd = _READERS[key][0]
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as err:
+            if err.errno not in (errno.EWOULDBLOCK, errno.EAGAIN):
+                yield  # flock unsupported here
+                return
+            pids = _readers_of(fd)
+            who = f"process(es) {', '.join(map(str, pids))}" if pids else "another process"
+            raise RunLockedError(f"{what} is being read by {who} (a pretraining or evaluation): wait for it to finish, or "
+                                 "copy the dataset and write there; nothing was changed.") from None
+        yield
+    finally:
+        if key in _READERS:
+            fcntl.flock(fd, fcntl.LOCK_SH)  # this process's readers read on
+        else:
+            os.close(fd)

@@ -30,6 +30,7 @@ import hashlib
 import json
 import os
 import shutil
+import weakref
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -44,7 +45,7 @@ from torchrl.data import (
 )
 
 from ..errors import DatasetError
-from ..locks import LOCK_FILE, FolderLock
+from ..locks import LOCK_FILE, FolderLock, exclusive_over_readers, hold_shared
 from .memmap_io import MANIFEST, check_inside, read_memmap, verify_manifest, write_memmap
 from .schema import EPISODE, METADATA_FILE, PIXELS, TASK, VALUE, DatasetMetadata, TaskInfo
 from .values import MonteCarloValue
@@ -310,6 +311,21 @@ class OfflineDataset:
                 f"OfflineDatasetWriter({str(path)!r}, tasks, resume=True).close()."
             )
         check_inside(path / METADATA_FILE, path)
+        # a shared lock on metadata.json (opened read-only) for as long as the dataset lives:
+        # vep values in another process is refused meanwhile, instead of swapping values under it
+        release = hold_shared(path / METADATA_FILE)
+        try:
+            dataset = cls._open(path)
+        except BaseException:
+            if release is not None:
+                release()
+            raise
+        if release is not None:
+            weakref.finalize(dataset, release)
+        return dataset
+
+    @classmethod
+    def _open(cls, path: Path) -> OfflineDataset:
         metadata = DatasetMetadata.load(path)
         data_dir = path / DATA_DIR
         if not (data_dir / "meta.json").exists():
@@ -473,7 +489,7 @@ class OfflineDataset:
         and a reader that has mapped the old files keeps them until it closes (the frames
         beside them are never touched)."""
         target, new, old = path / VALUES_DIR, path / f".new_{VALUES_DIR}", path / OLD_VALUES_DIR
-        with FolderLock(path, "dataset"):
+        with FolderLock(path, "dataset"), exclusive_over_readers(path / METADATA_FILE, str(path)):
             if not target.exists() and old.exists():  # a writer killed between its two renames
                 os.rename(old, target)
             for stale in (new, old):
