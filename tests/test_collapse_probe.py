@@ -235,7 +235,6 @@ def test_online_probe_reads_value_from_an_encoder_that_shows_it(tmp_path):
 
 def test_online_probe_scores_the_unseen_ceiling_on_the_frames_of_its_own_probe(tmp_path, monkeypatch):
     from test_diagnostics import _stateful
-
     from vep_torchrl.diagnostics import probe_split
     from vep_torchrl.pretrain import probe as probe_module
 

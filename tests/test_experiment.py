@@ -166,3 +166,20 @@ def test_the_demo_config_is_valid_and_plays_a_snapshot_its_agents_keep():
     snapshots = [c["checkpoint"] for c in config.collect_settings["policy"]["components"] if "checkpoint" in c]
     # checkpoints fall on whole batches: a snapshot is kept only where a multiple of checkpoint_every is one
     assert snapshots and all(s % batch == 0 and s % every == 0 and s < agent.ppo_config().total_frames for s in snapshots)
+
+
+def test_the_health_table_gives_the_fraction_of_a_positive_ceiling_and_says_why_there_is_none():
+    from vep_torchrl.report import _markdown
+
+    def probe(r2, ceiling):
+        return {"probe_r2": r2, "probe_state_ceiling": ceiling, "probe_r2_of_ceiling": r2 / ceiling if ceiling > 0 else float("nan")}
+
+    report = {"run_dir": "r", "scale": "smoke", "cells": {}, "methods": ["vep", "tcn", "vr"], "games": [], "diagnostics": None,
+              "pretraining": {"vep": {"collapse": {"collapsed": False}, "probe_first": probe(-0.06, 0.3), "probe_last": probe(0.15, 0.3)},
+                              "tcn": {"collapse": {"collapsed": False}, "probe_first": probe(-0.06, -0.1), "probe_last": probe(0.06, -0.1)},
+                              "vr": {"collapse": {}, "probe_first": {"probe_r2": 0.0}, "probe_last": {"probe_r2": 0.1}}}}
+    health = _markdown(report, {"train_games": ["a"], "seeds": [0]}, {"a"}).split("## Pretraining health")[1]
+    assert "| vep | no | -0.060 -> 0.150 | 0.50 of 0.300 |" in health
+    tcn = next(line for line in health.splitlines() if line.startswith("| tcn |"))
+    assert "| -0.060 -> 0.060 | none: the ceiling is -0.100 (too few episodes to read value even from the state) |" in tcn
+    assert "| vr | not monitored | 0.000 -> 0.100 | no state |" in health

@@ -1,25 +1,34 @@
-"""The diagnostics on real Atari frames: the state ceiling, data at scale, augmentation,
-planner play, and the objective's held-out triplet accuracy (docs/study_atari.md, "What
-the frames can tell").
+"""The diagnostics on real Atari frames, and the study of VEP's objective against value
+regression and the state ceiling (docs/study_atari.md, "What the frames can tell" and
+"Making VEP's objective learn").
 
 Sources SpaceInvaders and DemonAttack, values per reward segment (gamma 0.95, the authors'
-Atari values). Stages, each skipped when its output exists (so the script can be rerun
-and extended):
+Atari values); unseen Assault, BeamRider, Phoenix and Riverraid. Stages, each skipped
+when its output exists (so the script can be rerun and extended, and several processes
+can run parts of one stage side by side):
 
-1. data: random+sticky play at ``--frames`` and ``--small-frames`` per game, and planner
-   play at ``--planner-frames`` per game, each recording ALE RAM as ``state``; frames/s
-   and episode returns per behaviour;
+1. data: random+sticky play at ``--frames`` and ``--small-frames`` per game, planner play
+   at ``--planner-frames`` per game and random+sticky play of the unseen games at
+   ``--unseen-frames`` per game, each recording ALE RAM as ``state``; frames/s and
+   episode returns per behaviour;
 2. ceiling: gradient-boosted trees on RAM (and the previous step's), fit on 80% of each
    dataset's episodes and scored on the other 20%;
 3. vr: value regression with and without random-shift augmentation at both data sizes,
    the online probe every ``--probe-every`` steps (held-out probe R² and its fraction of
    the ceiling, on the same held-out frames);
-4. triplets: the held-out triplet accuracy of vep, vep_mined, tcn, vr and a random encoder on the
-   large dataset (the online probe's fixed held-out triplets).
+4. triplets: the held-out triplet accuracy of vep_eq1, mined vep, tcn, vr and a random
+   encoder on the large dataset (the online probe's fixed held-out triplets);
+5. search: the levers of in-batch mining (``SEARCH``: mining kind, distance, batch size,
+   augmentation), each a change to ``SEARCH_BASE``, ``--search-steps`` steps, one seed;
+6. study: every variant of ``STUDY`` (the default vep, vep_eq1, the authors' temporal
+   variant, TCN plain and mined, value regression, a random encoder...) for each of
+   ``--seeds``, with the online probe on held-out source episodes and on the unseen games
+   (a probe fit on their own episodes, and their state ceiling).
 
 Writes ``OUT/results.json``, ``OUT/results.md`` and ``OUT/probe_curves.png``.
 
     python examples/studies/atari_diagnostics.py --out runs/atari_diagnostics
+    python examples/studies/atari_diagnostics.py --stages data search study
 """
 
 from __future__ import annotations
@@ -204,7 +213,7 @@ def table(results: dict) -> str:
     for name, r in results["triplets"].items():
         lines.append(f"| {name} | {r['probe_triplet_acc']:.3f} | {r['probe_triplet_acc_cos']:.3f} | {r['probe_r2']:.3f} |")
     if results.get("search"):
-        lines += ["", "## Mining search (changes to vep_mined's defaults, one seed, online probe at the last step)", "",
+        lines += ["", "## Mining search (changes to SEARCH_BASE: batch_all, squared distances of normalised embeddings, margin 0.2, batch 32; one seed, 4,000 steps, online probe at the last step)", "",
                   "| setting | probe R² (step) | of ceiling | NN ratio | triplet acc. | (cosine) | collapsed | minutes |",
                   "|---|---|---|---|---|---|---|---|"]
         for name, r in results["search"].items():
@@ -230,8 +239,8 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=8000, help="pretraining steps per run")
     parser.add_argument("--probe-every", type=int, default=1000)
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--stages", nargs="*", default=["data", "ceiling", "vr", "triplets"],
-                        help="data, ceiling, vr, triplets, search")
+    parser.add_argument("--stages", nargs="*", default=["data", "ceiling", "vr", "triplets", "search", "study"],
+                        help="data, ceiling, vr, triplets, search, study")
     parser.add_argument("--search-steps", type=int, default=4000, help="pretraining steps per setting of the mining search")
     parser.add_argument("--search", nargs="*", default=list(SEARCH), help="which settings of the search to run")
     parser.add_argument("--unseen-frames", type=int, default=20_000, help="random-play frames per unseen game")
@@ -303,12 +312,19 @@ def main() -> None:
                 results.setdefault("study", {}).setdefault(name, {})[str(seed)] = run
                 save()
     (out / "results.md").write_text(table(results))
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for name, r in results.get("pretrain", {}).items():
-        ax.plot([p["step"] for p in r["curve"]], [p["probe_r2"] for p in r["curve"]], marker="o", label=name)
-    ax.set_xlabel("pretraining step")
-    ax.set_ylabel("held-out probe R²")
-    ax.legend(fontsize=7)
+    # one panel per stage with curves: the runs of the vr/triplets stages, the search, the
+    # study (seed 0 of each variant, which every variant has)
+    panels = {"data size, augmentation, objectives": results.get("pretrain", {}),
+              "mining search": {k: v for k, v in results.get("search", {}).items() if "curve" in v},
+              "study (seed 0)": {k: v["0"] for k, v in results.get("study", {}).items() if "curve" in v.get("0", {})}}
+    fig, axes = plt.subplots(1, 3, figsize=(18, 4.5), sharey=True)
+    for ax, (title, runs) in zip(axes, panels.items(), strict=True):
+        for name, r in runs.items():
+            ax.plot([p["step"] for p in r["curve"]], [p["probe_r2"] for p in r["curve"]], marker="o", label=name)
+        ax.set_title(title)
+        ax.set_xlabel("pretraining step")
+        ax.legend(fontsize=7)
+    axes[0].set_ylabel("held-out probe R²")
     fig.tight_layout()
     fig.savefig(out / "probe_curves.png", dpi=110)
     print(table(results))

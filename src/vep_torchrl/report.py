@@ -192,7 +192,12 @@ def _markdown(report: dict, config: dict, train_games: set[str]) -> str:
             def span(key, first=first, last=last):
                 return f"{first[key]:.3f} -> {last[key]:.3f}" if key in first and key in last else "off"
 
-            ceiling = f"{last['probe_r2_of_ceiling']:.2f} of {last['probe_state_ceiling']:.3f}" if "probe_state_ceiling" in last else "no state"
+            if "probe_state_ceiling" not in last:
+                ceiling = "no state"
+            elif last["probe_state_ceiling"] > 0:
+                ceiling = f"{last['probe_r2_of_ceiling']:.2f} of {last['probe_state_ceiling']:.3f}"
+            else:  # trees read nothing on the held-out episodes: no fraction to give
+                ceiling = f"none: the ceiling is {last['probe_state_ceiling']:.3f} (too few episodes to read value even from the state)"
             lines.append(f"| {name} | {collapsed} | {span('probe_r2')} | {ceiling} | {span('probe_triplet_acc')} | {span('probe_nn_ratio')} |")
         lines.append("")
     diag = report.get("diagnostics")
