@@ -696,3 +696,24 @@ def test_cli_import_dqn_replay_and_torchrl(store_folder, tmp_path):
     trl = OfflineDataset.load(tmp_path / "trl")
     assert trl.task_names == ["Cli"]
     assert torch.equal(trl.data.get("pixels"), td.get("observation").permute(0, 3, 1, 2))
+
+
+def test_vep_import_refuses_what_fails_the_dataset_checks(tmp_path, monkeypatch, capsys):
+    import json
+
+    import vep_torchrl.data as data_module
+    from vep_torchrl import make_toy_dataset
+    from vep_torchrl.cli import main
+
+    def bad_import(source, path, **kwargs):  # an importer whose output disagrees with its metadata
+        make_toy_dataset(num_tasks=1, episodes_per_task=2, size=36, path=path)
+        meta = json.loads((Path(path) / "metadata.json").read_text())
+        meta["frame_shape"] = [3, 36, 36]
+        (Path(path) / "metadata.json").write_text(json.dumps(meta))
+        return OfflineDataset.load(path)
+
+    monkeypatch.setattr(data_module, "import_torchrl_dataset", bad_import)
+    assert main(["import", "torchrl", str(tmp_path / "src"), str(tmp_path / "out")]) == 1
+    err = capsys.readouterr()
+    assert "wrote" not in err.out and len(err.err.strip().splitlines()) == 1
+    assert err.err.startswith(f"error: {tmp_path / 'out'} fails the dataset checks") and "metadata.json says (3, 36, 36)" in err.err

@@ -120,6 +120,9 @@ def cmd_import(args) -> int:
                                checkpoints=args.epochs, drop_padding=not args.keep_padding)
     else:
         ds = import_torchrl_dataset(args.source, args.path, task=args.task, pixels_key=args.pixels_key)
+    # what an importer wrote passes vep inspect's checks before it is announced (the files
+    # stay, for `vep inspect` to list every problem)
+    ds.check()
     print(f"wrote {ds}")
     return 0
 
