@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numbers
 from dataclasses import dataclass
 
 import torch
@@ -12,7 +13,12 @@ from torchrl.objectives import LossModule
 from ..data.schema import PIXELS
 from ..models.encoders import ImageEncoder
 
-__all__ = ["EmbeddingLoss"]
+__all__ = ["EmbeddingLoss", "in_open_unit"]
+
+
+def in_open_unit(x) -> bool:
+    """Whether ``x`` is a real number (not a bool) in (0, 1): a valid value window ``v_thresh``."""
+    return isinstance(x, numbers.Real) and not isinstance(x, bool) and 0.0 < x < 1.0
 
 
 class EmbeddingLoss(LossModule):

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import numbers
 from dataclasses import dataclass
 from typing import Literal
 
@@ -12,7 +11,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 
 from ..data.schema import PIXELS, VALUE
-from .base import EmbeddingLoss
+from .base import EmbeddingLoss, in_open_unit
 
 __all__ = ["ContrastiveLoss"]
 
@@ -47,7 +46,7 @@ class ContrastiveLoss(EmbeddingLoss):
         super().__init__(encoder)
         if match not in ("sample", "value"):
             raise ValueError(f"match must be 'sample' (the authors' labels) or 'value' (pairs by value), got {match!r}.")
-        if match == "value" and not (isinstance(v_thresh, numbers.Real) and not isinstance(v_thresh, bool) and 0.0 < v_thresh < 1.0):
+        if match == "value" and not in_open_unit(v_thresh):
             raise ValueError(f"match='value' needs v_thresh in (0, 1) (loss.v_thresh=0.1 in a config), got {v_thresh!r}.")
         self.pos_margin = float(pos_margin)
         self.neg_margin = float(neg_margin)

@@ -12,7 +12,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 
 from ..data.schema import EPISODE, PIXELS, STEP, VALUE
-from .base import EmbeddingLoss
+from .base import EmbeddingLoss, in_open_unit
 
 __all__ = ["MINE_BY", "MINING", "TripletLoss", "pair_distance", "pairwise_distance"]
 
@@ -243,9 +243,7 @@ class TripletLoss(EmbeddingLoss):
             raise ValueError(f"mine_by must be one of {MINE_BY}, got {mine_by!r}.")
         if mining != "none" and mine_by == "time":
             _check_radii(d_thresh, neg_radius)
-        if mining != "none" and mine_by == "value" and not (
-            isinstance(v_thresh, numbers.Real) and not isinstance(v_thresh, bool) and 0.0 < v_thresh < 1.0
-        ):
+        if mining != "none" and mine_by == "value" and not in_open_unit(v_thresh):
             raise ValueError(
                 f"mining={mining!r} needs v_thresh in (0, 1): frames within v_thresh of each other in value "
                 f"are positives, frames farther apart negatives (values lie in (0, 1]). Set it, e.g. "
