@@ -263,6 +263,17 @@ def main() -> None:
     def save() -> None:
         write_json_atomic(file, results)
 
+    def merge_and_save(section: list[str], value: dict) -> None:
+        """Record ``value`` at ``results[section[0]][section[1]]...`` in the file as it is
+        now: several processes may run parts of one stage side by side."""
+        nonlocal results
+        results = {**json.loads(file.read_text()), **({"config": results["config"]} if "config" in results else {})}
+        node = results
+        for key in section[:-1]:
+            node = node.setdefault(key, {})
+        node[section[-1]] = value
+        save()
+
     if "data" in args.stages:
         results["data"] = {name: collect(out / name, policy, frames, args.workers, seed)
                            for name, (policy, frames, seed) in datasets.items()}
@@ -294,10 +305,7 @@ def main() -> None:
             augment, steps = spec.pop("augment", {"kind": "none"}), spec.pop("steps", args.search_steps)
             spec["loss"] = {**SEARCH_BASE, **spec.get("loss", {})}
             run = pretrain(out / large, out / "runs" / f"search_{name}", "vep", steps, steps // 2, augment, **spec)
-            # several processes may run parts of the search: merge into the file as it is now
-            results = {**json.loads(file.read_text()), **({"config": results["config"]} if "config" in results else {})}
-            results.setdefault("search", {})[name] = {"settings": SEARCH[name], **run}
-            save()
+            merge_and_save(["search", name], {"settings": SEARCH[name], **run})
     if "study" in args.stages:
         for seed in args.seeds:
             for name in args.study:
@@ -308,9 +316,7 @@ def main() -> None:
                     method, augment = spec.pop("method"), spec.pop("augment", {"kind": "none"})
                     run = pretrain(out / large, out / "runs" / f"study_{name}_seed{seed}", method, args.study_steps,
                                    args.probe_every, augment, unseen, seed=seed, batch_size=STUDY_BATCH, **spec)
-                results = {**json.loads(file.read_text()), **({"config": results["config"]} if "config" in results else {})}
-                results.setdefault("study", {}).setdefault(name, {})[str(seed)] = run
-                save()
+                merge_and_save(["study", name, str(seed)], run)
     (out / "results.md").write_text(table(results))
     # one panel per stage with curves: the runs of the vr/triplets stages, the search, the
     # study (seed 0 of each variant, which every variant has)
