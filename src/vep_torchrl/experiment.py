@@ -24,6 +24,10 @@ The runner then
 Every step's output is its completion marker (``metadata.json``, ``summary.json``,
 ``metrics.json``): a finished step is skipped, an interrupted one resumes from its chunks
 or checkpoints, so the runner can be stopped and restarted at any time.
+
+The steps are jobs of a :class:`~vep_torchrl.jobs.JobGraph` (:func:`experiment_graph`),
+each a module-level function of the config's dict and paths, run one after another in
+this process, in the order above.
 """
 
 from __future__ import annotations
@@ -36,13 +40,16 @@ from typing import Any
 
 from .config import YamlConfig
 from .data.schema import package_versions, write_json_atomic
+from .jobs import JobGraph, LocalExecutor
 from .runs import give_back, open_run_dir
 from .suite import Suite, get_suite, suite_names
 
-__all__ = ["BASELINE_ENCODERS", "ExperimentConfig", "check_steps", "run_experiment"]
+__all__ = ["BASELINE_ENCODERS", "STAGES", "ExperimentConfig", "check_steps", "experiment_graph", "run_experiment"]
 
 #: methods that need no pretraining: ``vep train``'s own encoder options
 BASELINE_ENCODERS = ("random", "e2e")
+#: the experiment's stages, the kinds of its jobs
+STAGES = ("behaviour", "collect", "values", "pretrain", "heldout", "diagnostics", "train", "report")
 
 @dataclass
 class ExperimentConfig(YamlConfig):
@@ -265,17 +272,6 @@ def check_steps(config: ExperimentConfig, root: Path) -> None:
                 _train_config(config, root, architecture, method, game, seed)
 
 
-def _train_behaviour(config: ExperimentConfig, root: Path) -> None:
-    from .rl.train import run_training
-
-    for game in config.behaviour_games():
-        run = root / "behaviour" / game
-        done, started = (run / "metrics.json").exists(), (run / "config.json").exists()
-        print(f"[behaviour] agent for {game} -> {run}: {_status(done, started)}")
-        if not done:
-            run_training(_behaviour_config(config, root, game), resume=started)
-
-
 def _merged(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
     out = copy.deepcopy(base)
     for key, value in update.items():
@@ -322,6 +318,7 @@ def _status(done: bool, started: bool) -> str:
     return "done, skipped" if done else ("resuming" if started else "running")
 
 
+
 def run_experiment(config: ExperimentConfig) -> dict[str, Any]:
     """Run (or finish) every step; returns the report (also in ``RUN/report``).
 
@@ -336,19 +333,63 @@ def run_experiment(config: ExperimentConfig) -> dict[str, Any]:
             give_back(lock)  # refused before anything was written: no folder or lock is left
             raise
         write_json_atomic(root / "experiment.json", {"config": config.to_dict(), "versions": package_versions()})
-        return _run_steps(config, root)
+        return LocalExecutor().run(experiment_graph(config))["report"].value
 
 
-def _run_steps(config: ExperimentConfig, root: Path) -> dict[str, Any]:
-    import json
+def experiment_graph(config: ExperimentConfig) -> JobGraph:
+    """The experiment's jobs, in the order the local executor runs them: the behaviour
+    agents, collection, values, pretraining per method, the held-out data, the diagnostics,
+    PPO per (method, game, seed), the report. Each depends only on what it reads: PPO on
+    its method's pretraining (``random`` and ``e2e`` on nothing), the held-out data on the
+    agents that play it, the report on every PPO run and the diagnostics."""
+    root = Path(config.run_dir)
+    spec = {"config": config.to_dict()}
+    graph = JobGraph()
 
-    from .data import OfflineDataset
-    from .data.dataset import check_fingerprint
-    from .pretrain import Pretrainer, get_method
-    from .report import make_report
+    def add(name: str, stage: str, fn, deps=(), **kwargs) -> str:
+        graph.add(name, fn, {**spec, **kwargs}, deps=deps)
+        return name
+
+    agents = {game: add(f"behaviour/{game}", "behaviour", _behaviour_job, game=game) for game in config.behaviour_games()}
+    uses = _uses_behaviour(config.collect_settings.get("policy"))
+    collect = add("collect", "collect", _collect_job, [agents[config.task_name(g)] for g in config.train_games] if uses else [])
+    # whether steps that read the values have begun, as the runner found the folder (the
+    # held-out data, which may now start beside the values, does not count)
+    values = add("values", "values", _values_job, [collect], begun=_started(root)["values"])
+    pretrained = {m: add(f"pretrain/{m}", "pretrain", _pretrain_job, [values], method=m) for m in config.pretrain_methods}
+    ends = []
+    if config.diagnostics:
+        games = list(dict.fromkeys(config.task_name(g) for g in (*config.train_games, *config.test_games)))
+        heldout = add("heldout", "heldout", _heldout_job, [agents[g] for g in games if g in agents] if _uses_behaviour(
+            config.diagnostics_policy) else [])
+        ends.append(add("diagnostics", "diagnostics", _diagnostics_job, [heldout, *pretrained.values()]))
+    for method in config.methods:
+        for game in config.rl_games:
+            for seed in config.seeds:
+                ends.append(add(f"train/{method}/{game}/seed_{seed}", "train", _train_job,
+                                [pretrained[method]] if method in pretrained else [], method=method, game=game, seed=seed))
+    add("report", "report", _report_job, ends)
+    return graph
+
+
+# -- the jobs: module-level functions of plain data, so that they run in any process ------------
+
+
+def _behaviour_job(config: dict[str, Any], game: str) -> None:
     from .rl.train import run_training
 
-    _train_behaviour(config, root)
+    config = ExperimentConfig.from_dict(config)
+    root = Path(config.run_dir)
+    run = root / "behaviour" / game
+    done, started = (run / "metrics.json").exists(), (run / "config.json").exists()
+    print(f"[behaviour] agent for {game} -> {run}: {_status(done, started)}")
+    if not done:
+        run_training(_behaviour_config(config, root, game), resume=started)
+
+
+def _collect_job(config: dict[str, Any]) -> None:
+    config = ExperimentConfig.from_dict(config)
+    root = Path(config.run_dir)
     data = root / "data"
     done, started = (data / "metadata.json").exists(), (data / "chunks").exists()
     print(f"[collect] {', '.join(config.train_games)} -> {data}: {_status(done, started)}")
@@ -357,6 +398,17 @@ def _run_steps(config: ExperimentConfig, root: Path) -> dict[str, Any]:
         settings["policy"] = _with_behaviour(settings.get("policy"), root)
         frames = settings.pop("frames_per_task")
         config.suite.collect(str(data), config.train_games, frames, resume=started, **settings)
+
+
+def _values_job(config: dict[str, Any], begun: bool) -> None:
+    """Check the collected data, and add the values where a method or the diagnostics need
+    them; values that ``begun`` steps read and someone has since recomputed otherwise are
+    refused."""
+    from .data import OfflineDataset
+    from .pretrain import get_method
+
+    config = ExperimentConfig.from_dict(config)
+    data = Path(config.run_dir) / "data"
     dataset = OfflineDataset.load(data).check(values=False)  # the values are checked below, and by pretraining
     wanted = {"binarize": True, "normalize": False, **config.values}
     # values only where a method samples by them (the diagnostics probe them too)
@@ -364,7 +416,7 @@ def _run_steps(config: ExperimentConfig, root: Path) -> dict[str, Any]:
     # the settings values/config.json records (allow_open_end is not one: it allows, it does not change values)
     changed = dataset.has_values and {k: dataset.value_config[k] for k, v in wanted.items()
                                       if k in dataset.value_config and dataset.value_config[k] != v}
-    if needed and changed and _started(root)["values"]:  # values a begun step used, changed by someone else
+    if needed and changed and begun:  # values a begun step used, changed by someone else
         raise ValueError(f"{data / 'values'} holds values computed with {changed}, not the experiment's {wanted}, and steps "
                          f"that read them have begun: restore them (`vep values {data}` with the experiment's settings), or "
                          "use a new run_dir (nothing was changed).")
@@ -372,55 +424,70 @@ def _run_steps(config: ExperimentConfig, root: Path) -> dict[str, Any]:
         print(f"[values] {wanted}")
         dataset.add_values(**config.values)
 
-    for method in config.pretrain_methods:
-        run = root / "pretrain" / method
-        done, started = (run / "summary.json").exists(), (run / "config.json").exists()
-        print(f"[pretrain] {method} -> {run}: {_status(done, started)}")
-        if done:  # reused only on the frames and values it was trained on
-            check_fingerprint(json.loads((run / "summary.json").read_text()).get("dataset_fingerprint"), dataset.fingerprint,
-                              f"{run} is finished", "restore the values it trained on, or use a new run_dir")
-        else:
-            Pretrainer(_pretrain_config(config, root, method), resume=started).run()
 
-    architecture, frame_stack = _architecture(config)
-    if config.diagnostics:
-        _diagnose_encoders(config, root, architecture, frame_stack)
+def _pretrain_job(config: dict[str, Any], method: str) -> None:
+    import json
 
-    for method in config.methods:
-        for game in config.rl_games:
-            for seed in config.seeds:
-                run = config.train_dir(method, game, seed)
-                done, started = (run / "metrics.json").exists(), (run / "config.json").exists()
-                print(f"[train] {method} on {game}, seed {seed} -> {run}: {_status(done, started)}")
-                if not done:
-                    run_training(_train_config(config, root, architecture, method, game, seed), resume=started)
+    from .data import OfflineDataset
+    from .data.dataset import check_fingerprint
+    from .pretrain import Pretrainer
 
-    return make_report(root)
+    config = ExperimentConfig.from_dict(config)
+    root = Path(config.run_dir)
+    run = root / "pretrain" / method
+    done, started = (run / "summary.json").exists(), (run / "config.json").exists()
+    print(f"[pretrain] {method} -> {run}: {_status(done, started)}")
+    if done:  # reused only on the frames and values it was trained on
+        check_fingerprint(json.loads((run / "summary.json").read_text()).get("dataset_fingerprint"),
+                          OfflineDataset.load(root / "data").fingerprint,
+                          f"{run} is finished", "restore the values it trained on, or use a new run_dir")
+    else:
+        Pretrainer(_pretrain_config(config, root, method), resume=started).run()
 
 
-def _diagnose_encoders(config: ExperimentConfig, root: Path, architecture: dict[str, Any], frame_stack: int) -> None:
+def _heldout_job(config: dict[str, Any]) -> None:
+    """Collect held-out data of every game (another seed than the pretraining data's) and
+    add its values; not needed once the diagnostics it feeds are done."""
+    from .data import OfflineDataset
+
+    config = ExperimentConfig.from_dict(config)
+    root = Path(config.run_dir)
+    data = root / "eval_data"
+    if (root / "diagnostics" / "diagnostics.json").exists():
+        print(f"[heldout] -> {data}: not needed, the diagnostics are finished")
+        return
+    done, started = (data / "metadata.json").exists(), (data / "chunks").exists()
+    games = list(dict.fromkeys(config.task_name(g) for g in (*config.train_games, *config.test_games)))
+    print(f"[heldout] {', '.join(games)} -> {data}: {_status(done, started)}")
+    if not done:
+        collect = {k: v for k, v in config.collect_settings.items() if k in config.suite.held_out_keys}
+        if "policy" in collect or "policy" in config.diagnostics:
+            collect["policy"] = _with_behaviour(config.diagnostics_policy, root)
+        seed = int(config.collect.get("seed", 0)) + 1  # held out: other episodes than the pretraining data's
+        config.suite.collect(str(data), games, config.diagnostics.get("frames_per_game", 3000), seed=seed,
+                             resume=started, **collect)
+    dataset = OfflineDataset.load(data)
+    if not dataset.has_values:
+        dataset.add_values(**config.values)
+
+
+def _diagnostics_job(config: dict[str, Any]) -> None:
+    """Diagnose each pretrained encoder and the frozen random one on the held-out data."""
     import torch
 
     from .data import OfflineDataset
     from .diagnostics import evaluate_encoders
     from .models import build_encoder, load_encoder
 
+    config = ExperimentConfig.from_dict(config)
+    root = Path(config.run_dir)
     out, data = root / "diagnostics", root / "eval_data"
     done = (out / "diagnostics.json").exists()
-    print(f"[diagnostics] held-out data -> {data}, encoders -> {out}: {_status(done, (data / 'chunks').exists())}")
+    print(f"[diagnostics] encoders on {data} -> {out}: {_status(done, out.exists())}")
     if done:
         return
-    games = list(dict.fromkeys(config.task_name(g) for g in (*config.train_games, *config.test_games)))
-    if not (data / "metadata.json").exists():
-        collect = {k: v for k, v in config.collect_settings.items() if k in config.suite.held_out_keys}
-        if "policy" in collect or "policy" in config.diagnostics:
-            collect["policy"] = _with_behaviour(config.diagnostics_policy, root)
-        seed = int(config.collect.get("seed", 0)) + 1  # held out: other episodes than the pretraining data's
-        config.suite.collect(str(data), games, config.diagnostics.get("frames_per_game", 3000), seed=seed,
-                      resume=(data / "chunks").exists(), **collect)
+    architecture, frame_stack = _architecture(config)
     dataset = OfflineDataset.load(data)
-    if not dataset.has_values:
-        dataset.add_values(**config.values)
     encoders = {m: load_encoder(root / "pretrain" / m / "encoder") for m in config.pretrain_methods}
     if "random" in config.methods:
         torch.manual_seed(0)  # the encoder of the seed-0 PPO runs
@@ -428,3 +495,22 @@ def _diagnose_encoders(config: ExperimentConfig, root: Path, architecture: dict[
         encoders["random"] = build_encoder(architecture, (c * frame_stack, h, w), source=str(data))
     fit = [dataset.task_names.index(config.task_name(g)) for g in config.train_games]
     evaluate_encoders(encoders, dataset, fit, out, frames_per_task=config.diagnostics.get("frames_per_task", 600))
+
+
+def _train_job(config: dict[str, Any], method: str, game: str, seed: int) -> None:
+    from .rl.train import run_training
+
+    config = ExperimentConfig.from_dict(config)
+    root = Path(config.run_dir)
+    run = config.train_dir(method, game, seed)
+    done, started = (run / "metrics.json").exists(), (run / "config.json").exists()
+    print(f"[train] {method} on {game}, seed {seed} -> {run}: {_status(done, started)}")
+    if not done:
+        architecture, _ = _architecture(config)
+        run_training(_train_config(config, root, architecture, method, game, seed), resume=started)
+
+
+def _report_job(config: dict[str, Any]) -> dict[str, Any]:
+    from .report import make_report
+
+    return make_report(ExperimentConfig.from_dict(config).run_dir)
