@@ -1,12 +1,21 @@
-"""The job graph and its executors: ordering and dependencies on plain jobs (exact), and
-the experiment's graph run by the local executor."""
+"""The job graph and its executors: ordering and dependencies on plain jobs (exact), the
+experiment's graph, and a real local Ray (two CPUs, one session for the module) running a
+tiny grid in parallel to the local executor's numbers, retrying a job whose worker was
+killed, and skipping the dependants of a job that always fails."""
 
 import json
+import os
+import signal
+import sys
+import threading
+import time
 
 import pytest
+import torch
 
-from vep_torchrl.experiment import ExperimentConfig, experiment_graph
-from vep_torchrl.jobs import JobGraph, LocalExecutor, Resources
+from vep_torchrl.cli import main
+from vep_torchrl.experiment import ExperimentConfig, experiment_graph, run_experiment
+from vep_torchrl.jobs import JobGraph, LocalExecutor, RayExecutor, Resources
 
 
 def _record(log: list, name: str) -> str:
@@ -93,3 +102,115 @@ def test_the_experiment_graph_has_every_stage_with_the_dependencies_of_what_each
     train = graph["train/tcn/Phoenix/seed_1"]
     assert train.kwargs["config"] == config.to_dict() and (train.kwargs["method"], train.kwargs["seed"]) == ("tcn", 1)
     json.dumps([dict(job.kwargs) for job in graph])  # plain data: any process can be handed it
+
+
+def test_executor_ray_without_ray_names_the_extra(tmp_path, monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray raises ImportError
+    assert main(["experiment", "executor=ray", f"run_dir={tmp_path / 'x'}"]) == 1
+    assert "executor: ray needs Ray, which is not installed: pip install 'vep-torchrl[ray]'" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize("override, message", [
+    ("executor=dask", "executor must be 'local' or 'ray', got 'dask'"),
+    ("ray.retries=-1", "ray.retries must be an integer >= 0, got -1"),
+    ("ray.adress=auto", r"ray: unknown setting\(s\) \['adress'\]"),
+    ("ray={address: auto, num_cpus: 4}", "ray.num_cpus sizes an embedded Ray"),
+    ("ray.resources={trian: {cpus: 2}}", r"ray.resources: unknown stage 'trian'; the stages are \['behaviour'"),
+])
+def test_bad_executor_settings_name_the_setting(override, message):
+    with pytest.raises(ValueError, match=message):
+        ExperimentConfig.load(None, [override])
+
+
+# -- a real local Ray -------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def ray_session():
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="WARNING")
+    yield ray
+    ray.shutdown()
+
+
+#: four PPO runs (two of them on a pretrained encoder) of 384 frames, checkpointed every 128
+GRID = [
+    "train_games=[SpaceInvaders]", "test_games=[Phoenix]", "methods=[vep, random]", "seeds=[0, 1]",
+    "collect={frames_per_game: 200, num_envs: 2, chunk_frames: 100}",
+    "pretrain={steps: 4, batch_size: 8, checkpoint_every: 2, log_every: 2}",
+    "train={ppo: {num_envs: 2, frames_per_batch: 128, total_frames: 384, collector_workers: 0}, eval_episodes: 1, "
+    "eval_max_steps: 20, checkpoint_every: 128}",
+    "diagnostics={}",
+]
+
+
+def _numbers(run) -> dict:
+    report = json.loads((run / "report" / "report.json").read_text())
+    return {"cells": report["cells"], "curves": report["curves"]}
+
+
+def _kill_after_first_checkpoint(run, job: str, killed: list) -> None:
+    """SIGKILL ``job``'s worker (its pid is in its log's first line) once the run has a
+    complete checkpoint, so that the retry has one to resume from."""
+    target = run / "train" / job.split("/", 1)[1] / "checkpoints"
+    log = run / "logs" / f"{job}.log"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        if any(target.glob("step_*/COMPLETE")) and log.exists():
+            pid = int(log.read_text().split(" pid ")[1].split()[0])
+            os.kill(pid, signal.SIGKILL)
+            killed.append(pid)
+            return
+        time.sleep(0.01)
+
+
+def test_ray_runs_the_grid_two_at_a_time_retries_a_killed_job_and_matches_the_local_numbers(ray_session, tmp_path, capsys):
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as each Ray job of one CPU: the same arithmetic
+    try:
+        run_experiment(ExperimentConfig.load(None, [*GRID, f"run_dir={tmp_path / 'local'}"]))
+    finally:
+        torch.set_num_threads(threads)
+    capsys.readouterr()
+    run, killed = tmp_path / "ray", []
+    job = "train/random/Phoenix/seed_1"
+    killer = threading.Thread(target=_kill_after_first_checkpoint, args=(run, job, killed))
+    killer.start()
+    run_experiment(ExperimentConfig.load(None, [*GRID, "executor=ray", f"run_dir={run}"]))
+    killer.join()
+    out = capsys.readouterr().out
+    assert _numbers(run) == _numbers(tmp_path / "local")
+    assert len(killed) == 1 and f"{job}: attempt 1 failed (its worker process died" in out
+    log = (run / "logs" / f"{job}.log").read_text()
+    assert "attempt 2, pid" in log and "[train] random on Phoenix, seed 1" in log.split("attempt 2, pid")[1]
+    assert "resuming" in log.split("attempt 2, pid")[1]  # from the checkpoint the killed attempt made
+    rows = {r["name"]: r for r in json.loads((run / "logs" / "summary.json").read_text())}
+    assert list(rows) == ["collect", "values", "pretrain/vep", *[f"train/{m}/Phoenix/seed_{s}" for m in ("vep", "random")
+                                                                  for s in (0, 1)], "report"]
+    assert all(r["status"] == "ok" for r in rows.values()) and rows[job]["attempts"] == 2
+    assert sum(r["attempts"] for r in rows.values()) == len(rows) + 1
+    # at most two jobs at once on two CPUs, and two at once at some point
+    spans = [(r["started_at"], r["started_at"] + r["seconds"]) for r in rows.values()]
+    overlaps = [sum(a <= t < b for a, b in spans) for t, _ in spans]
+    assert max(overlaps) == 2
+    assert "| train/vep/Phoenix/seed_0 | ok |" in out and f"| {job} | ok |" in out
+
+
+def test_a_job_that_always_fails_is_reported_and_its_dependants_skipped(ray_session, tmp_path):
+    graph = JobGraph()
+    graph.add("first", json.loads, {"s": "[1]"})
+    graph.add("broken", json.loads, {"s": "{"})  # always raises JSONDecodeError
+    graph.add("after_broken", json.loads, {"s": "2"}, deps=["broken"])
+    graph.add("after_that", json.loads, {"s": "3"}, deps=["after_broken"])
+    graph.add("second", json.loads, {"s": "4"}, deps=["first"])
+    results = RayExecutor(tmp_path / "logs", retries=1).run(graph)
+    assert {n: r.status for n, r in results.items()} == {
+        "first": "ok", "broken": "failed", "after_broken": "skipped", "after_that": "skipped", "second": "ok"}
+    assert results["first"].value == [1] and results["second"].value == 4
+    broken = results["broken"]
+    assert broken.attempts == 2 and broken.error.startswith("JSONDecodeError: Expecting property name")
+    assert broken.log == str(tmp_path / "logs" / "broken.log")
+    log = (tmp_path / "logs" / "broken.log").read_text()
+    assert log.count("Traceback (most recent call last)") == 2 and "attempt 2 failed: JSONDecodeError" in log
+    assert results["after_that"].error == "broken failed" and results["after_that"].attempts == 0

@@ -26,8 +26,10 @@ Every step's output is its completion marker (``metadata.json``, ``summary.json`
 or checkpoints, so the runner can be stopped and restarted at any time.
 
 The steps are jobs of a :class:`~vep_torchrl.jobs.JobGraph` (:func:`experiment_graph`),
-each a module-level function of the config's dict and paths, run one after another in
-this process, in the order above.
+each a module-level function of the config's dict and paths: ``executor: local`` runs
+them one after another in this process, in the order above; ``executor: ray`` runs the
+independent ones in parallel on Ray, on this machine or a cluster (``ray`` settings,
+docs/running_at_scale.md).
 """
 
 from __future__ import annotations
@@ -40,7 +42,15 @@ from typing import Any
 
 from .config import YamlConfig
 from .data.schema import package_versions, write_json_atomic
-from .jobs import JobGraph, LocalExecutor
+from .jobs import (
+    RAY_DEFAULTS,
+    JobGraph,
+    JobsFailedError,
+    LocalExecutor,
+    RayExecutor,
+    Resources,
+    check_ray_settings,
+)
 from .runs import give_back, open_run_dir
 from .suite import Suite, get_suite, suite_names
 
@@ -48,7 +58,7 @@ __all__ = ["BASELINE_ENCODERS", "STAGES", "ExperimentConfig", "check_steps", "ex
 
 #: methods that need no pretraining: ``vep train``'s own encoder options
 BASELINE_ENCODERS = ("random", "e2e")
-#: the experiment's stages, the kinds of its jobs
+#: the experiment's stages, the kinds of its jobs (``ray.resources`` sets each one's needs)
 STAGES = ("behaviour", "collect", "values", "pretrain", "heldout", "diagnostics", "train", "report")
 
 @dataclass
@@ -91,6 +101,10 @@ class ExperimentConfig(YamlConfig):
     diagnostics: dict[str, Any] = field(default_factory=lambda: {"frames_per_game": 3000, "frames_per_task": 600})
     #: TrainConfig settings of one PPO agent per game that `run: behaviour` policies play ({}: none)
     behaviour: dict[str, Any] = field(default_factory=dict)
+    #: where the jobs run: local (one after another, in this process) or ray (in parallel)
+    executor: str = "local"
+    #: the ray executor: address (null: embedded Ray; auto, ray://...: a cluster), num_cpus, max_parallel, retries, resources per stage
+    ray: dict[str, Any] = field(default_factory=lambda: copy.deepcopy(RAY_DEFAULTS))
 
     def validate(self) -> None:
         from .pretrain import METHODS
@@ -125,6 +139,13 @@ class ExperimentConfig(YamlConfig):
         if self.behaviour and self.benchmark != "atari":
             raise ValueError(f"behaviour agents are trained for Atari; the {self.benchmark} benchmark has demonstrators "
                              "of its own (collect.policy).")
+        if self.executor not in ("local", "ray"):
+            raise ValueError(f"executor must be 'local' or 'ray', got {self.executor!r}.")
+        check_ray_settings(self.ray, STAGES)
+
+    def resources(self, stage: str) -> Resources:
+        """What each job of ``stage`` asks Ray for (``ray.resources.<stage>``; one CPU by default)."""
+        return Resources.from_dict(self.ray.get("resources", {}).get(stage, {}), f"ray.resources.{stage}")
 
     @property
     def diagnostics_policy(self) -> Any:
@@ -323,17 +344,36 @@ def run_experiment(config: ExperimentConfig) -> dict[str, Any]:
     """Run (or finish) every step; returns the report (also in ``RUN/report``).
 
     Every step's settings are checked first; ``run_dir`` is locked while it runs and must
-    be new, empty or an experiment's."""
+    be new, empty or an experiment's. With ``executor: ray`` a job that fails for good is
+    reported with its log while the jobs that do not depend on it go on; then
+    :class:`~vep_torchrl.jobs.JobsFailedError` names every failed and skipped job."""
     root = Path(config.run_dir)
     with open_run_dir(root, "experiment", resume=(root / "experiment.json").exists()) as lock:
         try:
             check_steps(config, root)
             _check_unchanged(root, config)
+            executor = _executor(config, root)
         except Exception:
             give_back(lock)  # refused before anything was written: no folder or lock is left
             raise
         write_json_atomic(root / "experiment.json", {"config": config.to_dict(), "versions": package_versions()})
-        return LocalExecutor().run(experiment_graph(config))["report"].value
+        results = executor.run(experiment_graph(config))
+        failed = [r for r in results.values() if r.status == "failed"]
+        if failed:
+            skipped = [r.name for r in results.values() if r.status == "skipped"]
+            raise JobsFailedError(
+                f"{len(failed)} job(s) of {root} failed for good: "
+                + "; ".join(f"{r.name} ({r.error}; log {r.log})" for r in failed)
+                + (f"; not run, as they depend on them: {', '.join(skipped)}" if skipped else "")
+                + ". Fix the cause and run the experiment again: the finished jobs are skipped.")
+        return results["report"].value
+
+
+def _executor(config: ExperimentConfig, root: Path) -> LocalExecutor | RayExecutor:
+    if config.executor == "local":
+        return LocalExecutor()
+    settings = {k: v for k, v in {**RAY_DEFAULTS, **config.ray}.items() if k != "resources"}
+    return RayExecutor(root / "logs", **settings)
 
 
 def experiment_graph(config: ExperimentConfig) -> JobGraph:
@@ -347,7 +387,7 @@ def experiment_graph(config: ExperimentConfig) -> JobGraph:
     graph = JobGraph()
 
     def add(name: str, stage: str, fn, deps=(), **kwargs) -> str:
-        graph.add(name, fn, {**spec, **kwargs}, deps=deps)
+        graph.add(name, fn, {**spec, **kwargs}, deps=deps, resources=config.resources(stage))
         return name
 
     agents = {game: add(f"behaviour/{game}", "behaviour", _behaviour_job, game=game) for game in config.behaviour_games()}

@@ -7,8 +7,15 @@ that it can run in this process or in another one, on another machine. A
 added before it, so that order is a topological one and the graph has no cycle by
 construction.
 
-:class:`LocalExecutor` runs the jobs one after another in this process, in the graph's
-order; the first failure propagates, as in a script.
+Two executors run a graph:
+
+- :class:`LocalExecutor` runs the jobs one after another in this process, in the graph's
+  order; the first failure propagates, as in a script.
+- :class:`RayExecutor` runs independent jobs in parallel on Ray (an embedded Ray on this
+  machine, or a cluster), each with the CPUs, GPUs and memory it asks for; a failed or
+  killed job is retried (it resumes from its own checkpoints), a job failing for good
+  stops its dependants while the rest of the graph goes on, each job writes its output to
+  its own log file, and a table of every job ends the run.
 
 A job makes its own outputs its completion markers: run again, a finished job returns at
 once, an interrupted one resumes. The executors add no state of their own to that.
@@ -16,21 +23,44 @@ once, an interrupted one resumes. The executors add no state of their own to tha
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import gc
+import json
 import math
+import os
+import socket
+import sys
 import time
+import traceback
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from pathlib import Path
+from typing import Any, TextIO
 
 __all__ = [
+    "RAY_DEFAULTS",
     "Job",
     "JobGraph",
     "JobResult",
+    "JobsFailedError",
     "LocalExecutor",
+    "MissingExtraError",
+    "RayExecutor",
     "Resources",
+    "check_ray_settings",
+    "import_ray",
     "summary_table",
 ]
+
+#: the ``ray`` section's settings and their defaults (docs/running_at_scale.md)
+RAY_DEFAULTS: dict[str, Any] = {"address": None, "num_cpus": None, "max_parallel": None, "retries": 2, "resources": {}}
+
+
+class JobsFailedError(RuntimeError):
+    """Jobs of a graph failed for good (after their retries); the message names each with
+    its log, and the jobs skipped because they depended on one."""
+
 
 @dataclass(frozen=True)
 class Resources:
@@ -132,11 +162,12 @@ class JobGraph:
 class JobResult:
     """How a job ended: ``ok`` (``value`` is what it returned), ``failed`` (``error``, after
     ``attempts`` tries) or ``skipped`` (a job it depends on failed; ``error`` names it);
-    ``seconds`` is its last attempt's."""
+    ``seconds`` is its last attempt's, which began at ``started_at`` (seconds since the epoch)."""
 
     name: str
     status: str
     seconds: float = 0.0
+    started_at: float | None = None
     attempts: int = 0
     log: str | None = None
     error: str | None = None
@@ -165,5 +196,267 @@ class LocalExecutor:
         for job in graph:
             started = time.perf_counter()
             value = job()
-            results[job.name] = JobResult(job.name, "ok", time.perf_counter() - started, 1, value=value)
+            results[job.name] = JobResult(job.name, "ok", time.perf_counter() - started, attempts=1, value=value)
+        return results
+
+
+class MissingExtraError(ImportError, RuntimeError):
+    """An optional dependency is not installed; the message names the pip extra (the
+    command exits 1 with it)."""
+
+
+def import_ray():
+    """The ``ray`` module, or a :class:`MissingExtraError` that names the extra to install."""
+    try:
+        import ray
+    except ImportError:
+        raise MissingExtraError("executor: ray needs Ray, which is not installed: pip install 'vep-torchrl[ray]' "
+                          "(or pip install 'ray>=2.40,<3').") from None
+    return ray
+
+
+def check_ray_settings(settings: Any, stages: tuple[str, ...] | list[str]) -> None:
+    """Raise ``ValueError`` naming the setting where the ``ray`` section (over
+    :data:`RAY_DEFAULTS`) is wrong; ``resources`` may name only ``stages``."""
+    if not isinstance(settings, Mapping):
+        raise ValueError(f"ray must be a mapping of {sorted(RAY_DEFAULTS)}, got {settings!r}.")
+    unknown = sorted(set(settings) - set(RAY_DEFAULTS))
+    if unknown:
+        raise ValueError(f"ray: unknown setting(s) {unknown}; known: {sorted(RAY_DEFAULTS)}.")
+    settings = {**RAY_DEFAULTS, **settings}
+    address = settings.get("address")
+    if address is not None and (not isinstance(address, str) or not address.strip()):
+        raise ValueError(f"ray.address must be null (an embedded Ray on this machine), auto (the cluster this machine "
+                         f"belongs to) or ray://HOST:PORT, got {address!r}.")
+    for name, low in (("num_cpus", 1), ("max_parallel", 1), ("retries", 0)):
+        value = settings.get(name)
+        if value is None and name != "retries":
+            continue
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise ValueError(f"ray.{name} must be an integer >= {low}{'' if name == 'retries' else ' or null'}, got {value!r}.")
+    if address is not None and settings.get("num_cpus") is not None:
+        raise ValueError("ray.num_cpus sizes an embedded Ray; a cluster (ray.address) has the CPUs its nodes were "
+                         "started with: drop one of them.")
+    resources = settings.get("resources") or {}
+    if not isinstance(resources, Mapping):
+        raise ValueError(f"ray.resources must map stages to {{cpus, gpus, memory_gb}}, got {resources!r}.")
+    for stage, spec in resources.items():
+        if stage not in stages:
+            raise ValueError(f"ray.resources: unknown stage {stage!r}; the stages are {list(stages)}.")
+        Resources.from_dict(spec, f"ray.resources.{stage}")
+
+
+def _log_path(log_dir: Path, name: str) -> Path:
+    return log_dir / f"{name}.log"
+
+
+@contextlib.contextmanager
+def _output_to(log: Path) -> Iterator[None]:
+    """Send this process's stdout and stderr, at the file-descriptor level (so that C
+    libraries and child processes follow), to the end of ``log`` while the block runs."""
+    log.parent.mkdir(parents=True, exist_ok=True)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = os.dup(1), os.dup(2)
+    fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o666)
+    try:
+        os.dup2(fd, 1)
+        os.dup2(fd, 2)
+        yield
+    finally:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os.dup2(saved[0], 1)
+        os.dup2(saved[1], 2)
+        for f in (fd, *saved):
+            os.close(f)
+
+
+def _run_in_worker(job: Job, log: str, attempt: int) -> dict[str, Any]:
+    """Run ``job`` in a Ray worker: its output to ``log``, its threads from its CPUs;
+    returns its value and how long it took (measured here, not counting the queue)."""
+    import torch
+
+    threads = job.resources.threads
+    # for the child processes a job starts (env workers) and libraries reading them at first use
+    os.environ.update(OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
+    torch.set_num_threads(threads)
+    with _output_to(Path(log)):
+        print(f"== {job.name}: attempt {attempt}, pid {os.getpid()} on {socket.gethostname()}, {threads} thread(s), "
+              f"{time.strftime('%Y-%m-%d %H:%M:%S')} ==", flush=True)
+        started, started_at = time.perf_counter(), time.time()
+        try:
+            value = job()
+        except BaseException:
+            traceback.print_exc()
+            raise
+        finally:
+            gc.collect()  # a reused worker keeps no dataset of this job open (their readers' locks)
+        seconds = time.perf_counter() - started
+        print(f"== {job.name}: finished in {seconds:.1f} s ==", flush=True)
+    return {"value": value, "seconds": seconds, "started_at": started_at}
+
+
+def _last_line(log: Path, limit: int = 4096) -> str:
+    """The last non-empty line of ``log`` (a progress bar's newest state, after its ``\\r``)."""
+    try:
+        with open(log, "rb") as f:
+            f.seek(max(0, f.seek(0, os.SEEK_END) - limit))
+            tail = f.read().decode(errors="replace")
+    except OSError:
+        return ""
+    parts = [p.strip() for p in tail.replace("\r", "\n").split("\n")]
+    return next((p for p in reversed(parts) if p), "")
+
+
+class _Progress:
+    """One line per running job. On a terminal the block is redrawn in place (each line the
+    job's elapsed time and its log's newest line); elsewhere (a log file, a pipe) only
+    starts, retries and ends are printed, one line each."""
+
+    def __init__(self, out: TextIO):
+        self.out = out
+        self.live = out.isatty()
+        self._drawn = 0
+
+    def event(self, text: str) -> None:
+        self._clear()
+        print(text, file=self.out, flush=True)
+
+    def draw(self, running: Mapping[str, tuple[float, Path]]) -> None:
+        if not self.live:
+            return
+        self._clear()
+        width = 120
+        now = time.perf_counter()
+        lines = [f"  {name} [{now - since:.0f} s] {_last_line(log)}"[:width] for name, (since, log) in running.items()]
+        if lines:
+            self.out.write("\n".join(lines) + "\n")
+            self.out.flush()
+        self._drawn = len(lines)
+
+    def _clear(self) -> None:
+        if self.live and self._drawn:
+            self.out.write(f"\x1b[{self._drawn}F\x1b[J")  # up to the block's first line, clear to the end
+            self._drawn = 0
+
+
+def _failure(ray, err: BaseException) -> str:
+    """A failed attempt in one line: the job's own exception, or how its worker died."""
+    if isinstance(err, ray.exceptions.RayTaskError):
+        cause = err.cause
+        return f"{type(cause).__name__}: {cause}" if cause is not None else str(err).splitlines()[0]
+    if isinstance(err, ray.exceptions.WorkerCrashedError | ray.exceptions.NodeDiedError):
+        return "its worker process died (killed, or out of memory)"
+    return f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}"
+
+
+class RayExecutor:
+    """Runs a graph on Ray: each job as a task with its resources, as soon as the jobs it
+    depends on have finished.
+
+    Args:
+        log_dir: where each job's output goes (``<log_dir>/<job name>.log``, appended over
+            its attempts) and ``summary.json``, the table of how every job ended.
+        address: ``None`` starts an embedded Ray on this machine (given ``num_cpus``, or all
+            of them); ``"auto"`` joins the cluster this machine is part of; ``ray://HOST:PORT``
+            a remote one. A Ray already initialised in this process is used as it is.
+        num_cpus: the embedded Ray's CPUs (``None``: the machine's).
+        max_parallel: the most jobs running at once (``None``: as many as the resources
+            allow; Ray queues the rest).
+        retries: how many times a failed or killed job is run again before it fails for good.
+        out: where the progress lines and the summary table go.
+        poll_s: how often the progress lines are redrawn.
+    """
+
+    def __init__(self, log_dir: str | os.PathLike, *, address: str | None = None, num_cpus: int | None = None,
+                 max_parallel: int | None = None, retries: int = 2, out: TextIO | None = None, poll_s: float = 1.0):
+        check_ray_settings({"address": address, "num_cpus": num_cpus, "max_parallel": max_parallel, "retries": retries}, ())
+        self.log_dir = Path(log_dir)
+        self.address, self.num_cpus, self.max_parallel, self.retries = address, num_cpus, max_parallel, retries
+        self.out = out if out is not None else sys.stdout
+        self.poll_s = poll_s
+        self.ray = import_ray()
+
+    def run(self, graph: JobGraph) -> dict[str, JobResult]:
+        """Run every job that can run; returns how each ended, in graph order (also printed
+        as a table and written to ``summary.json``). Raises nothing for failed jobs: the
+        caller decides (see :class:`JobsFailedError`)."""
+        ray = self.ray
+        started_here = not ray.is_initialized()
+        if started_here:
+            ray.init(address=self.address, num_cpus=self.num_cpus, include_dashboard=False, log_to_driver=False,
+                     logging_level="WARNING")
+        try:
+            self._check_feasible(graph)
+            results = self._schedule(graph)
+        finally:
+            if started_here:
+                ray.shutdown()
+        ordered = {name: results[name] for name in graph.names}
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        (self.log_dir / "summary.json").write_text(json.dumps([r.row() for r in ordered.values()], indent=2))
+        print(summary_table(ordered), file=self.out, flush=True)
+        return ordered
+
+    def _check_feasible(self, graph: JobGraph) -> None:
+        """Refuse a job that asks for more than the whole Ray cluster has (Ray would wait for
+        it forever), naming the job, before any job starts."""
+        total = self.ray.cluster_resources()
+        for job in graph:
+            for name, need, key in (("cpus", job.resources.cpus, "CPU"), ("gpus", job.resources.gpus, "GPU")):
+                if need > total.get(key, 0):
+                    raise ValueError(f"job {job.name} needs {need:g} {name}, and the Ray cluster has {total.get(key, 0):g}: "
+                                     f"lower ray.resources, or add {name} to the cluster.")
+
+    def _submit(self, remote, job: Job, attempt: int):
+        r = job.resources
+        options = {"num_cpus": r.cpus, "num_gpus": r.gpus, "max_retries": 0, "name": job.name}
+        if r.memory_gb is not None:
+            options["memory"] = int(r.memory_gb * 2**30)
+        return remote.options(**options).remote(job, str(_log_path(self.log_dir, job.name)), attempt)
+
+    def _schedule(self, graph: JobGraph) -> dict[str, JobResult]:
+        ray = self.ray
+        remote = ray.remote(_run_in_worker)
+        progress = _Progress(self.out)
+        results: dict[str, JobResult] = {}
+        attempts: dict[str, int] = {}
+        running: dict[Any, tuple[str, float]] = {}  # object ref -> (job, when it was submitted)
+        submitted: set[str] = set()
+        finished: set[str] = set()
+        while True:
+            for name in graph.ready(finished, submitted):
+                if self.max_parallel is not None and len(running) >= self.max_parallel:
+                    break
+                attempts[name] = attempts.get(name, 0) + 1
+                running[self._submit(remote, graph[name], attempts[name])] = (name, time.perf_counter())
+                submitted.add(name)
+                progress.event(f"[ray] {name}: started (attempt {attempts[name]}), log {_log_path(self.log_dir, name)}")
+            if not running:
+                break
+            done, _ = ray.wait(list(running), num_returns=1, timeout=self.poll_s)
+            for ref in done:
+                name, since = running.pop(ref)
+                log = str(_log_path(self.log_dir, name))
+                try:
+                    out = ray.get(ref)
+                except ray.exceptions.RayError as err:
+                    reason = _failure(ray, err)
+                    with open(log, "a") as f:  # a killed worker could not say so itself
+                        print(f"== {name}: attempt {attempts[name]} failed: {reason} ==", file=f)
+                    if attempts[name] <= self.retries:
+                        progress.event(f"[ray] {name}: attempt {attempts[name]} failed ({reason}); retrying")
+                        submitted.discard(name)
+                        continue
+                    results[name] = JobResult(name, "failed", time.perf_counter() - since, None, attempts[name], log, reason)
+                    progress.event(f"[ray] {name}: failed for good after {attempts[name]} attempt(s): {reason}; log {log}")
+                    for dependant in graph.dependants(name):
+                        if dependant not in results:
+                            results[dependant] = JobResult(dependant, "skipped", error=f"{name} failed")
+                    continue
+                results[name] = JobResult(name, "ok", out["seconds"], out["started_at"], attempts[name], log, value=out["value"])
+                finished.add(name)
+                progress.event(f"[ray] {name}: done in {out['seconds']:.1f} s")
+            progress.draw({n: (s, _log_path(self.log_dir, n)) for n, s in running.values()})
         return results
