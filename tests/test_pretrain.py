@@ -168,7 +168,7 @@ def test_config_file_must_hold_a_mapping(tmp_path):
         ("checkpoint_every=1.5", "checkpoint_every must be an integer, got 1.5 (float)."),
         ("keep_checkpoints=0", "keep_checkpoints must be a positive integer, got 0."),
         ("log_every=0", "log_every must be a positive integer, got 0."),
-        ("logger=foo", "logger must be 'csv', 'tensorboard' or 'none', got 'foo'."),
+        ("logger=foo", "logger must be one of csv, tensorboard, wandb, mlflow, none, got 'foo'."),
         ("prefetch=-1", "prefetch must be an integer >= 0, got -1."),
         ("sampler=[1, 2]", "sampler must be a mapping, got [1, 2] (list)."),
     ],
@@ -326,7 +326,8 @@ def test_tensorboard_logger_without_the_package_is_a_clear_error(valued_toy, tmp
         pytest.skip("tensorboard is installed here")
     run_dir = tmp_path / "run"
     assert main(_argv(valued_toy, run_dir, "logger=tensorboard")) == 2
-    assert "logger=tensorboard needs the tensorboard package: pip install tensorboard, or use logger=csv." in capsys.readouterr().err
+    assert ("logger=tensorboard needs the tensorboard package: pip install 'vep-torchrl[tensorboard]', or use logger=csv."
+            in capsys.readouterr().err)
     assert not (run_dir / "checkpoints").exists()
     assert main(_argv(valued_toy, run_dir)) == 0  # the failed start left the run_dir usable
 

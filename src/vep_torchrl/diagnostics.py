@@ -38,6 +38,7 @@ from torch import nn
 
 from .data.dataset import read_rows
 from .data.schema import STATE
+from .devices import module_device, to_device
 from .samplers.frame_stack import episode_starts, stack_index
 
 __all__ = [
@@ -335,10 +336,12 @@ def embed_frames(encoder: nn.Module, dataset, *, frames_per_task: int = 2000, se
 @torch.no_grad()
 def embed_rows(encoder: nn.Module, data, index: torch.Tensor, *, batch: int = 256) -> torch.Tensor:
     """``[len(index), D]`` float embeddings of the dataset rows ``index`` (``data``: the flat
-    TensorDict), in eval mode (restored after). An encoder pretrained on frame stacks
-    (``in_channels`` a multiple k of the frames') embeds each frame with its episode's k - 1
-    previous ones, padded at the start as in training."""
+    TensorDict), in eval mode (restored after), on the CPU: the frames go to the encoder's
+    device, the embeddings come back. An encoder pretrained on frame stacks (``in_channels``
+    a multiple k of the frames') embeds each frame with its episode's k - 1 previous ones,
+    padded at the start as in training."""
     k = _frames_per_input(encoder, data["pixels"].shape[1])
+    device = module_device(encoder)
     starts = episode_starts(data["episode"]) if k > 1 else None
     was_training = encoder.training
     encoder.eval()
@@ -348,7 +351,7 @@ def embed_rows(encoder: nn.Module, data, index: torch.Tensor, *, batch: int = 25
             part = index[i : i + batch]
             # read from the file, not through the map: no read-ahead window per frame (data/dataset.py)
             pixels = read_rows(data["pixels"], stack_index(part, starts, k)).flatten(1, 2) if k > 1 else read_rows(data["pixels"], part)
-            z.append(encoder(pixels).float())
+            z.append(encoder(to_device(pixels, device)).float().cpu())
     finally:
         encoder.train(was_training)
     return torch.cat(z) if z else torch.empty(0, int(getattr(encoder, "embed_dim", 0)))

@@ -7,7 +7,11 @@ empty, or, with ``--resume``, hold a run of the same kind: a folder holding anyt
 is never written to. A checkpoint is a folder ``RUN/checkpoints/step_XXXXXXXX/``; its ``COMPLETE`` marker is
 written last, so a run killed while checkpointing resumes from the previous one. State
 files go through a temporary name and a rename, and are read back with
-``weights_only=True`` (tensors and plain containers, never code).
+``weights_only=True`` (tensors and plain containers, never code) onto the CPU, whatever
+device wrote them: the run moves what it needs to its own device.
+
+A run's scalars go to a TorchRL logger (:func:`make_logger`): CSV files or TensorBoard
+events under ``RUN/logs``, or a Weights & Biases or MLflow run (docs/devices.md, Trackers).
 """
 
 from __future__ import annotations
@@ -33,8 +37,10 @@ __all__ = [
     "check_run_dir",
     "checkpoint_contents",
     "checkpoint_dir",
+    "close_logger",
     "complete_checkpoints",
     "finish_checkpoint",
+    "flat_settings",
     "forget_unstarted",
     "give_back",
     "load_state",
@@ -191,7 +197,7 @@ def load_state(path: str | os.PathLike) -> dict[str, Any]:
     (``weights_only=True``), never code; whatever its bytes, a file that is not such a
     mapping is a :class:`CheckpointError` naming it."""
     try:
-        state = torch.load(path, weights_only=True)
+        state = torch.load(path, weights_only=True, map_location="cpu")  # a GPU run's state loads anywhere
     except FileNotFoundError:
         raise
     except Exception as err:  # random bytes raise whatever the zip and unpickling code meet first
@@ -231,26 +237,98 @@ def finish_checkpoint(path: Path, step: int, keep: int) -> None:
         shutil.rmtree(stale, ignore_errors=True)
 
 
+#: the loggers :func:`make_logger` builds, and the pip extra each tracker's package comes with
+LOGGERS = ("csv", "tensorboard", "wandb", "mlflow", "none")
+_TRACKER_PACKAGES = {"tensorboard": ("tensorboard",), "wandb": ("wandb",),
+                     # torchrl's MLFlowLogger.log_hparams imports omegaconf
+                     "mlflow": ("mlflow", "omegaconf")}
+
+
 def check_logger(kind: str) -> None:
-    """Raise unless ``kind`` names a logger :func:`make_logger` builds (run configs call it
-    in ``validate``, so a bad name fails before anything runs)."""
-    if kind not in ("csv", "tensorboard", "none"):
-        raise ValueError(f"logger must be 'csv', 'tensorboard' or 'none', got {kind!r}.")
+    """Raise unless ``kind`` names a logger :func:`make_logger` builds and its package is
+    installed (run configs call it in ``validate``, so a bad name fails before anything runs)."""
+    if kind not in LOGGERS:
+        raise ValueError(f"logger must be one of {', '.join(LOGGERS)}, got {kind!r}.")
     import importlib.util
 
-    if kind == "tensorboard" and importlib.util.find_spec("tensorboard") is None:
-        raise ValueError("logger=tensorboard needs the tensorboard package: pip install tensorboard, or use logger=csv.")
+    missing = [p for p in _TRACKER_PACKAGES.get(kind, ()) if importlib.util.find_spec(p) is None]
+    if missing:
+        raise ValueError(f"logger={kind} needs the {' and '.join(missing)} package{'s' if len(missing) > 1 else ''}: "
+                         f"pip install 'vep-torchrl[{kind}]', or use logger=csv.")
 
 
-def make_logger(kind: str, run_dir: str | os.PathLike):
-    """A TorchRL logger writing under ``RUN/logs``: ``"csv"``, ``"tensorboard"`` or ``"none"``."""
+def make_logger(kind: str, run_dir: str | os.PathLike, config: dict[str, Any] | None = None):
+    """A TorchRL logger for the run in ``run_dir``, with ``config`` (the run's settings)
+    attached as its hyperparameters:
+
+    - ``"csv"``: ``RUN/logs/scalars/<name>.csv`` (and the settings in ``RUN/logs/texts/``);
+    - ``"tensorboard"``: event files under ``RUN/logs``;
+    - ``"wandb"``: a Weights & Biases run named after ``run_dir``, its files under
+      ``RUN/logs/wandb``; ``WANDB_MODE=offline`` keeps it on this machine (``wandb sync``
+      uploads it later); ``WANDB_PROJECT`` names the project (default ``vep-torchrl``). A
+      resumed run goes on logging to the same W&B run (its id is kept in ``RUN/logs``);
+    - ``"mlflow"``: an MLflow run in the experiment named after ``run_dir``, in the local
+      file store ``RUN/logs/mlruns`` (``mlflow ui --backend-store-uri RUN/logs/mlruns``);
+    - ``"none"``: ``None``.
+
+    Close it with :func:`close_logger`."""
     check_logger(kind)
     if kind == "none":
         return None
-    from torchrl.record.loggers import CSVLogger
+    from torchrl.record import loggers
 
-    if kind == "tensorboard":
-        from torchrl.record.loggers import TensorboardLogger
+    run_dir = Path(run_dir)
+    logs = run_dir / "logs"
+    if kind == "csv":
+        logger = loggers.CSVLogger(exp_name="logs", log_dir=str(run_dir))
+    elif kind == "tensorboard":
+        logger = loggers.TensorboardLogger(exp_name="logs", log_dir=str(run_dir))
+    elif kind == "wandb":
+        logs.mkdir(parents=True, exist_ok=True)
+        id_file = logs / "wandb_run_id"
+        if not id_file.exists():
+            import uuid
 
-        return TensorboardLogger(exp_name="logs", log_dir=str(run_dir))
-    return CSVLogger(exp_name="logs", log_dir=str(run_dir))
+            id_file.write_text(uuid.uuid4().hex[:16])
+        logger = loggers.WandbLogger(exp_name=str(run_dir), save_dir=str(logs), id=id_file.read_text().strip(),
+                                     project=os.environ.get("WANDB_PROJECT", "vep-torchrl"),
+                                     offline=os.environ.get("WANDB_MODE") in ("offline", "dryrun"))
+    else:
+        logs.mkdir(parents=True, exist_ok=True)
+        # a file store keeps the run's tracking beside it, with no server or database;
+        # MLflow 3 asks for this opt-in to use one (docs/devices.md, Trackers)
+        os.environ.setdefault("MLFLOW_ALLOW_FILE_STORE", "true")
+        logger = loggers.MLFlowLogger(exp_name=str(run_dir), tracking_uri=(logs / "mlruns").resolve().as_uri())
+    if config is not None:
+        logger.log_hparams(flat_settings(config))
+    return logger
+
+
+def close_logger(logger) -> None:
+    """Flush and close a logger of :func:`make_logger` (``None``: nothing to close), so that
+    the next run of the same process (an experiment's steps) starts a tracker run of its own."""
+    if logger is None:
+        return
+    logger.close()
+    from torchrl.record.loggers import MLFlowLogger
+
+    if isinstance(logger, MLFlowLogger):  # mlflow's ActiveRun has no close() for torchrl to call
+        import mlflow
+
+        mlflow.end_run()
+
+
+def flat_settings(config: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """``config`` with its sections flattened into dotted keys (``optimizer.lr``) and values
+    that every tracker stores (numbers, strings, booleans; others as their JSON text), so
+    that runs compare setting by setting in W&B, MLflow and TensorBoard."""
+    flat: dict[str, Any] = {}
+    for key, value in config.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict) and value:
+            flat.update(flat_settings(value, f"{name}."))
+        elif isinstance(value, (bool, int, float, str)):
+            flat[name] = value
+        else:
+            flat[name] = json.dumps(value, default=str)
+    return flat

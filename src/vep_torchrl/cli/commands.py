@@ -198,9 +198,11 @@ def cmd_collect(args) -> int:
 
 def cmd_evaluate(args) -> int:
     from ..data import OfflineDataset
+    from ..devices import resolve_device
     from ..diagnostics import evaluate_encoders
     from ..models import load_encoder
 
+    device = resolve_device(args.device, "--device")
     ds = OfflineDataset.load(args.dataset).check()
     names = ds.task_names
     for name in args.fit_tasks or []:
@@ -210,7 +212,7 @@ def cmd_evaluate(args) -> int:
     encoders = {}
     for path in [args.encoder, *args.compare]:
         label = Path(path).name if Path(path).name != "encoder" else Path(path).parent.name
-        encoders[label] = load_encoder(path)
+        encoders[label] = load_encoder(path, map_location=device)
     report = evaluate_encoders(encoders, ds, fit, args.out, frames_per_task=args.frames_per_task, seed=args.seed,
                                triplets=args.triplets, v_thresh=args.v_thresh)
     ceiling = report["state_ceiling"]

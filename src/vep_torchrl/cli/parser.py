@@ -129,6 +129,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--v-thresh", type=float, default=0.1, help="their value window (the VEP sampler's v_thresh)")
     p.add_argument("--out", default="runs/evaluate")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="auto",
+                   help="where the encoders embed: auto (CUDA when present, else cpu), cpu, cuda, cuda:N or mps")
     p.set_defaults(func=commands.cmd_evaluate)
 
     p = _config_command(

@@ -31,7 +31,8 @@ class GoToPolicy:
     def __init__(self, run_dir: str | Path, checkpoint: int | None = None):
         from ..rl.train import load_trained  # a trained run: this layer sits above rl/
 
-        ppo, config = load_trained(run_dir, frames=checkpoint)
+        # one 8-float observation at a time: the CPU, whatever device the run trained on
+        ppo, config = load_trained(run_dir, frames=checkpoint, device="cpu")
         if ppo.encoder is not None or list(ppo.config.extra_keys) != ["observation"]:
             raise ValueError(f"{run_dir} is not a go-to-target run (env=antgoto:<maze> encoder=none); it trained {config.env} "
                              f"with encoder {config.encoder!r}.")

@@ -10,8 +10,10 @@ Behaviour policies act on the six shared actions:
 - ``{"kind": "softmax", "run": DIR, "temperature": 1.0}``: the agent's action
   distribution, its logits divided by the temperature;
 - both take ``"checkpoint": FRAMES`` (a kept snapshot of the run, e.g. a weaker early one;
-  default the newest), and ``{task}`` in ``DIR`` names the game being played, so that one
-  spec plays every game with that game's own agent (``runs/agents/{task}``);
+  default the newest) and ``"device"`` (where the agent acts: ``auto``, the default, ``cpu``,
+  ``cuda``, ``cuda:N`` or ``mps``, whatever device it trained on), and ``{task}`` in ``DIR``
+  names the game being played, so that one spec plays every game with that game's own
+  agent (``runs/agents/{task}``);
 - ``{"kind": "planner", "horizon": 12, "rollouts": 1, "epsilon": 0.0}``: looks ahead in the
   game's emulator (:class:`_Planner`): game-agnostic play far above random (it needs no
   trained agent), a uniform action with probability epsilon;
@@ -32,6 +34,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..devices import check_device, to_device
 from ..envs import SHOOTER_ACTIONS, AtariShooterPlayer, shooter_game
 
 __all__ = ["BehaviourPolicy", "make_policy"]
@@ -167,10 +170,11 @@ class _Agent(BehaviourPolicy):
     """A trained ``vep train`` agent, epsilon-greedy (``temperature is None``) or softmax."""
 
     def __init__(self, num_envs: int, rng: np.random.Generator, run: str, epsilon: float | None, temperature: float | None,
-                 checkpoint: int | None = None, game: str | None = None):
+                 checkpoint: int | None = None, game: str | None = None, device: str = "auto"):
         from ..rl.train import load_trained
 
         super().__init__(num_envs, rng)
+        check_device(device, "a trained agent's device")  # before the run is read
         if epsilon is not None and not 0.0 <= epsilon <= 1.0:
             raise ValueError(f"epsilon is a probability in [0, 1], got {epsilon}.")
         if temperature is not None and temperature <= 0:
@@ -179,14 +183,14 @@ class _Agent(BehaviourPolicy):
             if game is None:
                 raise ValueError(f"the agent run {run!r} names {{task}}, but no game is being played here.")
             run = run.replace("{task}", game)
-        ppo, config = load_trained(run, frames=checkpoint)
+        ppo, config = load_trained(run, frames=checkpoint, device=device)
         family, trained_on = config.env_family()
         if family != "atari":
             raise ValueError(f"{run} was trained on {config.env}, not on an Atari shooter: its actions mean nothing here.")
         if game is not None and shooter_game(trained_on).name != shooter_game(game).name:
             raise ValueError(f"{run} was trained on {trained_on}, not on {game}: use that game's agent "
                              "(a run path with {task} picks each game's own).")
-        self.encoder, self.head = ppo.encoder.eval(), ppo.policy_head.eval()
+        self.encoder, self.head, self.device = ppo.encoder.eval(), ppo.policy_head.eval(), ppo.device
         self.num_frames, self.epsilon, self.temperature = ppo.config.num_frames, epsilon, temperature
         self.stack: torch.Tensor | None = None
         self.fresh = np.ones(num_envs, dtype=bool)
@@ -196,12 +200,13 @@ class _Agent(BehaviourPolicy):
 
     @torch.no_grad()
     def act(self, pixels, players=None, playing=None) -> np.ndarray:  # one batched forward for every env
-        emb = self.encoder(pixels).unsqueeze(1)  # [N, 1, D]
+        emb = self.encoder(to_device(pixels, self.device)).unsqueeze(1)  # [N, 1, D]
         repeated = emb.expand(-1, self.num_frames, -1)
         shifted = repeated if self.stack is None else torch.cat([self.stack[:, 1:], emb], dim=1)
-        self.stack = torch.where(torch.from_numpy(self.fresh)[:, None, None], repeated, shifted)
+        fresh = torch.from_numpy(self.fresh).to(self.device)[:, None, None]
+        self.stack = torch.where(fresh, repeated, shifted)
         self.fresh[:] = False
-        logits = self.head(self.stack.flatten(1)).double()
+        logits = self.head(self.stack.flatten(1)).double().cpu()  # the draws below are numpy's
         if self.temperature is None:
             greedy = logits.argmax(-1).numpy()
             explore = self.rng.random(self.num_envs) < self.epsilon
@@ -220,10 +225,12 @@ def make_policy(spec: dict[str, Any], num_envs: int, rng: np.random.Generator, g
         return _Random(num_envs, rng)
     if kind == "sticky" and set(spec) <= {"repeat"}:
         return _Sticky(num_envs, rng, float(spec.get("repeat", 0.8)))
-    if kind == "epsilon_greedy" and "run" in spec and set(spec) <= {"run", "epsilon", "checkpoint"}:
-        return _Agent(num_envs, rng, str(spec["run"]), float(spec.get("epsilon", 0.1)), None, spec.get("checkpoint"), game)
-    if kind == "softmax" and "run" in spec and set(spec) <= {"run", "temperature", "checkpoint"}:
-        return _Agent(num_envs, rng, str(spec["run"]), None, float(spec.get("temperature", 1.0)), spec.get("checkpoint"), game)
+    if kind == "epsilon_greedy" and "run" in spec and set(spec) <= {"run", "epsilon", "checkpoint", "device"}:
+        return _Agent(num_envs, rng, str(spec["run"]), float(spec.get("epsilon", 0.1)), None, spec.get("checkpoint"), game,
+                      spec.get("device", "auto"))
+    if kind == "softmax" and "run" in spec and set(spec) <= {"run", "temperature", "checkpoint", "device"}:
+        return _Agent(num_envs, rng, str(spec["run"]), None, float(spec.get("temperature", 1.0)), spec.get("checkpoint"), game,
+                      spec.get("device", "auto"))
     if kind == "planner" and set(spec) <= {"horizon", "rollouts", "epsilon"}:
         horizon, rollouts, epsilon = spec.get("horizon", 12), spec.get("rollouts", 1), spec.get("epsilon", 0.0)
         for name, value in (("horizon", horizon), ("rollouts", rollouts)):
@@ -237,7 +244,7 @@ def make_policy(spec: dict[str, Any], num_envs: int, rng: np.random.Generator, g
         return _Mixture(num_envs, rng, [make_policy(c, num_envs, rng, game) for c in spec["components"]], spec["weights"])
     raise ValueError(
         f"bad behaviour policy {dict(kind=kind, **spec)!r}: use {{kind: random}}, {{kind: sticky, repeat: 0.8}}, "
-        "{kind: epsilon_greedy, run: DIR, epsilon: 0.1, checkpoint: FRAMES}, {kind: softmax, run: DIR, temperature: 1.0}, "
+        "{kind: epsilon_greedy, run: DIR, epsilon: 0.1, checkpoint: FRAMES, device: auto}, {kind: softmax, run: DIR, temperature: 1.0}, "
         "{kind: planner, horizon: 12, rollouts: 1, epsilon: 0.0} or {kind: mixture, components: [...], weights: [...]}; "
         "DIR may hold {task}, the game played."
     )

@@ -97,9 +97,11 @@ def read_checkpoint_config(path: str | os.PathLike) -> dict[str, Any]:
 
 
 def load_encoder(
-    path: str | os.PathLike, *, expected_class: str | type | None = None, map_location: str = "cpu"
+    path: str | os.PathLike, *, expected_class: str | type | None = None, map_location: str | torch.device = "cpu"
 ) -> ImageEncoder:
-    """Rebuild the encoder saved in ``path`` (weights loaded strictly, eval mode not set)."""
+    """Rebuild the encoder saved in ``path`` (weights loaded strictly, eval mode not set) on
+    ``map_location``. The weights are stored on the CPU whatever device trained them, so an
+    encoder trained on a GPU loads on a machine without one, and back."""
     config = read_checkpoint_config(path)
     name = config["class"]
     if expected_class is not None:
@@ -117,7 +119,7 @@ def load_encoder(
         raise ValueError(f"{Path(path) / CONFIG_FILE}: a {name} cannot be built from its kwargs {config['kwargs']} ({err}); "
                          "the checkpoint is corrupted (re-export it).") from None
     try:
-        state = load_file(str(Path(path) / WEIGHTS_FILE), device=map_location)
+        state = load_file(str(Path(path) / WEIGHTS_FILE))  # read on the CPU, checked there, then moved
     except (SafetensorError, OSError) as err:
         raise ValueError(f"{Path(path) / WEIGHTS_FILE} is corrupted ({err}); re-export the checkpoint.") from err
     for key, tensor in state.items():

@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from ..config import YamlConfig
+from ..devices import check_amp, check_device
 from ..runs import check_logger
 
 __all__ = ["PROBE_DEFAULTS", "PretrainConfig"]
@@ -54,8 +55,12 @@ class PretrainConfig(YamlConfig):
     keep_checkpoints: int = 2
     #: steps between logged losses and collapse figures
     log_every: int = 10
-    #: csv, tensorboard or none
+    #: csv, tensorboard, wandb, mlflow or none (docs/devices.md, Trackers)
     logger: str = "csv"
+    #: auto (CUDA when present, else cpu), cpu, cuda, cuda:N or mps
+    device: str = "auto"
+    #: mixed precision: off, bf16 (bfloat16 autocast) or fp16 (float16 with a gradient scaler, CUDA only)
+    amp: str | bool = "off"  # YAML reads a bare off as false: the same
     #: batches drawn ahead in a thread (0: none, which keeps resume bitwise)
     prefetch: int = 0
     #: frames stacked on channels per encoder input (ant maze: 3 steps, 27 channels)
@@ -83,6 +88,8 @@ class PretrainConfig(YamlConfig):
         if not isinstance(self.prefetch, int) or self.prefetch < 0:
             raise ValueError(f"prefetch must be an integer >= 0, got {self.prefetch!r}.")
         check_logger(self.logger)
+        check_device(self.device)
+        check_amp(self.amp)
         for name in ("encoder", "sampler", "loss", "optimizer", "probe", "augment"):
             if not isinstance(getattr(self, name), dict):
                 raise ValueError(f"{name} must be a mapping, got {getattr(self, name)!r}.")

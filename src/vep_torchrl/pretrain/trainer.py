@@ -7,8 +7,15 @@ head), optimiser, sampler and random-number states. A ``COMPLETE`` marker is wri
 so a run killed mid-checkpoint resumes from the previous one.
 
 Under ``torchrun`` (``WORLD_SIZE > 1``) the loss module is wrapped in
-``DistributedDataParallel`` (gloo on CPU) and each rank draws its own samples from a
-generator seeded with ``(seed, rank)``; rank 0 writes the encoder, logs and progress.
+``DistributedDataParallel`` (NCCL on CUDA, each rank on its ``LOCAL_RANK`` GPU; gloo
+otherwise) and each rank draws its own samples from a generator seeded with ``(seed,
+rank)``; rank 0 writes the encoder, logs and progress.
+
+The run computes on ``config.device`` (:func:`~vep_torchrl.devices.resolve_device`):
+batches are drawn on the CPU from the memmap dataset (augmented there, with their own
+generator), then pinned and copied to a CUDA device without blocking. ``config.amp`` runs
+the forward pass under autocast; fp16 scales the loss with a ``GradScaler`` whose state is
+in the checkpoints, so a resumed run goes on exactly as an uninterrupted one.
 """
 
 from __future__ import annotations
@@ -27,6 +34,7 @@ from tqdm import tqdm
 
 from ..data.dataset import OfflineDataset, check_fingerprint
 from ..data.schema import EPISODE, PIXELS, package_versions, write_json_atomic
+from ..devices import autocast, grad_scaler, resolve_amp, resolve_device, to_device
 from ..models.checkpoint import save_encoder
 from ..models.encoders import ImageEncoder, build_encoder, encoder_parameters
 from ..runs import (
@@ -34,6 +42,7 @@ from ..runs import (
     check_run_dir,
     checkpoint_contents,
     checkpoint_dir,
+    close_logger,
     complete_checkpoints,
     finish_checkpoint,
     forget_unstarted,
@@ -69,8 +78,12 @@ class Pretrainer:
     def __init__(self, config: PretrainConfig, *, resume: bool = False):
         self.config = config
         self.rank, self.world = _rank_world()
+        self.device = resolve_device(config.device)
+        self.amp = resolve_amp(config.amp, self.device)
         if self.world > 1 and not dist.is_initialized():
-            dist.init_process_group("gloo")
+            if self.device.type == "cuda":
+                torch.cuda.set_device(self.device)  # NCCL's collectives run on the current GPU
+            dist.init_process_group("nccl" if self.device.type == "cuda" else "gloo")
         if config.threads:
             torch.set_num_threads(int(config.threads))
         self.run_dir = Path(config.run_dir)
@@ -78,7 +91,7 @@ class Pretrainer:
         # every rank refuses a folder holding another run (so every rank exits with the
         # message), before anything is built; rank 0 then owns it, locked until run() ends
         check_run_dir(self.run_dir, "pretrain", resume=resume, in_use=self.rank == 0)  # rank 0 holds it, soon
-        self._lock = None
+        self._lock, self._tracker = None, None
         self._setup()
         if self.rank == 0:
             self._lock = open_run_dir(self.run_dir, "pretrain", resume=resume)
@@ -95,11 +108,13 @@ class Pretrainer:
         self.dataset = self._load_dataset()
         torch.manual_seed(config.seed)  # the same initial weights on every rank
         self.encoder = self._build_encoder()
-        self.loss_module = self.method.make_loss(self.encoder, **config.loss)
+        self.loss_module = self.method.make_loss(self.encoder, **config.loss).to(self.device)
         self.model = self.loss_module
         if self.world > 1:
-            self.model = torch.nn.parallel.DistributedDataParallel(self.loss_module)
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            self.model = torch.nn.parallel.DistributedDataParallel(self.loss_module, device_ids=ids)
         self.optimizer = self._build_optimizer()
+        self.scaler = grad_scaler(self.device, self.amp)
         self.generator = torch.Generator().manual_seed(config.seed * 1_000_003 + self.rank)
         self.sampler = self.method.make_sampler(**config.sampler)
         drawing, transform = self.sampler, None
@@ -186,6 +201,9 @@ class Pretrainer:
             "probe_curve": list(self.probe_curve),
             "metrics": dict(self.metrics),
             "augment": None if self.augment is None else self.augment.state_dict(),
+            "scaler": self.scaler.state_dict(),
+            # the losses' own draws on the GPU (the sampler's and torch's CPU ones are above)
+            "cuda_rng": torch.cuda.get_rng_state(self.device) if self.device.type == "cuda" else None,
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -200,6 +218,10 @@ class Pretrainer:
         self.metrics = dict(state.get("metrics", {}))
         if self.augment is not None and state.get("augment") is not None:
             self.augment.load_state_dict(state["augment"])
+        if state.get("scaler"):  # checkpoints from before amp, and of runs without fp16, hold none
+            self.scaler.load_state_dict(state["scaler"])
+        if self.device.type == "cuda" and state.get("cuda_rng") is not None:  # absent when it ran on another device
+            torch.cuda.set_rng_state(state["cuda_rng"], self.device)
 
     def checkpoints(self) -> list[Path]:
         """Complete checkpoints of this run, oldest first."""
@@ -235,13 +257,13 @@ class Pretrainer:
         """Whether ``flag`` holds on any rank (every rank must leave the loop together)."""
         if self.world == 1:
             return flag
-        t = torch.tensor([float(flag)])
+        t = torch.tensor([float(flag)], device=self.device)  # NCCL reduces GPU tensors only
         dist.all_reduce(t, op=dist.ReduceOp.MAX)
         return bool(t.item())
 
     def _barrier(self) -> None:
         if self.world > 1:
-            dist.barrier()
+            dist.barrier(device_ids=[self.device.index] if self.device.type == "cuda" else None)
 
     def save_checkpoint(self) -> Path:
         path = checkpoint_dir(self.run_dir, self.step)
@@ -273,17 +295,19 @@ class Pretrainer:
 
     # -- training ---------------------------------------------------------------------
     def _logger(self):
-        return make_logger(self.config.logger, self.run_dir) if self.rank == 0 else None
+        return make_logger(self.config.logger, self.run_dir, self.config.to_dict()) if self.rank == 0 else None
 
     def train_step(self, batch) -> dict[str, float]:
-        out = self.model(batch)
-        losses = [v for k, v in out.items() if k.startswith("loss_")]
+        with autocast(self.device, self.amp):
+            out = self.model(batch)
+        losses = [v.float() for k, v in out.items() if k.startswith("loss_")]
         total = torch.stack(losses).sum()
         if not torch.isfinite(total):
             raise FloatingPointError(f"the loss is {float(total)} at step {self.step}; lower the learning rate.")
         self.optimizer.zero_grad(set_to_none=True)
-        total.backward()
-        self.optimizer.step()
+        self.scaler.scale(total).backward()  # as is unless amp=fp16
+        self.scaler.step(self.optimizer)
+        self.scaler.update()
         self.step += 1
         return {"loss": float(total.detach()), **{k: float(v.detach()) for k, v in out.items()}}
 
@@ -316,10 +340,14 @@ class Pretrainer:
         try:
             return self._run()
         except Exception:  # failed before its first checkpoint: nothing is left that asks for --resume
+            close_logger(self._tracker)  # before its files are removed
+            self._tracker = None
             if self._lock is not None:
                 forget_unstarted(self._lock, "pretrain")
             raise
         finally:
+            close_logger(self._tracker)
+            self._tracker = None
             self._release()
 
     def _run(self) -> dict[str, Any]:
@@ -333,7 +361,7 @@ class Pretrainer:
             self.run_dir.mkdir(parents=True, exist_ok=True)
             write_json_atomic(self.run_dir / "config.json", {"kind": "pretrain", "config": cfg.to_dict(), "versions": package_versions(),
                                                              "dataset_fingerprint": self.dataset.fingerprint})
-        logger = self._logger()
+        logger = self._tracker = self._logger()
         bar = tqdm(total=cfg.steps, initial=self.step, desc=f"pretrain {self.method.name}", disable=self.rank != 0)
         start, t0 = self.step, time.perf_counter()
         probe_every = cfg.probe_settings["every"]
@@ -347,6 +375,7 @@ class Pretrainer:
             batch = self.buffer.sample()
             if self.augment is not None:
                 batch = self.augment(batch)
+            batch = to_device(batch, self.device)
             if self.monitor.reference is None:  # the spread before any update
                 self.monitor.set_reference(self._embed(batch))
             metrics = self.train_step(batch)

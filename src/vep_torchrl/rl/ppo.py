@@ -10,6 +10,11 @@ same frames, with gradients. Without an encoder (``encoder=None``) the heads rea
 ``extra_keys`` observations alone: state-based policies such as the ant's go-to-target
 waypoint follower. ``Collector`` (or ``MultiSyncCollector`` with worker processes) gathers
 rollouts, ``GAE`` computes advantages, ``ClipPPOLoss`` trains.
+
+On a GPU (``device``) the envs step on the CPU; the frozen encoder embeds their frames on
+the GPU inside the env pipeline, the policy acts there (the collector moves each step's
+data) and the rollouts are stored there for the updates. ``amp`` runs the updates' forward
+passes under autocast (a ``GradScaler`` for float16, saved with the learner).
 """
 
 from __future__ import annotations
@@ -41,6 +46,7 @@ from torchrl.objectives.value import GAE
 from torchrl.weight_update import SharedMemWeightSyncScheme
 
 from ..data.schema import PIXELS
+from ..devices import autocast, grad_scaler
 from ..transforms import encoder_transforms
 from ..transforms.frozen_encoder import check_frame_shape
 from .ppo_config import PPOConfig
@@ -71,13 +77,15 @@ def serial_envs(make_one: Callable[[], EnvBase], num_envs: int) -> EnvBase:
 
 
 def make_pipeline(
-    make_env: EnvFactory, num_envs: int, encoder: nn.Module | None, trainable: bool, num_frames: int, frame_stack: int = 1
+    make_env: EnvFactory, num_envs: int, encoder: nn.Module | None, trainable: bool, num_frames: int, frame_stack: int = 1,
+    device: torch.device | str | None = None,
 ) -> TransformedEnv:
     """``make_env(num_envs)`` seen through the encoder: ``"embedding_stack"`` when frozen,
     ``"pixels_stack"`` when trainable, the env's own observations without an encoder
     (``None``); always an ``"episode_return"`` (the env's own, for envs that report
     unclipped returns, else a ``RewardSum`` of the training reward). ``frame_stack > 1``
-    stacks that many observations on channels into each encoder input."""
+    stacks that many observations on channels into each encoder input. A frozen encoder
+    runs on ``device`` (None: where it is)."""
     env = make_env(num_envs)
     if encoder is None:
         transform = Compose()
@@ -90,10 +98,10 @@ def make_pipeline(
         transform = Compose(
             CatFrames(N=frame_stack, dim=-3, in_keys=[PIXELS], out_keys=["frames"]),
             ExcludeTransform(PIXELS),
-            encoder_transforms(encoder, num_frames=num_frames, in_key="frames"),
+            encoder_transforms(encoder, num_frames=num_frames, in_key="frames", device=device),
         )
     else:
-        transform = encoder_transforms(encoder, num_frames=num_frames)
+        transform = encoder_transforms(encoder, num_frames=num_frames, device=device)
     env = TransformedEnv(env, transform)
     if trainable:
         shape = env.observation_spec["pixels_stack"].shape
@@ -142,18 +150,29 @@ class PPO:
         trainable_encoder: train the encoder with the heads (end to end) instead of
             freezing it.
         name: the env's name in error messages.
+        device: where the encoder, the heads and the updates compute (the envs step on
+            the CPU); ``vep_torchrl.devices.resolve_device`` reads a ``device`` key.
+        amp: the autocast dtype of the updates (``None``: full precision;
+            ``vep_torchrl.devices.resolve_amp`` reads an ``amp`` key).
     """
 
-    def __init__(self, make_env: EnvFactory, encoder: nn.Module | None, config: PPOConfig, *, trainable_encoder: bool = False, name: str = "env"):
+    def __init__(self, make_env: EnvFactory, encoder: nn.Module | None, config: PPOConfig, *, trainable_encoder: bool = False,
+                 name: str = "env", device: torch.device | str = "cpu", amp: torch.dtype | None = None):
         config.validate()
         if encoder is None and (trainable_encoder or not config.extra_keys):
             raise ValueError("without an encoder the heads read only ppo.extra_keys: name the observations to act on "
                              "(e.g. ppo.extra_keys=[observation]) and do not ask to train an encoder.")
+        self.device, self.amp = torch.device(device), amp
+        if self.device.type != "cpu" and config.collector_workers:
+            raise ValueError(f"ppo.collector_workers={config.collector_workers} acts in worker processes on the CPU, and the "
+                             f"device is {self.device}: use ppo.collector_workers=0 (the envs step in this process, the policy "
+                             "acts on the device), or device=cpu.")
         self.config, self.name, self.trainable = config, name, bool(trainable_encoder)
         self.encoder = encoder
         torch.manual_seed(config.seed)
         self._pipeline = functools.partial(
-            make_pipeline, make_env, encoder=encoder, trainable=self.trainable, num_frames=config.num_frames, frame_stack=config.frame_stack
+            make_pipeline, make_env, encoder=encoder, trainable=self.trainable, num_frames=config.num_frames,
+            frame_stack=config.frame_stack, device=None if self.trainable else self.device,
         )
         probe = self._pipeline(1)
         action_spec = probe.full_action_spec["action"]
@@ -185,10 +204,17 @@ class PPO:
             self.policy_head = ConcatHead(in_dim, int(action_spec.space.n), config.hidden)
             params, distribution, dist_kwargs = ["logits"], torch.distributions.Categorical, {}
         self.value_head = ConcatHead(in_dim, 1, config.hidden)
+        # on the device before the loss is built: ClipPPOLoss keeps its own view of the parameters
+        self.policy_head.to(self.device)
+        self.value_head.to(self.device)
+        if self.trainable:
+            encoder.to(self.device)
+        if self.continuous:  # the action bounds, where the distribution is built
+            dist_kwargs = {k: v.to(self.device) for k, v in dist_kwargs.items()}
         self.actor = ProbabilisticActor(
             TensorDictSequential(*common, TensorDictModule(self.policy_head, inputs, params)),
             in_keys=params,
-            spec=action_spec.clone(),
+            spec=action_spec.clone().to(self.device),
             distribution_class=distribution,
             distribution_kwargs=dist_kwargs,
             return_log_prob=True,
@@ -204,6 +230,7 @@ class PPO:
             clip_value=config.clip_value,
         )
         self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=config.lr)
+        self.scaler = grad_scaler(self.device, self.amp)
         self.frames = 0
         self.updates = 0
         self.episode_returns: list[tuple[int, float]] = []  # (frames when it ended, return)
@@ -216,6 +243,7 @@ class PPO:
             "policy_head": self.policy_head.state_dict(),
             "value_head": self.value_head.state_dict(),
             "optimizer": self.optimizer.state_dict(),
+            "scaler": self.scaler.state_dict(),
             "frames": self.frames,
             "updates": self.updates,
             "episode_returns": torch.tensor(self.episode_returns, dtype=torch.float64).reshape(-1, 2),
@@ -227,6 +255,8 @@ class PPO:
         self.policy_head.load_state_dict(state["policy_head"])
         self.value_head.load_state_dict(state["value_head"])
         self.optimizer.load_state_dict(state["optimizer"])
+        if state.get("scaler"):  # checkpoints from before amp, and of runs without fp16, hold none
+            self.scaler.load_state_dict(state["scaler"])
         self.frames, self.updates = int(state["frames"]), int(state["updates"])
         self.episode_returns = [(int(f), float(r)) for f, r in state["episode_returns"].tolist()]
 
@@ -241,7 +271,8 @@ class PPO:
         if cfg.collector_workers == 0:
             env = self.env()
             env.set_seed(cfg.seed + self.frames)
-            return Collector(env, self.actor, **common)
+            # the envs step on the CPU, the policy acts on the device, the rollouts are kept there for the updates
+            return Collector(env, self.actor, env_device="cpu", policy_device=self.device, storing_device=self.device, **common)
         per_worker = functools.partial(self._pipeline, cfg.num_envs // cfg.collector_workers)
         collector = MultiSyncCollector(
             [per_worker] * cfg.collector_workers,
@@ -295,14 +326,17 @@ class PPO:
         for _ in range(cfg.epochs):
             order = torch.randperm(flat.numel())
             for start in range(0, flat.numel(), cfg.minibatch):
-                out = self.loss(flat[order[start : start + cfg.minibatch]])
-                total = out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]
+                with autocast(self.device, self.amp):
+                    out = self.loss(flat[order[start : start + cfg.minibatch]])
+                total = (out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]).float()
                 if not torch.isfinite(total):
                     raise FloatingPointError(f"the PPO loss is {float(total)} after {self.frames} frames; lower ppo.lr.")
                 self.optimizer.zero_grad(set_to_none=True)
-                total.backward()
+                self.scaler.scale(total).backward()  # as is unless amp is float16
+                self.scaler.unscale_(self.optimizer)  # the clip reads true gradients
                 nn.utils.clip_grad_norm_(self.loss.parameters(), cfg.max_grad_norm)
-                self.optimizer.step()
+                self.scaler.step(self.optimizer)
+                self.scaler.update()
                 self.updates += 1
                 for key in ("loss_objective", "loss_critic", "loss_entropy", "entropy", "clip_fraction", "kl_approx"):
                     if key in out.keys():
@@ -335,7 +369,7 @@ class PPO:
             td = env.reset()
             with set_exploration_type(mode):
                 for _ in range(max_steps):
-                    td, nxt = env.step_and_maybe_reset(self.actor(td))
+                    td, nxt = env.step_and_maybe_reset(self.actor(td.to(self.device)).to(env.device or "cpu"))
                     current = td["next", "episode_return"].reshape(episodes)
                     done = td["next", "done"].reshape(episodes) & ~finished
                     returns[done] = current[done]

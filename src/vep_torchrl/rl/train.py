@@ -28,6 +28,7 @@ from tqdm import tqdm
 
 from ..config import YamlConfig
 from ..data.schema import PIXELS, package_versions, write_json_atomic
+from ..devices import check_amp, check_device, resolve_amp, resolve_device
 from ..models import build_encoder, load_encoder
 from ..models.encoders import encoder_parameters
 from ..runs import (
@@ -36,6 +37,7 @@ from ..runs import (
     check_memory,
     checkpoint_contents,
     checkpoint_dir,
+    close_logger,
     complete_checkpoints,
     finish_checkpoint,
     forget_unstarted,
@@ -91,10 +93,14 @@ class TrainConfig(YamlConfig):
     checkpoint_every: int = 0
     #: complete checkpoints kept (the newest)
     keep_checkpoints: int = 2
-    #: csv, tensorboard or none
+    #: csv, tensorboard, wandb, mlflow or none (docs/devices.md, Trackers)
     logger: str = "csv"
     #: torch threads (null: torch's default)
     threads: int | None = None
+    #: auto (CUDA when present, else cpu), cpu, cuda, cuda:N or mps: the encoder's forward, the heads, the updates
+    device: str = "auto"
+    #: mixed precision of the PPO updates: off, bf16 (bfloat16 autocast) or fp16 (float16 with a gradient scaler, CUDA only)
+    amp: str | bool = "off"  # YAML reads a bare off as false: the same
 
     def validate(self) -> None:
         known = {f.name for f in dataclasses.fields(PPOConfig)}
@@ -108,6 +114,8 @@ class TrainConfig(YamlConfig):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {getattr(self, name)!r}.")
         check_logger(self.logger)
+        check_device(self.device)
+        check_amp(self.amp)
         suite, task = self.suite(), self.env_family()[1]
         if not (suite.name == "nav" and "streetlearn" in self.env_kwargs):  # real StreetLearn areas take any name
             suite.task_name(task)  # raises with the suite's tasks
@@ -143,11 +151,17 @@ def _suites_help() -> str:
 
 
 def _build(config: TrainConfig) -> tuple[PPO, dict[str, Any]]:
+    device = resolve_device(config.device)
+    amp = resolve_amp(config.amp, device)
     pretrained = config.encoder not in ("random", "e2e", "none")
-    encoder = load_encoder(config.encoder) if pretrained else None
+    encoder = load_encoder(config.encoder, map_location=device) if pretrained else None
     env_kwargs = config.env_config()
     make_env = config.suite().make_env(config.env_family()[1], env_kwargs, encoder)
     ppo_config = config.ppo_config()
+    if device.type != "cpu" and "collector_workers" not in config.ppo:
+        # a suite's worker processes spread the policy's CPU work; on a GPU it acts in this
+        # process (config.json's resolved settings say so); asked for, workers are refused there
+        ppo_config = dataclasses.replace(ppo_config, collector_workers=0)
     if encoder is None and config.encoder != "none":
         probe = make_env(1)
         c, h, w = probe.observation_spec[PIXELS].shape[-3:]
@@ -161,7 +175,7 @@ def _build(config: TrainConfig) -> tuple[PPO, dict[str, Any]]:
                      f"ppo.frames_per_batch={ppo_config.frames_per_batch} ({list(shape)} uint8 frames each)",
                      "lower encoder_arch.embed_dim or ppo.frames_per_batch")
         encoder = build_encoder(config.encoder_arch, shape, source=config.env)
-    ppo = PPO(make_env, encoder, ppo_config, trainable_encoder=config.encoder == "e2e", name=config.env)
+    ppo = PPO(make_env, encoder, ppo_config, trainable_encoder=config.encoder == "e2e", name=config.env, device=device, amp=amp)
     return ppo, env_kwargs
 
 
@@ -224,72 +238,78 @@ def _run_training(config: TrainConfig, resume: bool) -> dict[str, Any]:
             "versions": package_versions(),
         },
     )
-    logger = make_logger(config.logger, run_dir)
-    bar = tqdm(total=total, initial=ppo.frames, desc=f"ppo {config.env}", unit="frame")
-    clock = {"t0": time.perf_counter(), "frames0": ppo.frames, "seconds0": history["seconds"]}
-    # a resumed run keeps the uninterrupted run's evaluation frames
-    last = {"eval": history["evaluations"][-1]["frames"] if history["evaluations"] else 0, "checkpoint": ppo.frames}
+    logger = make_logger(config.logger, run_dir, config.to_dict())
+    try:
+        bar = tqdm(total=total, initial=ppo.frames, desc=f"ppo {config.env}", unit="frame")
+        clock = {"t0": time.perf_counter(), "frames0": ppo.frames, "seconds0": history["seconds"]}
+        # a resumed run keeps the uninterrupted run's evaluation frames
+        last = {"eval": history["evaluations"][-1]["frames"] if history["evaluations"] else 0, "checkpoint": ppo.frames}
 
-    def evaluate() -> dict:
-        result = {"frames": ppo.frames, **ppo.evaluate(config.eval_episodes, deterministic=config.eval_deterministic, max_steps=config.eval_max_steps)}
-        history["evaluations"].append(result)
-        if logger is not None:
-            logger.log_scalar("eval/mean_return", result["mean_return"], step=ppo.frames)
-        return result
+        def evaluate() -> dict:
+            result = {"frames": ppo.frames, **ppo.evaluate(config.eval_episodes, deterministic=config.eval_deterministic, max_steps=config.eval_max_steps)}
+            history["evaluations"].append(result)
+            if logger is not None:
+                logger.log_scalar("eval/mean_return", result["mean_return"], step=ppo.frames)
+            return result
 
-    def checkpoint() -> None:
-        history["seconds"] = clock["seconds0"] + time.perf_counter() - clock["t0"]
-        path = checkpoint_dir(run_dir, ppo.frames)
-        state = {"ppo": ppo.state_dict(), "history": history, "config": config.to_dict(), "torch_rng": torch.get_rng_state()}
-        save_state(state, path / "state.pt")
-        finish_checkpoint(path, ppo.frames, config.keep_checkpoints)
+        def checkpoint() -> None:
+            history["seconds"] = clock["seconds0"] + time.perf_counter() - clock["t0"]
+            path = checkpoint_dir(run_dir, ppo.frames)
+            state = {"ppo": ppo.state_dict(), "history": history, "config": config.to_dict(), "torch_rng": torch.get_rng_state()}
+            save_state(state, path / "state.pt")
+            finish_checkpoint(path, ppo.frames, config.keep_checkpoints)
 
-    def on_batch(metrics: dict) -> None:
-        elapsed = time.perf_counter() - clock["t0"]
-        metrics["frames_per_s"] = (ppo.frames - clock["frames0"]) / max(elapsed, 1e-9)
-        history["curve"].append(metrics)
-        bar.update(ppo.frames - bar.n)
-        if not math.isnan(metrics["mean_return"]):
-            bar.set_postfix(mean_return=f"{metrics['mean_return']:.3g}", fps=f"{metrics['frames_per_s']:.0f}")
-        if logger is not None:
-            for key, value in metrics.items():
-                if key != "frames" and not math.isnan(value):
-                    logger.log_scalar(f"train/{key}", value, step=ppo.frames)
-        if config.eval_every and ppo.frames - last["eval"] >= config.eval_every and ppo.frames < total:
-            last["eval"] = ppo.frames
+        def on_batch(metrics: dict) -> None:
+            elapsed = time.perf_counter() - clock["t0"]
+            metrics["frames_per_s"] = (ppo.frames - clock["frames0"]) / max(elapsed, 1e-9)
+            history["curve"].append(metrics)
+            bar.update(ppo.frames - bar.n)
+            if not math.isnan(metrics["mean_return"]):
+                bar.set_postfix(mean_return=f"{metrics['mean_return']:.3g}", fps=f"{metrics['frames_per_s']:.0f}")
+            if logger is not None:
+                for key, value in metrics.items():
+                    if key != "frames" and not math.isnan(value):
+                        logger.log_scalar(f"train/{key}", value, step=ppo.frames)
+            if config.eval_every and ppo.frames - last["eval"] >= config.eval_every and ppo.frames < total:
+                last["eval"] = ppo.frames
+                evaluate()
+            if config.checkpoint_every and ppo.frames - last["checkpoint"] >= config.checkpoint_every and ppo.frames < total:
+                last["checkpoint"] = ppo.frames
+                checkpoint()
+
+        if ppo.frames < total:
+            ppo.train(total - ppo.frames, on_batch=on_batch)
+        bar.close()
+        if config.eval_episodes and (not history["evaluations"] or history["evaluations"][-1]["frames"] != ppo.frames):
             evaluate()
-        if config.checkpoint_every and ppo.frames - last["checkpoint"] >= config.checkpoint_every and ppo.frames < total:
-            last["checkpoint"] = ppo.frames
-            checkpoint()
-
-    if ppo.frames < total:
-        ppo.train(total - ppo.frames, on_batch=on_batch)
-    bar.close()
-    if config.eval_episodes and (not history["evaluations"] or history["evaluations"][-1]["frames"] != ppo.frames):
-        evaluate()
-    checkpoint()
-    metrics = {
-        "env": config.env,
-        "encoder": config.encoder,
-        "frames": ppo.frames,
-        "seconds": history["seconds"],
-        "curve": history["curve"],
-        "evaluations": history["evaluations"],
-        "evaluation": history["evaluations"][-1] if history["evaluations"] else None,
-        "episode_returns": ppo.episode_returns,
-    }
-    write_json_atomic(run_dir / "metrics.json", metrics)
-    _plot(metrics, run_dir / "curve.png")
-    return metrics
+        checkpoint()
+        metrics = {
+            "env": config.env,
+            "encoder": config.encoder,
+            "frames": ppo.frames,
+            "seconds": history["seconds"],
+            "curve": history["curve"],
+            "evaluations": history["evaluations"],
+            "evaluation": history["evaluations"][-1] if history["evaluations"] else None,
+            "episode_returns": ppo.episode_returns,
+        }
+        write_json_atomic(run_dir / "metrics.json", metrics)
+        _plot(metrics, run_dir / "curve.png")
+        return metrics
+    finally:
+        close_logger(logger)
 
 
-def load_trained(run_dir: str | Path, *, frames: int | None = None) -> tuple[PPO, TrainConfig]:
+def load_trained(run_dir: str | Path, *, frames: int | None = None, device: str | None = None) -> tuple[PPO, TrainConfig]:
     """The learner of a ``vep train`` run at its checkpoint of ``frames`` frames (None: the
-    newest), and the run's config."""
+    newest), and the run's config; on ``device`` (a ``device`` key's value; None: the run's
+    own), whatever device it trained on."""
     run_dir = Path(run_dir)
     if not (run_dir / "config.json").exists():
         raise FileNotFoundError(f"{run_dir} is not a vep train run: it has no config.json.")
     config = TrainConfig.from_dict(_read_json(run_dir / "config.json")["config"])
+    if device is not None:
+        config = dataclasses.replace(config, device=device)
     found = complete_checkpoints(run_dir)
     if not found:
         raise FileNotFoundError(f"{run_dir} holds no complete checkpoint: train it with checkpoint_every or to its end.")

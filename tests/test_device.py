@@ -1,0 +1,303 @@
+"""Devices, mixed precision, checkpoints across devices and experiment trackers (docs/devices.md).
+
+Everything but the ``gpu`` tests runs on the CPU in a few seconds (36x36 toy frames, a
+handful of steps). The ``gpu`` tests run where torch sees a CUDA GPU and are skipped
+elsewhere (``pytest -m gpu`` selects them).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import re
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from vep_torchrl import make_toy_dataset
+from vep_torchrl.cli import main
+from vep_torchrl.collect.policies import make_policy
+from vep_torchrl.devices import DEVICE_FORMS, resolve_amp, resolve_device
+from vep_torchrl.models import save_encoder
+from vep_torchrl.models.checkpoint import load_encoder
+from vep_torchrl.models.encoders import ConvEncoder
+from vep_torchrl.pretrain import PretrainConfig, Pretrainer
+from vep_torchrl.rl import PPO, PPOConfig, TrainConfig
+from vep_torchrl.runs import flat_settings, load_state, make_logger
+
+SIZE = 36
+cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+
+
+@pytest.fixture(scope="module")
+def toy(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("data") / "toy"
+    ds = make_toy_dataset(num_tasks=2, episodes_per_task=4, max_steps=40, track=8, size=SIZE, seed=0, path=path)
+    ds.add_values(0.95, reset_on_reward=True)
+    return path
+
+
+def _pretrain(toy: Path, run_dir: Path, *extra: str, steps: int = 4) -> list[str]:
+    return ["pretrain", f"dataset={toy}", f"run_dir={run_dir}", f"steps={steps}", "checkpoint_every=2", "log_every=1",
+            "batch_size=8", "threads=1", "seed=3", *extra]
+
+
+def _no_cuda(monkeypatch) -> None:
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+
+
+def _as_if_written_on_cuda(file: Path) -> None:
+    """Rewrite a ``torch.save`` file so that its tensors say they were saved from ``cuda:0``,
+    as a GPU run's checkpoint does (the storages' location tag in the pickle)."""
+    with zipfile.ZipFile(file) as z:
+        entries = {name: z.read(name) for name in z.namelist()}
+    pickle_name = next(name for name in entries if name.endswith("data.pkl"))
+    tagged = entries[pickle_name].replace(b"X\x03\x00\x00\x00cpu", b"X\x06\x00\x00\x00cuda:0")
+    assert tagged != entries[pickle_name], "no CPU storage found to retag"
+    entries[pickle_name] = tagged
+    with zipfile.ZipFile(file, "w", zipfile.ZIP_STORED) as z:
+        for name, data in entries.items():
+            z.writestr(name, data)
+
+
+# -- resolution -------------------------------------------------------------------------------
+def test_auto_is_cuda_when_present_else_cpu_and_cuda_means_the_local_gpu(monkeypatch):
+    _no_cuda(monkeypatch)
+    assert resolve_device("auto") == torch.device("cpu") and resolve_device("cpu") == torch.device("cpu")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
+    assert resolve_device("auto") == torch.device("cuda", 0)
+    assert resolve_device("cuda:1") == torch.device("cuda", 1)
+    monkeypatch.setenv("LOCAL_RANK", "1")  # torchrun's second process on the node
+    assert resolve_device("cuda") == torch.device("cuda", 1)
+    with pytest.raises(ValueError, match=re.escape("device=cuda:2 names GPU 2, and this machine has 2 (cuda:0 to cuda:1).")):
+        resolve_device("cuda:2")
+
+
+@pytest.mark.parametrize("spec", ["gpu", "CUDA", "cuda:", "cuda:x", "cuda0", "", 0, None])
+def test_a_bad_device_names_the_key_and_the_allowed_forms(spec):
+    with pytest.raises(ValueError, match=re.escape(f"device must be one of {DEVICE_FORMS}, got {spec!r}.")):
+        resolve_device(spec)
+
+
+def test_a_device_the_machine_lacks_is_an_error_not_a_fallback(monkeypatch):
+    _no_cuda(monkeypatch)
+    monkeypatch.setattr(torch.backends.mps, "is_available", lambda: False)
+    with pytest.raises(ValueError, match=r"^device=cuda:0, and torch sees no CUDA GPU here .*: use device=cpu or device=auto"):
+        resolve_device("cuda:0")
+    with pytest.raises(ValueError, match=r"^--device=mps, and this machine has no usable MPS device"):
+        resolve_device("mps", "--device")
+
+
+def test_amp_settings():
+    cpu = torch.device("cpu")
+    assert resolve_amp("off", cpu) is None and resolve_amp("bf16", cpu) is torch.bfloat16
+    assert resolve_amp(False, cpu) is None  # YAML's bare `amp: off`
+    with pytest.raises(ValueError, match=re.escape("amp must be one of off, bf16, fp16 (mixed precision), got True.")):
+        resolve_amp(True, cpu)
+    with pytest.raises(ValueError, match=re.escape("amp=fp16 (float16 with a gradient scaler) runs on CUDA GPUs only, and the "
+                                                   "device is cpu: use amp=bf16 or amp=off there.")):
+        resolve_amp("fp16", cpu)
+    with pytest.raises(ValueError, match=re.escape("amp must be one of off, bf16, fp16 (mixed precision), got 'fp32'.")):
+        resolve_amp("fp32", cpu)
+
+
+# -- the config keys --------------------------------------------------------------------------
+@pytest.mark.parametrize("cls", [PretrainConfig, TrainConfig])
+def test_device_and_amp_are_config_keys(cls):
+    extra = ["env=toy:2"] if cls is TrainConfig else []
+    config = cls.load(None, [*extra, "device=cpu", "amp=bf16"])
+    assert (config.device, config.amp) == ("cpu", "bf16")
+    assert (cls().device, cls().amp) == ("auto", "off")
+    assert cls.load(None, [*extra, "amp=off"]).amp is False  # YAML 1.1's off, which means off
+    with pytest.raises(ValueError, match=re.escape(f"device must be one of {DEVICE_FORMS}, got 'gpu'.")):
+        cls.load(None, [*extra, "device=gpu"])
+    with pytest.raises(ValueError, match=re.escape("amp must be one of off, bf16, fp16")):
+        cls.load(None, [*extra, "amp=half"])
+
+
+def test_commands_refuse_a_missing_device_before_running(toy, tmp_path, monkeypatch, capsys):
+    _no_cuda(monkeypatch)
+    run_dir = tmp_path / "run"
+    assert main(_pretrain(toy, run_dir, "device=cuda")) == 2
+    assert "device=cuda, and torch sees no CUDA GPU here" in capsys.readouterr().err
+    assert not run_dir.exists()
+    assert main(_pretrain(toy, run_dir, "device=cpu", "amp=fp16")) == 2
+    assert "amp=fp16 (float16 with a gradient scaler) runs on CUDA GPUs only" in capsys.readouterr().err
+    assert main(["evaluate", str(tmp_path / "enc"), str(toy), "--device", "gpu"]) == 2
+    assert f"--device must be one of {DEVICE_FORMS}, got 'gpu'." in capsys.readouterr().err
+    with pytest.raises(ValueError, match=re.escape(f"a trained agent's device must be one of {DEVICE_FORMS}, got 'gpu'.")):
+        make_policy({"kind": "epsilon_greedy", "run": str(tmp_path / "agent"), "device": "gpu"}, 1, np.random.default_rng(0))
+
+
+def test_worker_processes_are_refused_with_a_gpu():
+    config = PPOConfig(num_envs=2, frames_per_batch=32, collector_workers=2)
+    with pytest.raises(ValueError, match=re.escape("ppo.collector_workers=2 acts in worker processes on the CPU, and the device "
+                                                   "is cuda: use ppo.collector_workers=0")):
+        PPO(lambda n: None, ConvEncoder(1, SIZE, 8), config, device="cuda")
+
+
+# -- pretraining on the CPU with bf16, exact resume, checkpoints across devices ------------------
+def test_bf16_pretraining_is_finite_resumes_exactly_and_loads_a_gpu_checkpoint(toy, tmp_path):
+    bf16 = ("device=cpu", "amp=bf16")
+    assert main(_pretrain(toy, tmp_path / "whole", *bf16)) == 0
+    summary = json.loads((tmp_path / "whole" / "summary.json").read_text())
+    assert summary["steps"] == 4 and np.isfinite(summary["final"]["loss"])
+    # autocast is in effect: full precision gives other losses
+    assert main(_pretrain(toy, tmp_path / "fp32", "device=cpu", "amp=off")) == 0
+    assert json.loads((tmp_path / "fp32" / "summary.json").read_text())["final"]["loss"] != summary["final"]["loss"]
+
+    # interrupted at step 2, its checkpoint as a GPU machine writes it, resumed on the CPU
+    assert main(_pretrain(toy, tmp_path / "resumed", *bf16, steps=2)) == 0
+    state = tmp_path / "resumed" / "checkpoints" / "step_00000002" / "trainer_rank0.pt"
+    _as_if_written_on_cuda(state)
+    if not torch.cuda.is_available():  # what torch.load alone does with it here
+        with pytest.raises(RuntimeError, match=re.escape("on a CUDA device but torch.cuda.is_available() is False")):
+            torch.load(state, weights_only=True)
+    assert load_state(state)["model"]
+    assert main([*_pretrain(toy, tmp_path / "resumed", *bf16), "--resume"]) == 0
+    whole = load_file(str(tmp_path / "whole" / "encoder" / "encoder.safetensors"))
+    resumed = load_file(str(tmp_path / "resumed" / "encoder" / "encoder.safetensors"))
+    assert whole.keys() == resumed.keys() and all(torch.equal(whole[k], resumed[k]) for k in whole)
+    loss = [(tmp_path / run / "logs" / "scalars" / "loss.csv").read_text().splitlines() for run in ("whole", "resumed")]
+    assert loss[0] == loss[1][-4:]  # steps 1-4, the resumed run's 3 and 4 after its first 1 and 2
+
+    # the run's settings attached to its CSV log, one dotted key each
+    hparams = (tmp_path / "whole" / "logs" / "texts" / "hparams0.txt").read_text().splitlines()
+    for line in ("amp: bf16", "device: cpu", "optimizer.lr: 0.0001", "optimizer.betas: [0.5, 0.999]", "steps: 4",
+                 "encoder.class: ConvEncoder", "sampler: {}"):
+        assert line in hparams
+
+
+def test_an_encoder_loads_onto_the_device_asked_for(tmp_path):
+    torch.manual_seed(0)
+    saved = ConvEncoder(1, SIZE, 8)
+    path = save_encoder(saved, tmp_path / "enc")
+    on_meta = load_encoder(path, map_location="meta")  # a device other than the one it was saved from
+    assert {p.device for p in on_meta.parameters()} == {torch.device("meta")}
+    back = load_encoder(path, map_location=torch.device("cpu"))
+    assert all(torch.equal(a, b) for a, b in zip(saved.state_dict().values(), back.state_dict().values(), strict=True))
+
+
+def test_a_gpu_trained_agent_resumes_and_acts_on_the_cpu(tmp_path, capsys):
+    run = tmp_path / "run"
+    argv = ["train", "env=toy:2", f"run_dir={run}", "encoder=e2e", "encoder_arch.embed_dim=8", "ppo.num_envs=2",
+            "ppo.frames_per_batch=32", "ppo.minibatch=32", "ppo.epochs=1", "eval_episodes=0", "device=cpu", "amp=bf16",
+            "threads=1"]
+    assert main([*argv, "ppo.total_frames=32"]) == 0
+    _as_if_written_on_cuda(run / "checkpoints" / "step_00000032" / "state.pt")
+    assert main([*argv, "ppo.total_frames=64", "--resume"]) == 0
+    metrics = json.loads((run / "metrics.json").read_text())
+    assert [c["frames"] for c in metrics["curve"]] == [32, 64]
+    assert all(np.isfinite(c["loss_objective"]) for c in metrics["curve"])
+
+
+# -- trackers -----------------------------------------------------------------------------------
+def test_flat_settings_are_dotted_scalars():
+    assert flat_settings({"a": 1, "b": {"c": [1, 2], "d": {"e": None}}, "f": {}, "g": "x", "h": True}) == {
+        "a": 1, "b.c": "[1, 2]", "b.d.e": "null", "f": "{}", "g": "x", "h": True}
+
+
+@pytest.mark.parametrize(("kind", "packages"), [("wandb", "the wandb package"), ("mlflow", "the mlflow and omegaconf packages"),
+                                                ("tensorboard", "the tensorboard package")])
+def test_a_tracker_without_its_package_names_the_extra(kind, packages, monkeypatch):
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name in ("wandb", "mlflow", "omegaconf",
+                                                                                        "tensorboard") else real(name, *a))
+    message = f"logger={kind} needs {packages}: pip install 'vep-torchrl[{kind}]', or use logger=csv."
+    with pytest.raises(ValueError, match=re.escape(message)):
+        PretrainConfig.load(None, [f"logger={kind}"])
+    with pytest.raises(ValueError, match=re.escape(message)):
+        TrainConfig.load(None, ["env=toy:2", f"logger={kind}"])
+
+
+def test_wandb_offline_writes_the_run_under_the_run_dir(tmp_path, monkeypatch):
+    pytest.importorskip("wandb")
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    logger = make_logger("wandb", tmp_path, {"steps": 4, "optimizer": {"lr": 1e-4}})
+    logger.log_scalar("loss", 0.5, step=1)
+    assert dict(logger.experiment.config)["optimizer.lr"] == 1e-4
+    run_id = logger.experiment.id
+    logger.close()
+    assert run_id == (tmp_path / "logs" / "wandb_run_id").read_text()
+    assert list((tmp_path / "logs" / "wandb").glob(f"offline-run-*-{run_id}"))
+
+
+def test_mlflow_logs_to_a_file_store_under_the_run_dir(tmp_path):
+    pytest.importorskip("mlflow")
+    pytest.importorskip("omegaconf")
+    from mlflow.tracking import MlflowClient
+
+    from vep_torchrl.runs import close_logger
+
+    logger = make_logger("mlflow", tmp_path, {"steps": 4, "optimizer": {"lr": 1e-4}})
+    logger.log_scalar("loss", 0.5, step=1)
+    logger.log_scalar("loss", 0.25, step=2)
+    run_id = logger.experiment.info.run_id
+    close_logger(logger)
+    client = MlflowClient((tmp_path / "logs" / "mlruns").resolve().as_uri())
+    assert [(m.step, m.value) for m in client.get_metric_history(run_id, "loss")] == [(1, 0.5), (2, 0.25)]
+    assert client.get_run(run_id).data.params == {"steps": "4", "optimizer.lr": "0.0001"}
+    second = make_logger("mlflow", tmp_path)  # the next run of the same process gets a run of its own
+    assert second.experiment.info.run_id != run_id
+    close_logger(second)
+
+
+def test_tensorboard_writes_events_under_the_run_dir(tmp_path):
+    pytest.importorskip("tensorboard")
+    from vep_torchrl.runs import close_logger
+
+    logger = make_logger("tensorboard", tmp_path, {"steps": 4})
+    logger.log_scalar("loss", 0.5, step=1)
+    close_logger(logger)
+    assert list((tmp_path / "logs").rglob("events.out.tfevents.*"))
+
+
+# -- on a GPU -----------------------------------------------------------------------------------
+@pytest.mark.gpu
+@cuda
+@pytest.mark.parametrize("amp", ["bf16", "fp16"])
+def test_gpu_pretraining_with_amp_resumes_exactly_and_its_encoder_loads_on_the_cpu(toy, tmp_path, amp):
+    on_gpu = ("device=cuda", f"amp={amp}")
+    assert main(_pretrain(toy, tmp_path / "whole", *on_gpu)) == 0
+    assert main(_pretrain(toy, tmp_path / "resumed", *on_gpu, steps=2)) == 0
+    state = torch.load(tmp_path / "resumed" / "checkpoints" / "step_00000002" / "trainer_rank0.pt", weights_only=True,
+                       map_location="cpu")
+    assert state["cuda_rng"] is not None
+    assert bool(state["scaler"]) is (amp == "fp16")  # the scaler's scale and growth tracker, for fp16
+    assert main([*_pretrain(toy, tmp_path / "resumed", *on_gpu), "--resume"]) == 0
+    whole = load_file(str(tmp_path / "whole" / "encoder" / "encoder.safetensors"))
+    resumed = load_file(str(tmp_path / "resumed" / "encoder" / "encoder.safetensors"))
+    for key in whole:  # cuDNN's kernels need not be bitwise reproducible (docs/devices.md)
+        torch.testing.assert_close(resumed[key], whole[key], rtol=1e-3, atol=1e-5)
+    summary = json.loads((tmp_path / "whole" / "summary.json").read_text())
+    assert np.isfinite(summary["final"]["loss"])
+    encoder = load_encoder(tmp_path / "whole" / "encoder", map_location="cpu")
+    assert {p.device.type for p in encoder.parameters()} == {"cpu"}
+    # and the GPU run's trainer state resumes on the CPU (a faithful continuation, another device's arithmetic)
+    assert main([*_pretrain(toy, tmp_path / "resumed", "device=cpu", "amp=off", steps=6), "--resume"]) == 0
+    assert Pretrainer(PretrainConfig.load(None, _pretrain(toy, tmp_path / "resumed", "device=cpu", steps=6)[1:]),
+                      resume=True).step == 6
+
+
+@pytest.mark.gpu
+@cuda
+@pytest.mark.parametrize(("encoder", "amp"), [("e2e", "bf16"), ("e2e", "fp16"), ("random", "off")])
+def test_gpu_ppo_trains_and_its_agent_acts_on_the_cpu(tmp_path, encoder, amp):
+    from vep_torchrl.rl import load_trained
+
+    run = tmp_path / "run"
+    argv = ["train", "env=toy:2", f"run_dir={run}", f"encoder={encoder}", "ppo.frames_per_batch=256", "eval_episodes=2",
+            "device=cuda", f"amp={amp}"]
+    assert main([*argv, "ppo.total_frames=256"]) == 0
+    assert main([*argv, "ppo.total_frames=512", "--resume"]) == 0
+    metrics = json.loads((run / "metrics.json").read_text())
+    assert all(np.isfinite(c["loss_objective"]) for c in metrics["curve"])
+    ppo, _ = load_trained(run, device="cpu")
+    assert {p.device.type for p in ppo.policy_head.parameters()} == {"cpu"}
+    assert ppo.evaluate(2, max_steps=20)["episodes"] == 2
