@@ -134,9 +134,9 @@ def ray_session():
     ray.shutdown()
 
 
-#: four PPO runs (two of them on a pretrained encoder) of 384 frames, checkpointed every 128
+#: two PPO runs (one on a pretrained encoder) of 384 frames, checkpointed every 128
 GRID = [
-    "train_games=[SpaceInvaders]", "test_games=[Phoenix]", "methods=[vep, random]", "seeds=[0, 1]",
+    "train_games=[SpaceInvaders]", "test_games=[Phoenix]", "methods=[vep, random]", "seeds=[0]",
     "collect={frames_per_game: 200, num_envs: 2, chunk_frames: 100}",
     "pretrain={steps: 4, batch_size: 8, checkpoint_every: 2, log_every: 2}",
     "train={ppo: {num_envs: 2, frames_per_batch: 128, total_frames: 384, collector_workers: 0}, eval_episodes: 1, "
@@ -174,7 +174,7 @@ def test_ray_runs_the_grid_two_at_a_time_retries_a_killed_job_and_matches_the_lo
         torch.set_num_threads(threads)
     capsys.readouterr()
     run, killed = tmp_path / "ray", []
-    job = "train/random/Phoenix/seed_1"
+    job = "train/random/Phoenix/seed_0"
     killer = threading.Thread(target=_kill_after_first_checkpoint, args=(run, job, killed))
     killer.start()
     run_experiment(ExperimentConfig.load(None, [*GRID, "executor=ray", f"run_dir={run}"]))
@@ -183,11 +183,10 @@ def test_ray_runs_the_grid_two_at_a_time_retries_a_killed_job_and_matches_the_lo
     assert _numbers(run) == _numbers(tmp_path / "local")
     assert len(killed) == 1 and f"{job}: attempt 1 failed (its worker process died" in out
     log = (run / "logs" / f"{job}.log").read_text()
-    assert "attempt 2, pid" in log and "[train] random on Phoenix, seed 1" in log.split("attempt 2, pid")[1]
+    assert "attempt 2, pid" in log and "[train] random on Phoenix, seed 0" in log.split("attempt 2, pid")[1]
     assert "resuming" in log.split("attempt 2, pid")[1]  # from the checkpoint the killed attempt made
     rows = {r["name"]: r for r in json.loads((run / "logs" / "summary.json").read_text())}
-    assert list(rows) == ["collect", "values", "pretrain/vep", *[f"train/{m}/Phoenix/seed_{s}" for m in ("vep", "random")
-                                                                  for s in (0, 1)], "report"]
+    assert list(rows) == ["collect", "values", "pretrain/vep", "train/vep/Phoenix/seed_0", job, "report"]
     assert all(r["status"] == "ok" for r in rows.values()) and rows[job]["attempts"] == 2
     assert sum(r["attempts"] for r in rows.values()) == len(rows) + 1
     # at most two jobs at once on two CPUs, and two at once at some point

@@ -329,7 +329,8 @@ class _Progress:
         self._clear()
         width = 120
         now = time.perf_counter()
-        lines = [f"  {name} [{now - since:.0f} s] {_last_line(log)}"[:width] for name, (since, log) in running.items()]
+        lines = [f"  {name} [{now - since:.0f} s] {_last_line(log) or 'waiting for a worker'}"[:width]
+                 for name, (since, log) in running.items()]
         if lines:
             self.out.write("\n".join(lines) + "\n")
             self.out.flush()
