@@ -174,7 +174,7 @@ def test_ray_runs_the_grid_two_at_a_time_retries_a_killed_job_and_matches_the_lo
         torch.set_num_threads(threads)
     capsys.readouterr()
     run, killed = tmp_path / "ray", []
-    job = "train/random/Phoenix/seed_0"
+    job = "train/vep/Phoenix/seed_0"  # the end of the chain: train/random runs beside collect, values and pretrain
     killer = threading.Thread(target=_kill_after_first_checkpoint, args=(run, job, killed))
     killer.start()
     run_experiment(ExperimentConfig.load(None, [*GRID, "executor=ray", f"run_dir={run}"]))
@@ -183,17 +183,17 @@ def test_ray_runs_the_grid_two_at_a_time_retries_a_killed_job_and_matches_the_lo
     assert _numbers(run) == _numbers(tmp_path / "local")
     assert len(killed) == 1 and f"{job}: attempt 1 failed (its worker process died" in out
     log = (run / "logs" / f"{job}.log").read_text()
-    assert "attempt 2, pid" in log and "[train] random on Phoenix, seed 0" in log.split("attempt 2, pid")[1]
+    assert "attempt 2, pid" in log and "[train] vep on Phoenix, seed 0" in log.split("attempt 2, pid")[1]
     assert "resuming" in log.split("attempt 2, pid")[1]  # from the checkpoint the killed attempt made
     rows = {r["name"]: r for r in json.loads((run / "logs" / "summary.json").read_text())}
-    assert list(rows) == ["collect", "values", "pretrain/vep", "train/vep/Phoenix/seed_0", job, "report"]
+    assert list(rows) == ["collect", "values", "pretrain/vep", job, "train/random/Phoenix/seed_0", "report"]
     assert all(r["status"] == "ok" for r in rows.values()) and rows[job]["attempts"] == 2
     assert sum(r["attempts"] for r in rows.values()) == len(rows) + 1
     # at most two jobs at once on two CPUs, and two at once at some point
     spans = [(r["started_at"], r["started_at"] + r["seconds"]) for r in rows.values()]
     overlaps = [sum(a <= t < b for a, b in spans) for t, _ in spans]
     assert max(overlaps) == 2
-    assert "| train/vep/Phoenix/seed_0 | ok |" in out and f"| {job} | ok |" in out
+    assert "| train/random/Phoenix/seed_0 | ok |" in out and f"| {job} | ok |" in out
 
 
 def test_a_job_that_always_fails_is_reported_and_its_dependants_skipped(ray_session, tmp_path):
@@ -213,3 +213,26 @@ def test_a_job_that_always_fails_is_reported_and_its_dependants_skipped(ray_sess
     log = (tmp_path / "logs" / "broken.log").read_text()
     assert log.count("Traceback (most recent call last)") == 2 and "attempt 2 failed: JSONDecodeError" in log
     assert results["after_that"].error == "broken failed" and results["after_that"].attempts == 0
+
+
+def test_an_experiment_whose_job_fails_for_good_names_it_and_what_it_held_back(ray_session, tmp_path, capsys):
+    run = tmp_path / "exp"
+    args = [*GRID[:3], "methods=[vep]", *GRID[4:], "executor=ray", "ray.retries=0", f"run_dir={run}"]
+    config = ExperimentConfig.load(None, args)
+    (run / "data").mkdir(parents=True)  # data that someone damaged: collection is done, its metadata is not a dataset's
+    (run / "data" / "metadata.json").write_text("{}")
+    (run / "experiment.json").write_text(json.dumps({"config": config.to_dict()}))
+    assert main(["experiment", *args]) == 1
+    err = capsys.readouterr().err
+    log = run / "logs" / "values.log"
+    assert (f"error: 1 job(s) of {run} failed for good: values (ValueError: {run / 'data' / 'metadata.json'} lacks the "
+            f"field(s) ['frame_shape', 'num_episodes', 'num_frames', 'tasks']; it is not a vep-torchrl dataset; log {log}); "
+            "not run, as they depend on them: pretrain/vep, train/vep/Phoenix/seed_0, report.") in err
+    assert "Traceback" in log.read_text() and not (run / "pretrain").exists()
+
+
+def test_a_cluster_needs_an_absolute_run_dir(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    assert main(["experiment", "executor=ray", "ray.address=auto", "run_dir=runs/x"]) == 2
+    assert "run_dir runs/x is relative, and the jobs of a Ray cluster (ray.address) run on other nodes" in capsys.readouterr().err
+    assert not (tmp_path / "runs" / "x").exists()

@@ -363,7 +363,7 @@ def run_experiment(config: ExperimentConfig) -> dict[str, Any]:
             skipped = [r.name for r in results.values() if r.status == "skipped"]
             raise JobsFailedError(
                 f"{len(failed)} job(s) of {root} failed for good: "
-                + "; ".join(f"{r.name} ({r.error}; log {r.log})" for r in failed)
+                + "; ".join(f"{r.name} ({r.error.rstrip('.')}; log {r.log})" for r in failed)
                 + (f"; not run, as they depend on them: {', '.join(skipped)}" if skipped else "")
                 + ". Fix the cause and run the experiment again: the finished jobs are skipped.")
         return results["report"].value
@@ -373,6 +373,9 @@ def _executor(config: ExperimentConfig, root: Path) -> LocalExecutor | RayExecut
     if config.executor == "local":
         return LocalExecutor()
     settings = {k: v for k, v in {**RAY_DEFAULTS, **config.ray}.items() if k != "resources"}
+    if settings["address"] is not None and not root.is_absolute():
+        raise ValueError(f"run_dir {root} is relative, and the jobs of a Ray cluster (ray.address) run on other nodes, in "
+                         "other folders: give run_dir as an absolute path on storage every node sees.")
     return RayExecutor(root / "logs", **settings)
 
 

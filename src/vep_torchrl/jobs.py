@@ -444,6 +444,7 @@ class RayExecutor:
                     out = ray.get(ref)
                 except ray.exceptions.RayError as err:
                     reason = _failure(ray, err)
+                    Path(log).parent.mkdir(parents=True, exist_ok=True)  # a worker lost before it began made none
                     with open(log, "a") as f:  # a killed worker could not say so itself
                         print(f"== {name}: attempt {attempts[name]} failed: {reason} ==", file=f)
                     if attempts[name] <= self.retries:
