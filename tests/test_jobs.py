@@ -15,7 +15,7 @@ import torch
 
 from vep_torchrl.cli import main
 from vep_torchrl.experiment import ExperimentConfig, experiment_graph, run_experiment
-from vep_torchrl.jobs import JobGraph, LocalExecutor, RayExecutor, Resources
+from vep_torchrl.jobs import JobGraph, LocalExecutor, RayExecutor, Resources, init_ray
 
 
 def _record(log: list, name: str) -> str:
@@ -128,8 +128,8 @@ def test_bad_executor_settings_name_the_setting(override, message):
 
 @pytest.fixture(scope="module")
 def ray_session():
-    ray = pytest.importorskip("ray")
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="WARNING")
+    pytest.importorskip("ray")
+    ray = init_ray(num_cpus=2)
     yield ray
     ray.shutdown()
 

@@ -50,6 +50,7 @@ __all__ = [
     "Resources",
     "check_ray_settings",
     "import_ray",
+    "init_ray",
     "summary_table",
 ]
 
@@ -215,6 +216,20 @@ def import_ray():
     return ray
 
 
+def init_ray(address: str | None = None, num_cpus: int | None = None):
+    """Start an embedded Ray on this machine (``address=None``, ``num_cpus`` of its CPUs,
+    or all) or join a cluster (``address``); returns the ``ray`` module.
+
+    The embedded Ray runs its jobs at this process's priority: Ray renices its workers to
+    15 by default, which on a machine shared with other work starves them (the local
+    executor's jobs run at the caller's priority). A cluster keeps the settings its nodes
+    were started with."""
+    ray = import_ray()
+    embedded = {"num_cpus": num_cpus, "_system_config": {"worker_niceness": 0}} if address is None else {}
+    ray.init(address=address, include_dashboard=False, log_to_driver=False, logging_level="WARNING", **embedded)
+    return ray
+
+
 def check_ray_settings(settings: Any, stages: tuple[str, ...] | list[str]) -> None:
     """Raise ``ValueError`` naming the setting where the ``ray`` section (over
     :data:`RAY_DEFAULTS`) is wrong; ``resources`` may name only ``stages``."""
@@ -360,8 +375,9 @@ class RayExecutor:
         log_dir: where each job's output goes (``<log_dir>/<job name>.log``, appended over
             its attempts) and ``summary.json``, the table of how every job ended.
         address: ``None`` starts an embedded Ray on this machine (given ``num_cpus``, or all
-            of them); ``"auto"`` joins the cluster this machine is part of; ``ray://HOST:PORT``
-            a remote one. A Ray already initialised in this process is used as it is.
+            of them; :func:`init_ray`); ``"auto"`` joins the cluster this machine is part of;
+            ``ray://HOST:PORT`` a remote one. A Ray already initialised in this process is
+            used as it is.
         num_cpus: the embedded Ray's CPUs (``None``: the machine's).
         max_parallel: the most jobs running at once (``None``: as many as the resources
             allow; Ray queues the rest).
@@ -386,8 +402,7 @@ class RayExecutor:
         ray = self.ray
         started_here = not ray.is_initialized()
         if started_here:
-            ray.init(address=self.address, num_cpus=self.num_cpus, include_dashboard=False, log_to_driver=False,
-                     logging_level="WARNING")
+            init_ray(self.address, self.num_cpus)
         try:
             self._check_feasible(graph)
             results = self._schedule(graph)
