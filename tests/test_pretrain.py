@@ -56,7 +56,8 @@ def plain_toy(tmp_path_factory) -> Path:
 def _argv(dataset: Path, run_dir: Path, *extra: str, method: str = "vep", steps: int = 4, every: int = 2) -> list[str]:
     return [
         "pretrain", f"dataset={dataset}", f"run_dir={run_dir}", f"method={method}", f"steps={steps}",
-        f"checkpoint_every={every}", "batch_size=8", "threads=1", *extra,
+        # on the CPU wherever the tests run: they check bitwise resume and gloo DDP (tests/test_device.py: the GPU)
+        f"checkpoint_every={every}", "batch_size=8", "threads=1", "device=cpu", *extra,
     ]
 
 
