@@ -20,12 +20,19 @@ from safetensors.torch import load_file
 
 from vep_torchrl import make_toy_dataset
 from vep_torchrl.cli import main
-from vep_torchrl.collect.policies import make_policy
-from vep_torchrl.devices import DEVICE_FORMS, resolve_amp, resolve_device
+from vep_torchrl.collect.policies import BehaviourPolicy, _Agent, make_policy
+from vep_torchrl.devices import (
+    DEVICE_FORMS,
+    cuda_rng_state,
+    resolve_amp,
+    resolve_device,
+    restore_cuda_rng_state,
+)
 from vep_torchrl.models import save_encoder
 from vep_torchrl.models.checkpoint import load_encoder
 from vep_torchrl.models.encoders import ConvEncoder
 from vep_torchrl.pretrain import PretrainConfig, Pretrainer
+from vep_torchrl.pretrain.collapse import embedding_spread
 from vep_torchrl.rl import PPO, PPOConfig, TrainConfig
 from vep_torchrl.runs import flat_settings, load_state, make_logger
 
@@ -62,6 +69,21 @@ def _as_if_written_on_cuda(file: Path) -> None:
     with zipfile.ZipFile(file, "w", zipfile.ZIP_STORED) as z:
         for name, data in entries.items():
             z.writestr(name, data)
+
+
+class _NoFloat64(torch.Tensor):
+    """A tensor on a device without float64, as MPS is: converting it to float64 there raises
+    MPS's error; moving it to the CPU (``.cpu()``, ``.to("cpu", ...)``) gives a plain tensor."""
+
+    @classmethod
+    def __torch_function__(cls, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        values = [*args[1:], *kwargs.values()]
+        to_cpu = func is torch.Tensor.cpu or (func is torch.Tensor.to and any(str(v) == "cpu" for v in values))
+        if func is torch.Tensor.double or (func is torch.Tensor.to and torch.float64 in values and not to_cpu):
+            raise TypeError("Cannot convert a MPS Tensor to float64 dtype as the MPS framework doesn't support float64.")
+        out = super().__torch_function__(func, types, args, kwargs)
+        return out.as_subclass(torch.Tensor) if to_cpu else out
 
 
 # -- resolution -------------------------------------------------------------------------------
@@ -194,6 +216,51 @@ def test_a_gpu_trained_agent_resumes_and_acts_on_the_cpu(tmp_path, capsys):
     metrics = json.loads((run / "metrics.json").read_text())
     assert [c["frames"] for c in metrics["curve"]] == [32, 64]
     assert all(np.isfinite(c["loss_objective"]) for c in metrics["curve"])
+
+
+def test_the_collapse_figures_are_measured_in_float64_on_the_cpu_for_a_device_without_it():
+    torch.manual_seed(0)
+    z = torch.randn(12, 4)
+    assert embedding_spread(z.as_subclass(_NoFloat64)) == embedding_spread(z)  # on MPS: no float64 error
+
+
+def test_a_trained_agent_draws_its_actions_from_logits_moved_to_the_cpu_first():
+    agent = object.__new__(_Agent)  # the acting part alone: a stand-in encoder and head on a device without float64
+    BehaviourPolicy.__init__(agent, 2, np.random.default_rng(0))
+    agent.encoder, agent.device, agent.num_frames, agent.stack = torch.nn.Identity(), torch.device("cpu"), 2, None
+    agent.head = lambda x: x.as_subclass(_NoFloat64)  # [2 envs, 2 frames x 3] logits of the six actions
+    agent.fresh, agent.epsilon, agent.temperature = np.ones(2, dtype=bool), 0.0, None
+    pixels = torch.tensor([[0.0, 2.0, 1.0], [3.0, 0.0, 1.0]])
+    assert agent.act(pixels).tolist() == [1, 0]  # the greedy action: the first of the two equal maxima (one frame, twice)
+
+
+def test_the_cuda_generator_state_goes_through_to_torch_cuda_and_nowhere_else(monkeypatch):
+    state, calls = torch.arange(4, dtype=torch.uint8), []
+    monkeypatch.setattr(torch.cuda, "get_rng_state", lambda device: calls.append(("get", device)) or state)
+    monkeypatch.setattr(torch.cuda, "set_rng_state", lambda new, device: calls.append(("set", new, device)))
+    gpu = torch.device("cuda", 1)
+    assert cuda_rng_state(gpu) is state and cuda_rng_state(torch.device("cpu")) is None
+    restore_cuda_rng_state(state, gpu)
+    restore_cuda_rng_state(None, gpu)  # a checkpoint written on another device
+    restore_cuda_rng_state(state, torch.device("cpu"))
+    assert calls == [("get", gpu), ("set", state, gpu)]
+
+
+def test_vep_train_checkpoints_the_gpu_generator_and_resume_restores_it(tmp_path, monkeypatch):
+    """The policy samples its actions on the device, so an exact resume on a GPU needs the
+    GPU's generator in PPO's state.pt (stand-ins for torch.cuda's, which this machine lacks)."""
+    from vep_torchrl.rl import train
+
+    state, restored = torch.arange(8, dtype=torch.uint8), []
+    monkeypatch.setattr(train, "cuda_rng_state", lambda device: state.clone())
+    monkeypatch.setattr(train, "restore_cuda_rng_state", lambda saved, device: restored.append((saved, device)))
+    run = tmp_path / "run"
+    argv = ["train", "env=toy:2", f"run_dir={run}", "encoder=random", "encoder_arch.embed_dim=8", "ppo.num_envs=2",
+            "ppo.frames_per_batch=32", "ppo.minibatch=32", "ppo.epochs=1", "eval_episodes=0", "device=cpu", "threads=1"]
+    assert main([*argv, "ppo.total_frames=32"]) == 0
+    assert torch.equal(load_state(run / "checkpoints" / "step_00000032" / "state.pt")["cuda_rng"], state)
+    assert main([*argv, "ppo.total_frames=64", "--resume"]) == 0
+    assert len(restored) == 1 and torch.equal(restored[0][0], state) and restored[0][1] == torch.device("cpu")
 
 
 # -- trackers -----------------------------------------------------------------------------------

@@ -30,10 +30,12 @@ __all__ = [
     "autocast",
     "check_amp",
     "check_device",
+    "cuda_rng_state",
     "grad_scaler",
     "module_device",
     "resolve_amp",
     "resolve_device",
+    "restore_cuda_rng_state",
     "to_device",
 ]
 
@@ -111,6 +113,21 @@ def grad_scaler(device: torch.device, dtype: torch.dtype | None) -> torch.amp.Gr
     """The gradient scaler of a run: enabled for float16 only (a disabled scaler passes
     losses and steps through unchanged, and its state is a checkpoint entry all the same)."""
     return torch.amp.GradScaler(device.type, enabled=dtype is torch.float16)
+
+
+def cuda_rng_state(device: torch.device) -> torch.Tensor | None:
+    """The random-number state of ``device``'s generator when it is a CUDA GPU (draws made
+    there, e.g. a loss's ``torch.randperm(device=...)`` or PPO's action samples, take it, not
+    the CPU generator's ``torch.get_rng_state``), for a checkpoint; ``None`` elsewhere."""
+    return torch.cuda.get_rng_state(device) if device.type == "cuda" else None
+
+
+def restore_cuda_rng_state(state: torch.Tensor | None, device: torch.device) -> None:
+    """Set ``device``'s generator to ``state`` from :func:`cuda_rng_state`; nothing when the
+    device is not a CUDA GPU or ``state`` is ``None`` (the run was checkpointed on another
+    device, or before checkpoints held it)."""
+    if device.type == "cuda" and state is not None:
+        torch.cuda.set_rng_state(state, device)
 
 
 def module_device(module: nn.Module) -> torch.device:

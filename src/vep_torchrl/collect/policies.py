@@ -206,7 +206,7 @@ class _Agent(BehaviourPolicy):
         fresh = torch.from_numpy(self.fresh).to(self.device)[:, None, None]
         self.stack = torch.where(fresh, repeated, shifted)
         self.fresh[:] = False
-        logits = self.head(self.stack.flatten(1)).double().cpu()  # the draws below are numpy's
+        logits = self.head(self.stack.flatten(1)).cpu().double()  # the draws below are numpy's (and MPS has no float64)
         if self.temperature is None:
             greedy = logits.argmax(-1).numpy()
             explore = self.rng.random(self.num_envs) < self.epsilon

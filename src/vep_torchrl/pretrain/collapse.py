@@ -29,8 +29,9 @@ class CollapseWarning(UserWarning):
 def embedding_spread(z: torch.Tensor) -> dict[str, float]:
     """Spread figures of ``[..., D]`` embeddings: the mean per-dimension standard deviation
     (``embedding_std``), the mean pairwise Euclidean distance (``pairwise_distance``) and the
-    same between L2-normalised embeddings (``direction_distance``, in ``[0, 2]``)."""
-    z = z.detach().reshape(-1, z.shape[-1]).double()
+    same between L2-normalised embeddings (``direction_distance``, in ``[0, 2]``), in float64
+    on the CPU whatever device ``z`` is on (MPS has no float64)."""
+    z = z.detach().reshape(-1, z.shape[-1]).to("cpu", torch.float64)
     if z.shape[0] < 2:
         raise ValueError(f"the spread of embeddings needs at least two of them, got {z.shape[0]}.")
     return {

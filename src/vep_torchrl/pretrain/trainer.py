@@ -34,7 +34,15 @@ from tqdm import tqdm
 
 from ..data.dataset import OfflineDataset, check_fingerprint
 from ..data.schema import EPISODE, PIXELS, package_versions, write_json_atomic
-from ..devices import autocast, grad_scaler, resolve_amp, resolve_device, to_device
+from ..devices import (
+    autocast,
+    cuda_rng_state,
+    grad_scaler,
+    resolve_amp,
+    resolve_device,
+    restore_cuda_rng_state,
+    to_device,
+)
 from ..models.checkpoint import save_encoder
 from ..models.encoders import ImageEncoder, build_encoder, encoder_parameters
 from ..runs import (
@@ -203,7 +211,7 @@ class Pretrainer:
             "augment": None if self.augment is None else self.augment.state_dict(),
             "scaler": self.scaler.state_dict(),
             # the losses' own draws on the GPU (the sampler's and torch's CPU ones are above)
-            "cuda_rng": torch.cuda.get_rng_state(self.device) if self.device.type == "cuda" else None,
+            "cuda_rng": cuda_rng_state(self.device),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -220,8 +228,7 @@ class Pretrainer:
             self.augment.load_state_dict(state["augment"])
         if state.get("scaler"):  # checkpoints from before amp, and of runs without fp16, hold none
             self.scaler.load_state_dict(state["scaler"])
-        if self.device.type == "cuda" and state.get("cuda_rng") is not None:  # absent when it ran on another device
-            torch.cuda.set_rng_state(state["cuda_rng"], self.device)
+        restore_cuda_rng_state(state.get("cuda_rng"), self.device)
 
     def checkpoints(self) -> list[Path]:
         """Complete checkpoints of this run, oldest first."""

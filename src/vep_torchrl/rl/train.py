@@ -28,7 +28,14 @@ from tqdm import tqdm
 
 from ..config import YamlConfig
 from ..data.schema import PIXELS, package_versions, write_json_atomic
-from ..devices import check_amp, check_device, resolve_amp, resolve_device
+from ..devices import (
+    check_amp,
+    check_device,
+    cuda_rng_state,
+    resolve_amp,
+    resolve_device,
+    restore_cuda_rng_state,
+)
 from ..models import build_encoder, load_encoder
 from ..models.encoders import encoder_parameters
 from ..runs import (
@@ -255,7 +262,9 @@ def _run_training(config: TrainConfig, resume: bool) -> dict[str, Any]:
         def checkpoint() -> None:
             history["seconds"] = clock["seconds0"] + time.perf_counter() - clock["t0"]
             path = checkpoint_dir(run_dir, ppo.frames)
-            state = {"ppo": ppo.state_dict(), "history": history, "config": config.to_dict(), "torch_rng": torch.get_rng_state()}
+            # the GPU's generator too: the policy samples its actions there (exact resume on the same device)
+            state = {"ppo": ppo.state_dict(), "history": history, "config": config.to_dict(), "torch_rng": torch.get_rng_state(),
+                     "cuda_rng": cuda_rng_state(ppo.device)}
             save_state(state, path / "state.pt")
             finish_checkpoint(path, ppo.frames, config.keep_checkpoints)
 
@@ -350,4 +359,5 @@ def _resume(config: TrainConfig, ppo: PPO) -> dict[str, Any]:
     with checkpoint_contents(found[-1] / "state.pt"):
         ppo.load_state_dict(state["ppo"])
         torch.set_rng_state(state["torch_rng"])
+        restore_cuda_rng_state(state.get("cuda_rng"), ppo.device)  # checkpoints from before it hold none
         return state["history"]
