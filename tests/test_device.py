@@ -156,6 +156,21 @@ def test_commands_refuse_a_missing_device_before_running(toy, tmp_path, monkeypa
         make_policy({"kind": "epsilon_greedy", "run": str(tmp_path / "agent"), "device": "gpu"}, 1, np.random.default_rng(0))
 
 
+@pytest.mark.parametrize(("device", "message"), [
+    ("mps", "device=mps under torchrun (2 processes): torch.distributed has no backend for MPS tensors"),
+    ("cuda:1", "device=cuda:1 under torchrun puts the 2 processes of this node on one GPU, which NCCL refuses: use device=cuda"),
+])
+def test_ddp_refuses_a_device_its_process_group_cannot_reduce_on(toy, tmp_path, monkeypatch, device, message):
+    monkeypatch.setattr(torch.backends.mps, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
+    for key, value in {"WORLD_SIZE": "2", "LOCAL_WORLD_SIZE": "2", "RANK": "0", "LOCAL_RANK": "0"}.items():
+        monkeypatch.setenv(key, value)
+    with pytest.raises(ValueError, match=re.escape(message)):
+        Pretrainer(PretrainConfig.load(None, _pretrain(toy, tmp_path / "run", f"device={device}")[1:]))
+    assert not (tmp_path / "run").exists()
+
+
 def test_worker_processes_are_refused_with_a_gpu():
     config = PPOConfig(num_envs=2, frames_per_batch=32, collector_workers=2)
     with pytest.raises(ValueError, match=re.escape("ppo.collector_workers=2 acts in worker processes on the CPU, and the device "

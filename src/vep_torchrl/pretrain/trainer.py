@@ -73,6 +73,17 @@ def _rank_world() -> tuple[int, int]:
     return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
 
 
+def _check_ddp_device(device: torch.device, spec: str, world: int) -> None:
+    """Refuse a device that DDP's process group cannot reduce on, before it is set up."""
+    if device.type == "mps":
+        raise ValueError(f"device={spec} under torchrun ({world} processes): torch.distributed has no backend for MPS "
+                         "tensors (gloo reduces CPU and CUDA ones, NCCL CUDA ones): use device=cpu for DDP on this machine.")
+    local = int(os.environ.get("LOCAL_WORLD_SIZE", 1))
+    if device.type == "cuda" and ":" in spec and local > 1:
+        raise ValueError(f"device={spec} under torchrun puts the {local} processes of this node on one GPU, which NCCL "
+                         "refuses: use device=cuda (each process on its LOCAL_RANK GPU).")
+
+
 class Pretrainer:
     """Pretrain an encoder with one of the registered methods.
 
@@ -88,6 +99,8 @@ class Pretrainer:
         self.rank, self.world = _rank_world()
         self.device = resolve_device(config.device)
         self.amp = resolve_amp(config.amp, self.device)
+        if self.world > 1:
+            _check_ddp_device(self.device, config.device, self.world)
         if self.world > 1 and not dist.is_initialized():
             if self.device.type == "cuda":
                 torch.cuda.set_device(self.device)  # NCCL's collectives run on the current GPU
