@@ -73,6 +73,8 @@ nav:
       - Composing with your own TorchRL code: composing.md
       - Evaluation: evaluation.md
       - Experiments: experiments.md
+      - Devices, mixed precision and trackers: devices.md
+      - Running at scale: running_at_scale.md
       - Safety: safety.md
   - Benchmarks:
       - City navigation: navigation.md
@@ -91,5 +93,6 @@ nav:
       - vep_torchrl.collect: api/collect.md
       - vep_torchrl.suite: api/suite.md
       - vep_torchrl.experiment: api/experiment.md
+      - vep_torchrl.jobs: api/jobs.md
       - vep_torchrl.diagnostics: api/diagnostics.md
       - vep_torchrl.errors: api/errors.md

@@ -212,7 +212,7 @@ def import_ray():
         import ray
     except ImportError:
         raise MissingExtraError("executor: ray needs Ray, which is not installed: pip install 'vep-torchrl[ray]' "
-                          "(or pip install 'ray>=2.40,<3').") from None
+                                "(or pip install 'ray>=2.40,<3').") from None
     return ray
 
 
