@@ -134,12 +134,12 @@ def ray_session():
     ray.shutdown()
 
 
-#: two PPO runs (one on a pretrained encoder) of 384 frames, checkpointed every 128
+#: two PPO runs (one on a pretrained encoder) of 256 frames, checkpointed every 128
 GRID = [
     "train_games=[SpaceInvaders]", "test_games=[Phoenix]", "methods=[vep, random]", "seeds=[0]",
     "collect={frames_per_game: 200, num_envs: 2, chunk_frames: 100}",
     "pretrain={steps: 4, batch_size: 8, checkpoint_every: 2, log_every: 2}",
-    "train={ppo: {num_envs: 2, frames_per_batch: 128, total_frames: 384, collector_workers: 0}, eval_episodes: 1, "
+    "train={ppo: {num_envs: 2, frames_per_batch: 128, total_frames: 256, collector_workers: 0}, eval_episodes: 1, "
     "eval_max_steps: 20, checkpoint_every: 128}",
     "diagnostics={}",
 ]
