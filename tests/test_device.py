@@ -278,6 +278,39 @@ def test_vep_train_checkpoints_the_gpu_generator_and_resume_restores_it(tmp_path
     assert len(restored) == 1 and torch.equal(restored[0][0], state) and restored[0][1] == torch.device("cpu")
 
 
+def test_a_trained_agent_loads_to_act_whatever_amp_and_worker_processes_it_trained_with(tmp_path, monkeypatch):
+    from vep_torchrl.rl import train
+
+    run = tmp_path / "run"
+    assert main(["train", "env=toy:2", f"run_dir={run}", "encoder=random", "encoder_arch.embed_dim=8", "ppo.num_envs=2",
+                 "ppo.frames_per_batch=32", "ppo.minibatch=32", "ppo.epochs=1", "ppo.total_frames=32", "eval_episodes=0",
+                 "device=cpu", "threads=1"]) == 0
+    written = json.loads((run / "config.json").read_text())
+
+    def rewrite(**settings) -> None:
+        config = {**written["config"], **settings}
+        (run / "config.json").write_text(json.dumps({**written, "config": config}))
+
+    rewrite(device="cuda", amp="fp16")  # as a GPU run with float16 updates writes it
+    ppo, config = train.load_trained(run, device="cpu")  # fp16 is refused on the CPU, and acting has no updates
+    assert (ppo.device, ppo.amp, config.device) == (torch.device("cpu"), None, "cpu")
+    assert ppo.evaluate(2, max_steps=5)["episodes"] == 2
+
+    # a CPU run with worker processes asked for, loaded on a GPU (a stand-in: the PPO it is built into)
+    rewrite(ppo={**written["config"]["ppo"], "collector_workers": 2})
+    monkeypatch.setattr(train, "resolve_device", lambda spec, key="device": torch.device("cuda", 0))
+    built = []
+
+    def recording_ppo(make_env, encoder, config, **kwargs):
+        built.append((config.collector_workers, kwargs["device"]))
+        raise RuntimeError("built")
+
+    monkeypatch.setattr(train, "PPO", recording_ppo)
+    with pytest.raises(RuntimeError, match="built"):
+        train.load_trained(run, device="cuda")
+    assert built == [(0, torch.device("cuda", 0))]  # acting alone: no worker processes to refuse
+
+
 # -- trackers -----------------------------------------------------------------------------------
 def test_flat_settings_are_dotted_scalars():
     assert flat_settings({"a": 1, "b": {"c": [1, 2], "d": {"e": None}}, "f": {}, "g": "x", "h": True}) == {

@@ -157,15 +157,18 @@ def _suites_help() -> str:
     return "; ".join(f"{n} ({get_suite(n).description}: {', '.join(get_suite(n).task_names())})" for n in suite_names())
 
 
-def _build(config: TrainConfig) -> tuple[PPO, dict[str, Any]]:
+def _build(config: TrainConfig, *, acting_only: bool = False) -> tuple[PPO, dict[str, Any]]:
+    """The learner of ``config`` and its env settings; ``acting_only`` (a trained run loaded to
+    act, :func:`load_trained`): without the updates' ``amp`` and the collector's worker
+    processes, so a run trained with either loads on any device (fp16 on a GPU, then the CPU)."""
     device = resolve_device(config.device)
-    amp = resolve_amp(config.amp, device)
+    amp = None if acting_only else resolve_amp(config.amp, device)
     pretrained = config.encoder not in ("random", "e2e", "none")
     encoder = load_encoder(config.encoder, map_location=device) if pretrained else None
     env_kwargs = config.env_config()
     make_env = config.suite().make_env(config.env_family()[1], env_kwargs, encoder)
     ppo_config = config.ppo_config()
-    if device.type != "cpu" and "collector_workers" not in config.ppo:
+    if device.type != "cpu" and (acting_only or "collector_workers" not in config.ppo):
         # a suite's worker processes spread the policy's CPU work; on a GPU it acts in this
         # process (config.json's resolved settings say so); asked for, workers are refused there
         ppo_config = dataclasses.replace(ppo_config, collector_workers=0)
@@ -327,7 +330,7 @@ def load_trained(run_dir: str | Path, *, frames: int | None = None, device: str 
         if int(frames) not in kept:
             raise FileNotFoundError(f"{run_dir} has no checkpoint at {frames} frames; it keeps {sorted(kept)}.")
         found = [kept[int(frames)]]
-    ppo, _ = _build(config)
+    ppo, _ = _build(config, acting_only=True)
     state = load_state(found[-1] / "state.pt")
     with checkpoint_contents(found[-1] / "state.pt"):
         ppo.load_state_dict(state["ppo"])
