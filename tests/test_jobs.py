@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from vep_torchrl.cli import main
+from vep_torchrl.envs import AtariShooterEnv
 from vep_torchrl.experiment import ExperimentConfig, experiment_graph, run_experiment
 from vep_torchrl.jobs import JobGraph, LocalExecutor, RayExecutor, Resources, init_ray
 
@@ -65,6 +66,22 @@ def test_resources_name_the_bad_setting(spec, message):
     with pytest.raises(ValueError, match=message):
         Resources.from_dict(spec, "ray.resources.train")
     assert Resources.from_dict({"cpus": 2.5}, "x").threads == 2 and Resources().threads == 1
+
+
+def test_ale_threads_follow_the_cpus_a_job_was_given_not_the_machines(monkeypatch):
+    import ale_py.vector_env
+
+    real, asked = ale_py.vector_env.AtariVectorEnv, []
+
+    def recording(*args, **kwargs):
+        asked.append(kwargs["num_threads"])
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(ale_py.vector_env, "AtariVectorEnv", recording)
+    for threads, num_envs, explicit in ((1, 4, 0), (2, 4, 0), (3, 2, 0), (1, 4, 3)):
+        torch.set_num_threads(threads)  # as a job's worker does from its CPUs (conftest restores it)
+        AtariShooterEnv("Phoenix", num_envs, num_threads=explicit).close()
+    assert asked == [1, 2, 2, 3]  # torch's threads, at most one per env; an explicit count wins
 
 
 def test_the_local_executor_runs_in_graph_order_and_stops_at_a_failure():

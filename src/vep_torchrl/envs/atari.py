@@ -17,7 +17,6 @@ and the running raw episode return are always observed as ``"raw_reward"`` and
 
 from __future__ import annotations
 
-import os
 import re
 from dataclasses import dataclass
 
@@ -94,7 +93,9 @@ class AtariShooterEnv(EnvBase):
             defaults are the standard ones (4, 30, 84, 108000 emulator frames).
         episodic_life: end an episode at each lost life.
         use_fire_reset: press FIRE after each reset (off: the shared action space has FIRE).
-        num_threads: ale-py worker threads (0: one per env, at most one per CPU).
+        num_threads: ale-py worker threads (0: one per env, at most this process's torch
+            threads, ``torch.get_num_threads()``: the CPUs a job was given, see
+            :mod:`vep_torchrl.jobs`, not the machine's, which parallel jobs share).
     """
 
     def __init__(
@@ -126,7 +127,7 @@ class AtariShooterEnv(EnvBase):
         self._ale = AtariVectorEnv(
             self.game.rom,
             self.num_envs,
-            num_threads=min(num_threads or os.cpu_count() or 1, self.num_envs),
+            num_threads=min(num_threads or torch.get_num_threads(), self.num_envs),
             repeat_action_probability=float(sticky_actions),
             autoreset_mode=AutoresetMode.NEXT_STEP,  # pre-empted by TorchRL's partial resets
             img_height=image_size,
