@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from vep_torchrl.cli import main
-from vep_torchrl.experiment import ExperimentConfig
+from vep_torchrl.experiment import ExperimentConfig, check_steps
 from vep_torchrl.report import confidence_interval, make_report, t_quantile_975
 
 
@@ -132,6 +132,36 @@ def test_experiment_config_errors(tmp_path, capsys, override, message):
     assert main(["experiment", override, f"run_dir={tmp_path / 'x'}"]) == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+#: collection played by behaviour agents, so that a behaviour section is one of the steps
+_BEHAVIOUR = ["collect={policy: {kind: epsilon_greedy, run: behaviour, epsilon: 0.05}}", "behaviour={ppo: {total_frames: 64}}"]
+_NO_CUDA = "and torch sees no CUDA GPU here"
+
+
+@pytest.mark.parametrize("overrides, message", [
+    (["pretrain={device: cuda}"], f"pretrain.device=cuda, {_NO_CUDA}"),
+    (["train={device: 'cuda:1'}"], f"train.device=cuda:1, {_NO_CUDA}"),
+    ([_BEHAVIOUR[0], "behaviour={ppo: {total_frames: 64}, device: cuda}"], f"behaviour.device=cuda, {_NO_CUDA}"),
+    (["pretrain={amp: fp16}"], "pretrain.amp=fp16 (float16 with a gradient scaler) runs on CUDA GPUs only, and the device is cpu"),
+    (["executor=ray", "ray.num_cpus=1", "train={device: cuda}"], f"train.device=cuda, {_NO_CUDA}"),  # embedded: this machine
+])
+def test_a_device_this_machine_lacks_is_refused_before_any_step_runs(tmp_path, capsys, monkeypatch, overrides, message):
+    monkeypatch.setattr("torch.cuda.is_available", lambda: False)  # a CPU machine, wherever the test runs
+    assert main(["experiment", *overrides, f"run_dir={tmp_path / 'x'}"]) == 2
+    err = capsys.readouterr().err
+    assert message in err and ": use " in err  # devices.py's error, naming the experiment's key
+    assert not (tmp_path / "x").exists()
+
+
+def test_a_ray_clusters_devices_are_left_to_its_nodes(tmp_path, monkeypatch):
+    monkeypatch.setattr("torch.cuda.is_available", lambda: False)
+    local = ExperimentConfig.load(None, [*_BEHAVIOUR, "pretrain={device: cuda}", f"run_dir={tmp_path}"])
+    with pytest.raises(ValueError, match=f"pretrain.device=cuda, {_NO_CUDA}"):
+        check_steps(local, tmp_path)
+    cluster = ExperimentConfig.load(None, [*_BEHAVIOUR, "pretrain={device: cuda}", "executor=ray", "ray.address=auto",
+                                           f"run_dir={tmp_path}"])
+    check_steps(cluster, tmp_path)  # this machine need not have the nodes' GPUs
 
 
 def test_a_navigation_experiment_runs_end_to_end(tmp_path, capsys):

@@ -269,7 +269,12 @@ _DIAGNOSTICS_KEYS = ("frames_per_game", "frames_per_task", "policy")
 
 def check_steps(config: ExperimentConfig, root: Path) -> None:
     """Build every step's settings before the first one runs, so that a bad key or value
-    fails at once (naming the step), not after hours of collection."""
+    fails at once (naming the step), not after hours of collection.
+
+    Where the jobs run on this machine (``executor: local``, or Ray embedded here), each
+    section's ``device`` and ``amp`` are resolved here too (:func:`_check_devices`); the
+    nodes of a Ray cluster (``ray.address``) are not this machine, so there a job's device
+    is resolved by the job itself."""
     import inspect
 
     from .data import OfflineDataset
@@ -282,15 +287,24 @@ def check_steps(config: ExperimentConfig, root: Path) -> None:
     unknown = sorted(set(config.diagnostics) - set(_DIAGNOSTICS_KEYS))
     if unknown:
         raise ValueError(f"diagnostics: unknown setting(s) {unknown}; it takes {list(_DIAGNOSTICS_KEYS)}.")
-    for game in config.behaviour_games():
-        _behaviour_config(config, root, game)
-    for method in config.pretrain_methods:
-        _pretrain_config(config, root, method)
+    steps = [("behaviour", _behaviour_config(config, root, game)) for game in config.behaviour_games()]
+    steps += [("pretrain", _pretrain_config(config, root, method)) for method in config.pretrain_methods]
     architecture, _ = _architecture(config)
-    for method in config.methods:
-        for game in config.rl_games:
-            for seed in config.seeds:
-                _train_config(config, root, architecture, method, game, seed)
+    steps += [("train", _train_config(config, root, architecture, method, game, seed))
+              for method in config.methods for game in config.rl_games for seed in config.seeds]
+    if config.executor == "local" or {**RAY_DEFAULTS, **config.ray}["address"] is None:
+        _check_devices(steps)
+
+
+def _check_devices(steps: list[tuple[str, Any]]) -> None:
+    """Resolve each step's ``device`` and ``amp`` on this machine: ``ValueError`` naming the
+    experiment's key (``pretrain.device``, ``train.amp``, ...) for a device it lacks or a
+    precision the device cannot run, the errors of :mod:`vep_torchrl.devices`."""
+    from .devices import resolve_amp, resolve_device
+
+    for section, step in steps:
+        device = resolve_device(step.device, f"{section}.device")
+        resolve_amp(step.amp, device, f"{section}.amp")
 
 
 def _merged(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
