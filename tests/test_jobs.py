@@ -16,7 +16,15 @@ import torch
 from vep_torchrl.cli import main
 from vep_torchrl.envs import AtariShooterEnv
 from vep_torchrl.experiment import ExperimentConfig, experiment_graph, run_experiment
-from vep_torchrl.jobs import JobGraph, LocalExecutor, RayExecutor, Resources, init_ray
+from vep_torchrl.jobs import (
+    JobGraph,
+    JobsFailedError,
+    LocalExecutor,
+    RayExecutor,
+    Resources,
+    init_ray,
+    raise_for_failures,
+)
 
 
 def _record(log: list, name: str) -> str:
@@ -85,9 +93,11 @@ def test_ale_threads_follow_the_cpus_a_job_was_given_not_the_machines(monkeypatc
 
 
 def test_the_local_executor_runs_in_graph_order_and_stops_at_a_failure():
-    log = []
-    results = LocalExecutor().run(_diamond(log))
+    log, done = [], []
+    # on_done sees each result before the next job starts
+    results = LocalExecutor().run(_diamond(log), on_done=lambda r: done.append((r.name, r.value, list(log))))
     assert log == ["a", "b", "c", "d", "e"]
+    assert done == [(n, n.upper(), log[: i + 1]) for i, n in enumerate(log)]
     assert [(r.name, r.status, r.value, r.attempts) for r in results.values()] == [
         (n, "ok", n.upper(), 1) for n in "abcde"]
     graph, log = JobGraph(), []
@@ -220,7 +230,9 @@ def test_a_job_that_always_fails_is_reported_and_its_dependants_skipped(ray_sess
     graph.add("after_broken", json.loads, {"s": "2"}, deps=["broken"])
     graph.add("after_that", json.loads, {"s": "3"}, deps=["after_broken"])
     graph.add("second", json.loads, {"s": "4"}, deps=["first"])
-    results = RayExecutor(tmp_path / "logs", retries=1).run(graph)
+    done = []
+    results = RayExecutor(tmp_path / "logs", retries=1).run(graph, on_done=lambda r: done.append((r.name, r.value)))
+    assert sorted(done) == [("first", [1]), ("second", 4)]  # the jobs that finished well, each once
     assert {n: r.status for n, r in results.items()} == {
         "first": "ok", "broken": "failed", "after_broken": "skipped", "after_that": "skipped", "second": "ok"}
     assert results["first"].value == [1] and results["second"].value == 4
@@ -230,6 +242,12 @@ def test_a_job_that_always_fails_is_reported_and_its_dependants_skipped(ray_sess
     log = (tmp_path / "logs" / "broken.log").read_text()
     assert log.count("Traceback (most recent call last)") == 2 and "attempt 2 failed: JSONDecodeError" in log
     assert results["after_that"].error == "broken failed" and results["after_that"].attempts == 0
+    with pytest.raises(JobsFailedError) as failure:
+        raise_for_failures(results, "the grid", "the grid")
+    assert str(failure.value) == (
+        f"1 job(s) of the grid failed for good: broken ({broken.error.rstrip('.')}; log {broken.log}); not run, as they "
+        "depend on them: after_broken, after_that. Fix the cause and run the grid again: the finished jobs are skipped.")
+    raise_for_failures({"first": results["first"]}, "the grid", "the grid")  # nothing failed: nothing raised
 
 
 def test_an_experiment_whose_job_fails_for_good_names_it_and_what_it_held_back(ray_session, tmp_path, capsys):

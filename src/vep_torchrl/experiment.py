@@ -45,11 +45,11 @@ from .data.schema import package_versions, write_json_atomic
 from .jobs import (
     RAY_DEFAULTS,
     JobGraph,
-    JobsFailedError,
     LocalExecutor,
     RayExecutor,
     Resources,
     check_ray_settings,
+    raise_for_failures,
 )
 from .runs import give_back, open_run_dir
 from .suite import Suite, get_suite, suite_names
@@ -372,14 +372,7 @@ def run_experiment(config: ExperimentConfig) -> dict[str, Any]:
             raise
         write_json_atomic(root / "experiment.json", {"config": config.to_dict(), "versions": package_versions()})
         results = executor.run(experiment_graph(config))
-        failed = [r for r in results.values() if r.status == "failed"]
-        if failed:
-            skipped = [r.name for r in results.values() if r.status == "skipped"]
-            raise JobsFailedError(
-                f"{len(failed)} job(s) of {root} failed for good: "
-                + "; ".join(f"{r.name} ({r.error.rstrip('.')}; log {r.log})" for r in failed)
-                + (f"; not run, as they depend on them: {', '.join(skipped)}" if skipped else "")
-                + ". Fix the cause and run the experiment again: the finished jobs are skipped.")
+        raise_for_failures(results, str(root), "the experiment")
         return results["report"].value
 
 

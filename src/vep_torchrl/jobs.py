@@ -51,6 +51,7 @@ __all__ = [
     "check_ray_settings",
     "import_ray",
     "init_ray",
+    "raise_for_failures",
     "summary_table",
 ]
 
@@ -178,6 +179,25 @@ class JobResult:
         return {k: v for k, v in dataclasses.asdict(self).items() if k != "value"}
 
 
+#: what the executors call in the driver as each job finishes well, with its result
+OnDone = Callable[[JobResult], None]
+
+
+def raise_for_failures(results: Mapping[str, JobResult], where: str, rerun: str) -> None:
+    """Raise :class:`JobsFailedError` if a job of ``results`` failed for good, naming each
+    with its error and log, and the jobs skipped for it; ``where`` names the run (its
+    folder), ``rerun`` what to run again once the cause is fixed (``"the experiment"``)."""
+    failed = [r for r in results.values() if r.status == "failed"]
+    if not failed:
+        return
+    skipped = [r.name for r in results.values() if r.status == "skipped"]
+    raise JobsFailedError(
+        f"{len(failed)} job(s) of {where} failed for good: "
+        + "; ".join(f"{r.name} ({r.error.rstrip('.')}; log {r.log})" for r in failed)
+        + (f"; not run, as they depend on them: {', '.join(skipped)}" if skipped else "")
+        + f". Fix the cause and run {rerun} again: the finished jobs are skipped.")
+
+
 def summary_table(results: Mapping[str, JobResult]) -> str:
     """One markdown row per job: job, status, seconds, attempts, log."""
     lines = ["| job | status | seconds | attempts | log |", "|---|---|---:|---:|---|"]
@@ -192,12 +212,16 @@ class LocalExecutor:
     output on this process's terminal; the first failure propagates (the jobs after it do
     not run), and no job's threads are changed (each has the whole machine)."""
 
-    def run(self, graph: JobGraph) -> dict[str, JobResult]:
+    def run(self, graph: JobGraph, on_done: OnDone | None = None) -> dict[str, JobResult]:
+        """Run every job; returns how each ended, in graph order. ``on_done`` is called with
+        each job's result as soon as it has finished, before the next one starts."""
         results = {}
         for job in graph:
             started = time.perf_counter()
             value = job()
             results[job.name] = JobResult(job.name, "ok", time.perf_counter() - started, attempts=1, value=value)
+            if on_done is not None:
+                on_done(results[job.name])
         return results
 
 
@@ -395,17 +419,18 @@ class RayExecutor:
         self.poll_s = poll_s
         self.ray = import_ray()
 
-    def run(self, graph: JobGraph) -> dict[str, JobResult]:
+    def run(self, graph: JobGraph, on_done: OnDone | None = None) -> dict[str, JobResult]:
         """Run every job that can run; returns how each ended, in graph order (also printed
-        as a table and written to ``summary.json``). Raises nothing for failed jobs: the
-        caller decides (see :class:`JobsFailedError`)."""
+        as a table and written to ``summary.json``). ``on_done`` is called here, in the
+        driver, with each job that finished well as it does (in the order they finish).
+        Raises nothing for failed jobs: the caller decides (:func:`raise_for_failures`)."""
         ray = self.ray
         started_here = not ray.is_initialized()
         if started_here:
             init_ray(self.address, self.num_cpus)
         try:
             self._check_feasible(graph)
-            results = self._schedule(graph)
+            results = self._schedule(graph, on_done)
         finally:
             if started_here:
                 ray.shutdown()
@@ -432,7 +457,7 @@ class RayExecutor:
             options["memory"] = int(r.memory_gb * 2**30)
         return remote.options(**options).remote(job, str(_log_path(self.log_dir, job.name)), attempt)
 
-    def _schedule(self, graph: JobGraph) -> dict[str, JobResult]:
+    def _schedule(self, graph: JobGraph, on_done: OnDone | None) -> dict[str, JobResult]:
         ray = self.ray
         remote = ray.remote(_run_in_worker)
         progress = _Progress(self.out)
@@ -475,5 +500,7 @@ class RayExecutor:
                 results[name] = JobResult(name, "ok", out["seconds"], out["started_at"], attempts[name], log, value=out["value"])
                 finished.add(name)
                 progress.event(f"[ray] {name}: done in {out['seconds']:.1f} s")
+                if on_done is not None:
+                    on_done(results[name])
             progress.draw({n: (s, _log_path(self.log_dir, n)) for n, s in running.values()})
         return results
