@@ -19,16 +19,19 @@ can run parts of one stage side by side):
 4. triplets: the held-out triplet accuracy of vep_eq1, mined vep, tcn, vr and a random
    encoder on the large dataset (the online probe's fixed held-out triplets);
 5. search: the levers of in-batch mining (``SEARCH``: mining kind, distance, batch size,
-   augmentation), each a change to ``SEARCH_BASE``, ``--search-steps`` steps, one seed;
+   augmentation), each a change to ``SEARCH_BASE``, ``--search-steps`` steps, one seed
+   (``--executor ray``: in parallel on Ray, as the study);
 6. study: every variant of ``STUDY`` (the default vep, vep_eq1, the authors' temporal
    variant, TCN plain and mined, value regression, a random encoder...) for each of
    ``--seeds``, with the online probe on held-out source episodes and on the unseen games
-   (a probe fit on their own episodes, and their state ceiling).
+   (a probe fit on their own episodes, and their state ceiling); ``--executor ray`` runs them
+   in parallel on Ray (each run's output in ``OUT/logs``).
 
 Writes ``OUT/results.json``, ``OUT/results.md`` and ``OUT/probe_curves.png``.
 
     python examples/studies/atari_diagnostics.py --out runs/atari_diagnostics
     python examples/studies/atari_diagnostics.py --stages data search study
+    python examples/studies/atari_diagnostics.py --stages search study --executor ray --ray-num-cpus 8
 """
 
 from __future__ import annotations
@@ -38,7 +41,18 @@ import json
 import time
 from pathlib import Path
 
-from probe_study import STUDY, Results, ceiling, plot_curves, pretrain, random_encoder, run_study, study_table
+from probe_study import (
+    STUDY,
+    Jobs,
+    Results,
+    add_executor_args,
+    ceiling,
+    plot_curves,
+    pretrain,
+    random_encoder,
+    run_study,
+    study_table,
+)
 
 from vep_torchrl.collect import collect_atari
 from vep_torchrl.data import OfflineDataset
@@ -145,6 +159,7 @@ def main() -> None:
     parser.add_argument("--study", nargs="*", default=list(STUDY), help="which variants of the study to run")
     parser.add_argument("--seeds", nargs="*", type=int, default=[0, 1, 2], help="pretraining seeds of the study")
     parser.add_argument("--study-steps", type=int, default=4000, help="pretraining steps per run of the study")
+    add_executor_args(parser)
     args = parser.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -183,16 +198,21 @@ def main() -> None:
             results["triplets"][name] = results["pretrain"][run]["last"]
         results["triplets"]["vr"] = results["pretrain"][f"vr_{large}_none"]["last"]
         store.save()
+    jobs = Jobs.from_args(args, out / "logs")
     if "search" in args.stages:
+        plan, settings = {}, {}
         for name in args.search:
             spec = json.loads(json.dumps(SEARCH[name]))
             augment, steps = spec.pop("augment", {"kind": "none"}), spec.pop("steps", args.search_steps)
             spec["loss"] = {**SEARCH_BASE, **spec.get("loss", {})}
-            run = pretrain(out / large, out / "runs" / f"search_{name}", "vep", steps, steps // 2, augment, **spec)
-            store.merge(["search", name], {"settings": SEARCH[name], **run})
+            plan[f"search/{name}"] = (pretrain, {"dataset": out / large, "run": out / "runs" / f"search_{name}", "method": "vep",
+                                                 "steps": steps, "probe_every": steps // 2, "augment": augment, **spec})
+            settings[f"search/{name}"] = name
+        jobs.run(plan, lambda job, run: store.merge(["search", settings[job]], {"settings": SEARCH[settings[job]], **run}),
+                 str(out / "runs"))
     if "study" in args.stages:
         run_study(out / large, unseen, out / "runs", args.study, args.seeds, args.study_steps, args.probe_every,
-                  lambda name, seed, run: store.merge(["study", name, str(seed)], run))
+                  lambda name, seed, run: store.merge(["study", name, str(seed)], run), jobs)
     results = store.data
     (out / "results.md").write_text(table(results))
     # one panel per stage with curves: the runs of the vr/triplets stages, the search, the

@@ -1,7 +1,13 @@
 """The pieces the probe studies share (``atari_diagnostics.py``, ``transfer_diagnostics.py``):
 a pretraining run with the online probe, the same probe on a frozen random encoder, the
-state ceiling of a dataset, the study's variants, a results file several processes can add
-to, and the tables and curves of the study.
+state ceiling of a dataset, the study's variants, the executor its runs go through, a
+results file several processes can add to, and the tables and curves of the study.
+
+A stage's runs are jobs of a :class:`~vep_torchrl.jobs.JobGraph` (:class:`Jobs`):
+``--executor local`` runs them one after another in this process, ``--executor ray`` in
+parallel on Ray, on this machine or a cluster (docs/running_at_scale.md); either way each
+run is recorded as soon as it ends, and a pretraining run whose ``summary.json`` exists is
+not run again, so a retried or rerun job resumes from its checkpoints.
 
 Imported by the scripts next to it (``python examples/studies/<script>.py`` puts this folder
 on the path).
@@ -9,8 +15,13 @@ on the path).
 
 from __future__ import annotations
 
+import argparse
 import json
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -21,6 +32,7 @@ import torch
 from vep_torchrl.data import OfflineDataset
 from vep_torchrl.data.schema import write_json_atomic
 from vep_torchrl.diagnostics import split_episodes, state_ceiling
+from vep_torchrl.jobs import JobGraph, LocalExecutor, RayExecutor, Resources, import_ray, raise_for_failures
 from vep_torchrl.models import build_encoder
 from vep_torchrl.pretrain import PretrainConfig, Pretrainer
 from vep_torchrl.pretrain.probe import OnlineProbe
@@ -104,20 +116,78 @@ def random_encoder(dataset: Path, unseen: Path | None = None, seed: int = 0) -> 
                                source="the dataset"))
 
 
+def add_executor_args(parser: argparse.ArgumentParser) -> None:
+    """The options of :meth:`Jobs.from_args`: where a stage's runs go."""
+    group = parser.add_argument_group("executor", "where a stage's runs go (docs/running_at_scale.md)")
+    group.add_argument("--executor", choices=["local", "ray"], default="local",
+                       help="local: one after another in this process; ray: in parallel on Ray")
+    group.add_argument("--ray-address", default=None,
+                       help="a Ray cluster to join (auto, ray://HOST:PORT; --out absolute, on storage every node sees); "
+                            "default: an embedded Ray on this machine")
+    group.add_argument("--ray-num-cpus", type=int, default=None, help="the embedded Ray's CPUs (default: the machine's)")
+    group.add_argument("--ray-max-parallel", type=int, default=None, help="the most runs at once (default: as the CPUs allow)")
+    group.add_argument("--retries", type=int, default=2, help="how many times Ray runs a failed or killed run again")
+    group.add_argument("--job-cpus", type=float, default=1.0, help="the CPUs (and torch threads) of each run on Ray")
+
+
+@dataclass(frozen=True)
+class Jobs:
+    """Where a stage's runs go: an executor of :mod:`vep_torchrl.jobs` and what each run
+    asks of a machine (read by Ray only)."""
+
+    executor: LocalExecutor | RayExecutor = field(default_factory=LocalExecutor)
+    resources: Resources = field(default_factory=Resources)
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace, log_dir: Path) -> Jobs:
+        """From :func:`add_executor_args`' options; a Ray executor writes each run's output
+        to ``log_dir/<job>.log``."""
+        if args.executor == "local":
+            return cls()
+        if args.ray_address is not None and not log_dir.is_absolute():
+            raise SystemExit(f"--out {log_dir.parent} is relative, and the runs of a Ray cluster (--ray-address) run on "
+                             "other nodes, in other folders: give --out as an absolute path on storage every node sees.")
+        # Ray's workers import vep_torchrl but not this folder: the jobs' functions (this
+        # module's and a script's) travel by value instead of by name
+        import_ray().cloudpickle.register_pickle_by_value(sys.modules[__name__])
+        executor = RayExecutor(log_dir, address=args.ray_address, num_cpus=args.ray_num_cpus,
+                               max_parallel=args.ray_max_parallel, retries=args.retries)
+        return cls(executor, Resources.from_dict({"cpus": args.job_cpus}, "the runs' resources (--job-cpus)"))
+
+    def run(self, runs: dict[str, tuple[Callable[..., Any], dict[str, Any]]], record: Callable[[str, Any], None],
+            where: str) -> None:
+        """``fn(**kwargs)`` of each ``runs[job]``, independent jobs, each result handed to
+        ``record(job, result)`` as soon as it ends (locally: in ``runs``' order, each before
+        the next starts); ``JobsFailedError`` naming ``where`` once the others have ended
+        if one failed for good on Ray (locally the first failure propagates)."""
+        graph = JobGraph()
+        for name, (fn, kwargs) in runs.items():
+            graph.add(name, fn, kwargs, resources=self.resources)
+        results = self.executor.run(graph, on_done=lambda result: record(result.name, result.value))
+        raise_for_failures(results, where, "the stage")
+
+
+def study_run(dataset: Path, unseen: Path | None, runs: Path, name: str, seed: int, steps: int, probe_every: int) -> dict:
+    """Variant ``name`` of ``STUDY`` at ``seed``: a pretraining run into
+    ``runs/study_<variant>_seed<s>`` (or the random encoder's probe figures)."""
+    if STUDY[name] is None:
+        return {"last": random_encoder(dataset, unseen, seed), "seconds": 0.0, "collapsed": False}
+    spec = json.loads(json.dumps(STUDY[name]))
+    method, augment = spec.pop("method"), spec.pop("augment", {"kind": "none"})
+    return pretrain(dataset, runs / f"study_{name}_seed{seed}", method, steps, probe_every, augment, unseen,
+                    seed=seed, batch_size=STUDY_BATCH, **spec)
+
+
 def run_study(dataset: Path, unseen: Path | None, runs: Path, variants: list[str], seeds: list[int], steps: int,
-              probe_every: int, record) -> None:
-    """Every variant of ``STUDY`` in ``variants`` for each of ``seeds`` (runs into
-    ``runs/study_<variant>_seed<s>``), each handed to ``record(variant, seed, run)`` when done."""
-    for seed in seeds:
-        for name in variants:
-            if STUDY[name] is None:
-                run = {"last": random_encoder(dataset, unseen, seed), "seconds": 0.0, "collapsed": False}
-            else:
-                spec = json.loads(json.dumps(STUDY[name]))
-                method, augment = spec.pop("method"), spec.pop("augment", {"kind": "none"})
-                run = pretrain(dataset, runs / f"study_{name}_seed{seed}", method, steps, probe_every, augment, unseen,
-                               seed=seed, batch_size=STUDY_BATCH, **spec)
-            record(name, seed, run)
+              probe_every: int, record: Callable[[str, int, dict], None], jobs: Jobs | None = None) -> None:
+    """Every variant of ``STUDY`` in ``variants`` for each of ``seeds`` (:func:`study_run`;
+    the local executor runs the seeds in turn, each over the variants), each handed to
+    ``record(variant, seed, run)`` as soon as it ends; ``jobs``: where they run (default:
+    one after another in this process)."""
+    keys = {f"study/{name}/seed_{seed}": (name, seed) for seed in seeds for name in variants}
+    plan = {job: (study_run, {"dataset": dataset, "unseen": unseen, "runs": runs, "name": name, "seed": seed,
+                              "steps": steps, "probe_every": probe_every}) for job, (name, seed) in keys.items()}
+    (jobs or Jobs()).run(plan, lambda job, run: record(*keys[job], run), str(runs))
 
 
 class Results:

@@ -14,13 +14,15 @@ processes can run parts of one stage side by side):
    each dataset's episodes and scored on the other 20%;
 3. study: every variant of ``--study`` (probe_study.STUDY) for each of ``--seeds``, with the
    online probe on held-out source episodes and on the unseen tasks (a probe fit on their own
-   episodes, and their state ceiling).
+   episodes, and their state ceiling); ``--executor ray`` runs them in parallel on Ray
+   (each run's output in ``OUT/logs``).
 
 Writes ``OUT/results.json``, ``OUT/results.md`` and ``OUT/probe_curves.png``.
 
     python examples/studies/transfer_diagnostics.py --benchmark nav --out runs/transfer_diagnostics/nav
     python examples/studies/transfer_diagnostics.py --benchmark ant --out runs/transfer_diagnostics/ant \\
         --study random vep vr --seeds 0
+    python examples/studies/transfer_diagnostics.py --benchmark nav --stages study --executor ray --ray-num-cpus 8
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ import json
 import time
 from pathlib import Path
 
-from probe_study import STUDY, Results, ceiling, plot_curves, run_study, study_table
+from probe_study import STUDY, Jobs, Results, add_executor_args, ceiling, plot_curves, run_study, study_table
 
 from vep_torchrl.data import OfflineDataset
 from vep_torchrl.data.schema import package_versions, write_json_atomic
@@ -106,6 +108,7 @@ def main() -> None:
     parser.add_argument("--seeds", nargs="*", type=int, default=[0, 1, 2], help="pretraining seeds of the study")
     parser.add_argument("--study-steps", type=int, default=4000, help="pretraining steps per run of the study")
     parser.add_argument("--probe-every", type=int, default=1000)
+    add_executor_args(parser)
     args = parser.parse_args()
     spec = BENCHMARKS[args.benchmark]
     frames = args.frames or spec["frames"]
@@ -125,7 +128,7 @@ def main() -> None:
             store.merge(["ceiling", path.name], ceiling(path))
     if "study" in args.stages:
         run_study(sources, unseen, out / "runs", args.study, args.seeds, args.study_steps, args.probe_every,
-                  lambda name, seed, run: store.merge(["study", name, str(seed)], run))
+                  lambda name, seed, run: store.merge(["study", name, str(seed)], run), Jobs.from_args(args, out / "logs"))
     results = store.data
     (out / "results.md").write_text(table(results))
     plot_curves({f"{args.benchmark} study (seed {seed})": {k: v[seed] for k, v in results.get("study", {}).items()
