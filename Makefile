@@ -48,6 +48,8 @@ bench: $(BIN)/.installed
 	$(BIN)/python benchmarks/bench_pretrain.py --json benchmarks/results_bench_pretrain.json
 	$(BIN)/python benchmarks/bench_ppo.py --json benchmarks/results_bench_ppo.json
 	$(BIN)/python benchmarks/bench_street_nav.py --json benchmarks/results_bench_street_nav.json
+	$(BIN)/pip install --quiet -e ".[ray]"  # the job graph's benchmark times the Ray executor
+	$(BIN)/python benchmarks/bench_experiment.py --json benchmarks/results_bench_experiment.json
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache
