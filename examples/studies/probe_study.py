@@ -31,11 +31,11 @@ import torch
 
 from vep_torchrl.data import OfflineDataset
 from vep_torchrl.data.schema import write_json_atomic
-from vep_torchrl.diagnostics import split_episodes, state_ceiling
+from vep_torchrl.diagnostics import split_episodes, state_ceiling, value_probe
 from vep_torchrl.jobs import JobGraph, LocalExecutor, RayExecutor, Resources, import_ray, raise_for_failures
-from vep_torchrl.models import build_encoder
+from vep_torchrl.models import build_encoder, load_encoder
 from vep_torchrl.pretrain import PretrainConfig, Pretrainer
-from vep_torchrl.pretrain.probe import OnlineProbe
+from vep_torchrl.pretrain.probe import OnlineProbe, embed_rows
 from vep_torchrl.report import confidence_interval
 
 #: the study's variants: variant -> PretrainConfig overrides ("random": the untrained encoder);
@@ -114,6 +114,26 @@ def random_encoder(dataset: Path, unseen: Path | None = None, seed: int = 0) -> 
     torch.manual_seed(seed)
     return probe(build_encoder(PretrainConfig.__dataclass_fields__["encoder"].default_factory(), ds.frame_shape,
                                source="the dataset"))
+
+
+def probe_splits(dataset: Path, encoder: Path | None, seed: int = 0, splits: int = 4) -> list[float]:
+    """The source probe's R² (the online probe's ``probe_r2``) of one frozen encoder over
+    ``splits`` seeded partitions of the probe's held-out episodes into fitted and scored ones
+    (split 0 is the online probe's own): how much of a figure is the draw of the scored
+    episodes, where a dataset holds few long episodes. ``encoder``: a run's ``encoder``
+    folder, or None for the random encoder of ``seed`` (as :func:`random_encoder` draws it)."""
+    ds = OfflineDataset.load(dataset)
+    probe = OnlineProbe(ds, **PROBE, seed=0, v_thresh=0.1)
+    if encoder is None:
+        torch.manual_seed(seed)
+        net = build_encoder(PretrainConfig.__dataclass_fields__["encoder"].default_factory(), ds.frame_shape, source="the dataset")
+    else:
+        net = load_encoder(encoder)
+    data, rows = ds.data, probe.rows
+    z = embed_rows(net.eval(), data, rows)
+    value, task, episode = data["mc_value"][rows].float(), data["task"][rows], data["episode"][rows]
+    sources = torch.unique(task).tolist()
+    return [value_probe(z, value, task, episode, sources, seed=s)["r2_fit_tasks"] for s in range(splits)]
 
 
 def add_executor_args(parser: argparse.ArgumentParser) -> None:

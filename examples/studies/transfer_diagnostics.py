@@ -32,7 +32,17 @@ import json
 import time
 from pathlib import Path
 
-from probe_study import STUDY, Jobs, Results, add_executor_args, ceiling, plot_curves, run_study, study_table
+from probe_study import (
+    STUDY,
+    Jobs,
+    Results,
+    add_executor_args,
+    ceiling,
+    plot_curves,
+    probe_splits,
+    run_study,
+    study_table,
+)
 
 from vep_torchrl.data import OfflineDataset
 from vep_torchrl.data.schema import package_versions, write_json_atomic
@@ -92,6 +102,13 @@ def table(results: dict) -> str:
     if results.get("study"):
         lines += ["", "## The study: mean ± 95% interval over pretraining seeds (online probe at the last step)", ""]
         lines += study_table(results["study"])
+    if results.get("splits"):
+        lines += ["", "## Source probe R² over four partitions of the held-out episodes (mean over seeds; split 0 is the study's)", "",
+                  "| variant | seeds | split 0 | split 1 | split 2 | split 3 | mean of splits |", "|---|---|---|---|---|---|---|"]
+        for name, seeds in results["splits"].items():
+            per_split = [sum(col) / len(col) for col in zip(*seeds.values(), strict=True)]
+            lines.append(f"| {name} | {len(seeds)} | " + " | ".join(f"{r:.3f}" for r in per_split)
+                         + f" | {sum(per_split) / len(per_split):.3f} |")
     return "\n".join(lines) + "\n"
 
 
@@ -102,7 +119,8 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=None, help="frames per source task (default: the benchmark's)")
     parser.add_argument("--unseen-frames", type=int, default=None, help="frames per unseen task (default: a fifth of --frames, at most 20k)")
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--stages", nargs="*", default=["data", "ceiling", "study"], help="data, ceiling, study")
+    parser.add_argument("--stages", nargs="*", default=["data", "ceiling", "study", "splits"],
+                        help="data, ceiling, study, splits")
     parser.add_argument("--study", nargs="*", default=["random", "vep", "vep_eq1", "tcn", "vr"], choices=list(STUDY),
                         help="which variants of the study to run")
     parser.add_argument("--seeds", nargs="*", type=int, default=[0, 1, 2], help="pretraining seeds of the study")
@@ -129,6 +147,11 @@ def main() -> None:
     if "study" in args.stages:
         run_study(sources, unseen, out / "runs", args.study, args.seeds, args.study_steps, args.probe_every,
                   lambda name, seed, run: store.merge(["study", name, str(seed)], run), Jobs.from_args(args, out / "logs"))
+    if "splits" in args.stages:
+        for name, seeds in store.data.get("study", {}).items():
+            for seed in seeds:
+                encoder = None if STUDY[name] is None else out / "runs" / f"study_{name}_seed{seed}" / "encoder"
+                store.merge(["splits", name, seed], probe_splits(sources, encoder, int(seed)))
     results = store.data
     (out / "results.md").write_text(table(results))
     plot_curves({f"{args.benchmark} study (seed {seed})": {k: v[seed] for k, v in results.get("study", {}).items()
