@@ -86,3 +86,13 @@ def test_a_cluster_needs_an_absolute_out(probe_study):
     args = parser.parse_args(["--executor", "ray", "--ray-address", "auto"])
     with pytest.raises(SystemExit, match="--out runs/x is relative, and the runs of a Ray cluster"):
         probe_study.Jobs.from_args(args, Path("runs/x/logs"))
+
+
+def test_probe_splits_split_zero_is_the_online_probe_and_other_splits_score_other_episodes(probe_study, toy, tmp_path, monkeypatch):
+    study, _ = _study(probe_study, toy, tmp_path, monkeypatch, [])
+    trained = probe_study.probe_splits(toy, tmp_path / "runs" / "study_vep_seed0" / "encoder", 0)
+    # split 0 partitions the held-out episodes as the online probe does, on the saved final encoder
+    assert trained[0] == pytest.approx(study["vep"]["0"]["last"]["probe_r2"], abs=1e-6)
+    for seed in (0, 1):  # the random encoder of each seed, drawn as random_encoder draws it
+        assert probe_study.probe_splits(toy, None, seed)[0] == pytest.approx(study["random"][str(seed)]["last"]["probe_r2"], abs=1e-6)
+    assert len(trained) == 4 and len(set(trained)) > 1  # the other splits score other episodes
