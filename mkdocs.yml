@@ -80,6 +80,7 @@ nav:
       - City navigation: navigation.md
       - Ant maze: ant_maze.md
       - The Atari study: study_atari.md
+      - The navigation and ant-maze study: study_nav_ant.md
   - API reference:
       - api/index.md
       - vep_torchrl.data: api/data.md
