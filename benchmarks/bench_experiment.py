@@ -15,7 +15,7 @@ the two executors for ``--rounds`` rounds:
   turn, the log redirection, the result's way back.
 
     python benchmarks/bench_experiment.py                         # 4 jobs of ~4 s, 2 CPUs
-    python benchmarks/bench_experiment.py --jobs 8 --work 20 --json out.json
+    python benchmarks/bench_experiment.py --jobs 8 --seconds 20 --json out.json
 
 Targets (a 2-core machine): the grid on Ray <= 0.6x the local time; overhead < 2 s per job.
 """
