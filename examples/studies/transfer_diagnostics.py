@@ -150,6 +150,8 @@ def main() -> None:
     if "splits" in args.stages:
         for name, seeds in store.data.get("study", {}).items():
             for seed in seeds:
+                if seed in store.data.get("splits", {}).get(name, {}):
+                    continue
                 encoder = None if STUDY[name] is None else out / "runs" / f"study_{name}_seed{seed}" / "encoder"
                 store.merge(["splits", name, seed], probe_splits(sources, encoder, int(seed)))
     results = store.data
