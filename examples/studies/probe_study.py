@@ -111,9 +111,14 @@ def random_encoder(dataset: Path, unseen: Path | None = None, seed: int = 0) -> 
     """The online probe's figures for a frozen random encoder (the same held-out frames and triplets)."""
     ds = OfflineDataset.load(dataset)
     probe = OnlineProbe(ds, **PROBE, seed=0, v_thresh=0.1, unseen=OfflineDataset.load(unseen) if unseen else None)
+    return probe(_untrained_encoder(ds, seed))
+
+
+def _untrained_encoder(ds: OfflineDataset, seed: int):
+    """The pretraining default encoder for ``ds``'s frames, initialised from ``seed``: the
+    studies' random encoder."""
     torch.manual_seed(seed)
-    return probe(build_encoder(PretrainConfig.__dataclass_fields__["encoder"].default_factory(), ds.frame_shape,
-                               source="the dataset"))
+    return build_encoder(PretrainConfig.__dataclass_fields__["encoder"].default_factory(), ds.frame_shape, source="the dataset")
 
 
 def probe_splits(dataset: Path, encoder: Path | None, seed: int = 0, splits: int = 4) -> list[float]:
@@ -124,11 +129,7 @@ def probe_splits(dataset: Path, encoder: Path | None, seed: int = 0, splits: int
     folder, or None for the random encoder of ``seed`` (as :func:`random_encoder` draws it)."""
     ds = OfflineDataset.load(dataset)
     probe = OnlineProbe(ds, **PROBE, seed=0, v_thresh=0.1)
-    if encoder is None:
-        torch.manual_seed(seed)
-        net = build_encoder(PretrainConfig.__dataclass_fields__["encoder"].default_factory(), ds.frame_shape, source="the dataset")
-    else:
-        net = load_encoder(encoder)
+    net = _untrained_encoder(ds, seed) if encoder is None else load_encoder(encoder)
     data, rows = ds.data, probe.rows
     z = embed_rows(net.eval(), data, rows)
     value, task, episode = data["mc_value"][rows].float(), data["task"][rows], data["episode"][rows]
