@@ -21,7 +21,13 @@ can run parts of one stage side by side):
 5. search: the levers of in-batch mining (``SEARCH``: mining kind, distance, batch size,
    augmentation), each a change to ``SEARCH_BASE``, ``--search-steps`` steps, one seed
    (``--executor ray``: in parallel on Ray, as the study);
-6. study: every variant of ``STUDY`` (the default vep, vep_eq1, the authors' temporal
+6. levers: the levers around the default vep (``LEVERS``: margin, learning rate,
+   v_thresh, normalisation, batch size, frame stacks), each a change to the study's ``vep``,
+   ``--study-steps`` steps, seed 0, probed on the unseen games too;
+7. sources: the paper's five shooters as sources (``MORE_SOURCES`` collected at ``--frames``
+   per game and joined to the large dataset), ``--sources-study`` variants at seed 0: do
+   more source games carry value to the unseen ones?
+8. study: every variant of ``STUDY`` (the default vep, vep_eq1, the authors' temporal
    variant, TCN plain and mined, value regression, a random encoder...) for each of
    ``--seeds``, with the online probe on held-out source episodes and on the unseen games
    (a probe fit on their own episodes, and their state ceiling); ``--executor ray`` runs them
@@ -32,6 +38,7 @@ Writes ``OUT/results.json``, ``OUT/results.md`` and ``OUT/probe_curves.png``.
     python examples/studies/atari_diagnostics.py --out runs/atari_diagnostics
     python examples/studies/atari_diagnostics.py --stages data search study
     python examples/studies/atari_diagnostics.py --stages search study --executor ray --ray-num-cpus 8
+    python examples/studies/atari_diagnostics.py --stages levers sources
 """
 
 from __future__ import annotations
@@ -43,6 +50,7 @@ from pathlib import Path
 
 from probe_study import (
     STUDY,
+    STUDY_BATCH,
     Jobs,
     Results,
     add_executor_args,
@@ -87,6 +95,24 @@ SEARCH = {
     "euclidean_margin_0.5": {"loss": {"distance": "euclidean", "margin": 0.5}},
     "euclidean_semi_hard": {"loss": {"distance": "euclidean", "mining": "semi_hard"}},
 }
+#: the levers around the default vep (stage "levers"): each changes the study's ``vep`` (batch-all
+#: mining by value, Euclidean distances between L2-normalised embeddings, margin 0.2, v_thresh
+#: 0.1, batch 64, Adam 1e-3), seed 0; the study's vep seed 0 is their reference
+LEVERS = {
+    "margin_0.1": {"loss": {"margin": 0.1}},
+    "margin_0.5": {"loss": {"margin": 0.5}},
+    "lr_3e-4": {"optimizer": {"name": "adam", "lr": 3e-4}},
+    "v_thresh_0.05": {"loss": {"v_thresh": 0.05}, "sampler": {"v_thresh": 0.05}},
+    "v_thresh_0.2": {"loss": {"v_thresh": 0.2}, "sampler": {"v_thresh": 0.2}},
+    "unnormalised_margin_1": {"loss": {"normalize": False, "margin": 1.0}},
+    # as many frames as the default's 4000 steps of 64
+    "batch_128": {"batch_size": 128, "steps_share": 0.5},
+    "stack_4": {"frame_stack": 4},
+}
+#: the other three of the paper's five shooters (stage "sources")
+MORE_SOURCES = ["AirRaid", "Carnival", "NameThisGame"]
+
+
 def collect(path: Path, policy: dict, frames: int, workers: int, seed: int, games: list[str] = GAMES) -> dict:
     """A dataset of ``games`` under ``policy`` with values; its frames/s and returns."""
     info = path.with_suffix(".json")
@@ -103,12 +129,11 @@ def collect(path: Path, policy: dict, frames: int, workers: int, seed: int, game
 
 def table(results: dict) -> str:
     lines = ["## Behaviour: frames/s and episode returns", "",
-             "| data | frames | frames/s | SpaceInvaders return (mean, median) | DemonAttack return (mean, median) |",
-             "|---|---|---|---|---|"]
+             "| data | frames | frames/s | episode return per game (mean, median, episodes) |",
+             "|---|---|---|---|"]
     for name, d in results["data"].items():
-        r = d["returns"]
         lines.append(f"| {name} | {d['frames']} | {d['frames_per_s']:.0f} | "
-                     + " | ".join(f"{r[g]['mean']:.0f}, {r[g]['median']:.0f} ({r[g]['episodes']} ep.)" for g in GAMES) + " |")
+                     + "; ".join(f"{g} {r['mean']:.0f}, {r['median']:.0f} ({r['episodes']} ep.)" for g, r in sorted(d["returns"].items())) + " |")
     lines += ["", "## State ceiling (trees on RAM + previous RAM, held-out 20% of episodes)", "",
               "| data | ceiling R² (both games) | SpaceInvaders | DemonAttack | frames fit | frames scored |", "|---|---|---|---|---|---|"]
     for name, c in results["ceiling"].items():
@@ -136,6 +161,13 @@ def table(results: dict) -> str:
             lines.append(f"| {name} | {last['probe_r2']:.3f} ({last['step']}) | {last.get('probe_r2_of_ceiling', float('nan')):.2f} | "
                          f"{last['probe_nn_ratio']:.3f} | {last['probe_triplet_acc']:.3f} | {last['probe_triplet_acc_cos']:.3f} | "
                          f"{bool(r['collapsed'])} | {r['seconds'] / 60:.1f} |")
+    if results.get("levers"):
+        lines += ["", "## Levers around the default vep (one change each to the study's vep, seed 0; its seed 0 first)", ""]
+        reference = {"vep (the default)": {"0": results["study"]["vep"]["0"]}} if "0" in results.get("study", {}).get("vep", {}) else {}
+        lines += study_table({**reference, **{name: {"0": run} for name, run in results["levers"].items()}})
+    if results.get("sources"):
+        lines += ["", "## Five source games (the paper's shooters), seed 0", ""]
+        lines += study_table(results["sources"])
     if results.get("study"):
         lines += ["", "## The study: mean ± 95% interval over pretraining seeds (online probe at the last step)", ""]
         lines += study_table(results["study"])
@@ -152,10 +184,13 @@ def main() -> None:
     parser.add_argument("--probe-every", type=int, default=1000)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--stages", nargs="*", default=["data", "ceiling", "vr", "triplets", "search", "study"],
-                        help="data, ceiling, vr, triplets, search, study")
+                        help="data, ceiling, vr, triplets, search, levers, sources, study")
     parser.add_argument("--search-steps", type=int, default=4000, help="pretraining steps per setting of the mining search")
     parser.add_argument("--search", nargs="*", default=list(SEARCH), help="which settings of the search to run")
     parser.add_argument("--unseen-frames", type=int, default=20_000, help="random-play frames per unseen game")
+    parser.add_argument("--levers", nargs="*", default=list(LEVERS), help="which levers of the stage levers to run")
+    parser.add_argument("--sources-study", nargs="*", default=["vep", "vr", "tcn"],
+                        help="which variants of STUDY the stage sources trains on the five shooters (seed 0)")
     parser.add_argument("--study", nargs="*", default=list(STUDY), help="which variants of the study to run")
     parser.add_argument("--seeds", nargs="*", type=int, default=[0, 1, 2], help="pretraining seeds of the study")
     parser.add_argument("--study-steps", type=int, default=4000, help="pretraining steps per run of the study")
@@ -210,6 +245,26 @@ def main() -> None:
             settings[f"search/{name}"] = name
         jobs.run(plan, lambda job, run: store.merge(["search", settings[job]], {"settings": SEARCH[settings[job]], **run}),
                  str(out / "runs"))
+    if "levers" in args.stages:
+        plan = {}
+        for name in args.levers:
+            spec = json.loads(json.dumps(LEVERS[name]))
+            batch = spec.pop("batch_size", STUDY_BATCH)
+            steps = int(args.study_steps * spec.pop("steps_share", 1.0))
+            plan[f"levers/{name}"] = (pretrain, {"dataset": out / large, "run": out / "runs" / f"levers_{name}", "method": "vep",
+                                                 "steps": steps, "probe_every": steps // 2, "augment": {"kind": "none"},
+                                                 "unseen": unseen, "batch_size": batch, **spec})
+        jobs.run(plan, lambda job, run: store.merge(["levers", job.split("/", 1)[1]], {"settings": LEVERS[job.split("/", 1)[1]], **run}),
+                 str(out / "runs"))
+    if "sources" in args.stages:
+        five = out / f"sources5_{args.frames // 1000}k"
+        if not (five / "data").exists():
+            more = out / f"more_sources_{args.frames // 1000}k"
+            results.setdefault("data", {})[more.name] = collect(more, RANDOM_PLAY, args.frames, args.workers, 4, MORE_SOURCES)
+            store.save()
+            OfflineDataset.concat([OfflineDataset.load(out / large), OfflineDataset.load(more)], five).add_values(**VALUES)
+        run_study(five, unseen, out / "runs" / "sources5", args.sources_study, [0], args.study_steps, args.probe_every,
+                  lambda name, seed, run: store.merge(["sources", name, str(seed)], run), jobs)
     if "study" in args.stages:
         run_study(out / large, unseen, out / "runs", args.study, args.seeds, args.study_steps, args.probe_every,
                   lambda name, seed, run: store.merge(["study", name, str(seed)], run), jobs)
