@@ -296,6 +296,16 @@ def test_a_trained_agent_loads_to_act_whatever_amp_and_worker_processes_it_train
     assert (ppo.device, ppo.amp, config.device) == (torch.device("cpu"), None, "cpu")
     assert ppo.evaluate(2, max_steps=5)["episodes"] == 2
 
+    # tracked with W&B on a machine that has it, loaded where it is absent: acting logs nothing
+    rewrite(logger="wandb")
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "wandb" else real(name, *a))
+    with pytest.raises(ValueError, match="logger=wandb needs the wandb package"):
+        TrainConfig.from_dict({**written["config"], "logger": "wandb"})  # training with it is still refused
+    ppo, config = train.load_trained(run)
+    assert (config.logger, ppo.evaluate(1, max_steps=5)["episodes"]) == ("wandb", 1)
+    monkeypatch.setattr(importlib.util, "find_spec", real)
+
     # a CPU run with worker processes asked for, loaded on a GPU (a stand-in: the PPO it is built into)
     rewrite(ppo={**written["config"]["ppo"], "collector_workers": 2})
     monkeypatch.setattr(train, "resolve_device", lambda spec, key="device": torch.device("cuda", 0))

@@ -319,7 +319,9 @@ def load_trained(run_dir: str | Path, *, frames: int | None = None, device: str 
     run_dir = Path(run_dir)
     if not (run_dir / "config.json").exists():
         raise FileNotFoundError(f"{run_dir} is not a vep train run: it has no config.json.")
-    config = TrainConfig.from_dict(_read_json(run_dir / "config.json")["config"])
+    saved = _read_json(run_dir / "config.json")["config"]
+    # acting logs nothing: a run tracked with W&B or MLflow loads where that package is absent
+    config = dataclasses.replace(TrainConfig.from_dict({**saved, "logger": "none"}), logger=saved.get("logger", "csv"))
     if device is not None:
         config = dataclasses.replace(config, device=device)
     found = complete_checkpoints(run_dir)
