@@ -133,6 +133,8 @@ def test_vep_train_resume_refuses_a_changed_run(tmp_path, capsys):
     assert _train(tmp_path, "encoder=random", "ppo.total_frames=256", "eval_episodes=0") == 0
     assert _train(tmp_path, "encoder=random", "ppo.total_frames=512", "ppo.lr=0.01", "--resume") == 2
     assert "--resume: ppo settings ['lr'] differ" in capsys.readouterr().err
+    assert _train(tmp_path, "encoder=random", "ppo.total_frames=512", "amp=bf16", "--resume") == 2
+    assert f"--resume: amp was 'off' in {tmp_path / 'run' / 'checkpoints' / 'step_00000256'}, now 'bf16'." in capsys.readouterr().err
     assert main(["train", "env=toy:2", f"run_dir={tmp_path / 'empty'}", "--resume"]) == 2
     assert f"--resume: {tmp_path / 'empty'} holds no train run to continue; drop --resume to start one." in capsys.readouterr().err
 

@@ -296,6 +296,7 @@ def test_run_dir_guards_and_resume_checks(valued_toy, tmp_path, capsys):
         ("batch_size=4", "batch_size", "8", "4"),
         ("sampler.v_thresh=0.2", "sampler", "{}", "{'v_thresh': 0.2}"),
         ("augment.kind=shift", "augment", "{'kind': 'none'}", "{'kind': 'shift'}"),
+        ("amp=bf16", "amp", "'off'", "'bf16'"),  # the precision changes the numbers; the device may change
     ]:
         assert main([*_argv(valued_toy, run_dir, override, steps=6), "--resume"]) == 2
         assert f"--resume: {key} was {old} in {latest}, now {new}." in capsys.readouterr().err

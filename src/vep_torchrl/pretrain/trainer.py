@@ -36,6 +36,7 @@ from ..data.dataset import OfflineDataset, check_fingerprint
 from ..data.schema import EPISODE, PIXELS, package_versions, write_json_atomic
 from ..devices import (
     autocast,
+    check_amp,
     cuda_rng_state,
     grad_scaler,
     resolve_amp,
@@ -265,8 +266,10 @@ class Pretrainer:
         saved.setdefault("probe", dict(PROBE_DEFAULTS))
         now = {**self.config.to_dict(), "probe": self.config.probe_settings}
         saved.setdefault("augment", {"kind": "none"})  # checkpoints from before augmentation had none
+        # the device may change (checkpoints load anywhere), the precision may not: it changes the numbers
+        saved["amp"], now["amp"] = check_amp(saved.get("amp", "off")), check_amp(now["amp"])
         for key in ("method", "seed", "batch_size", "encoder", "sampler", "loss", "optimizer", "probe", "augment",
-                    "on_collapse", "collapse_spread", "collapse_patience"):
+                    "amp", "on_collapse", "collapse_spread", "collapse_patience"):
             if key in saved and saved[key] != json.loads(json.dumps(now[key])):
                 raise ValueError(f"--resume: {key} was {saved[key]!r} in {latest}, now {now[key]!r}.")
         state = load_state(file)

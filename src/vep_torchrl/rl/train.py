@@ -355,6 +355,8 @@ def _resume(config: TrainConfig, ppo: PPO) -> dict[str, Any]:
     for key in ("env", "encoder", "encoder_arch", "seed"):
         if getattr(saved, key) != getattr(config, key):
             raise ValueError(f"--resume: {key} was {getattr(saved, key)!r} in {found[-1]}, now {getattr(config, key)!r}.")
+    if check_amp(saved.amp) != check_amp(config.amp):  # the device may change, the precision may not
+        raise ValueError(f"--resume: amp was {check_amp(saved.amp)!r} in {found[-1]}, now {check_amp(config.amp)!r}.")
     if saved.env_config() != config.env_config():
         raise ValueError(f"--resume: env_kwargs were {saved.env_config()} in {found[-1]}, now {config.env_config()}.")
     before, now = dataclasses.asdict(saved.ppo_config()), dataclasses.asdict(config.ppo_config())
