@@ -18,13 +18,14 @@ MININGS = ("batch_all", "semi_hard", "hardest")
 DISTANCES = ("squared_euclidean", "euclidean", "cosine")
 
 
-def cube_reference(z, v, v_thresh, margin, distance, mining):
+def cube_reference(z, v, v_thresh, margin, distance, mining, value_match="absolute"):
     """The mined triplets ``[K, 3]`` and the loss, from the full ``[N, N, N]`` cube of hinges."""
     n = len(z)
     d = pair_distance(z[:, None], z[None, :], distance)  # each pair by the default path's formula
-    gap = (v[:, None] - v[None, :]).abs()
-    pos = (gap <= v_thresh) & ~torch.eye(n, dtype=torch.bool)
-    neg = gap > v_thresh
+    pos, neg = torch.zeros(n, n, dtype=torch.bool), torch.zeros(n, n, dtype=torch.bool)
+    for a, b in itertools.product(range(n), repeat=2):  # pair by pair, as the docstring says
+        width = v_thresh * max(v[a], v[b]) if value_match == "relative" else v_thresh
+        pos[a, b], neg[a, b] = a != b and abs(v[a] - v[b]) <= width, abs(v[a] - v[b]) > width
     hinge = (d[:, :, None] - d[:, None, :] + margin).clamp_min(0)  # [a, p, n]
     if mining == "batch_all":
         triplets = (pos[:, :, None] & neg[:, None, :]).nonzero()
@@ -69,7 +70,7 @@ def run_both(table, ids, values, mining, v_thresh=0.15, **settings):
     z = table.clone().requires_grad_()
     embedded = F.normalize(z, dim=-1) if settings.get("normalize") else z
     reference = cube_reference(embedded, values.flatten(), v_thresh, settings.get("margin", 1.0),
-                               settings.get("distance", "squared_euclidean"), mining)
+                               settings.get("distance", "squared_euclidean"), mining, settings.get("value_match", "absolute"))
     reference[0].backward()
     return out, encoder.table.grad, reference, z.grad
 
@@ -95,6 +96,29 @@ def test_mining_equals_the_cube_of_triplets_and_its_gradient(mining):
         inside = int(((terms > 0) & (terms < settings["margin"])).sum())
         inside_margin, beyond = inside_margin + inside, beyond + len(terms) - inside
     assert active > 0 and inactive > 0 and (mining != "semi_hard" or (inside_margin > 0 and beyond > 0))
+
+
+@pytest.mark.parametrize("mining", MININGS)
+def test_relative_value_match_equals_the_cube_with_windows_that_scale_with_the_value(mining):
+    differs = 0
+    for seed in range(12):
+        table, ids, values, settings = random_case(seed)
+        out, grad, (loss, terms, _, _), reference_grad = run_both(table, ids, values, mining, v_thresh=0.3,
+                                                                  value_match="relative", **settings)
+        assert out["loss_triplet"].item() == pytest.approx(loss.item(), rel=1e-9, abs=1e-12), (seed, settings)
+        assert int(out["mined_triplets"]) == len(terms), seed
+        torch.testing.assert_close(grad, reference_grad, rtol=1e-8, atol=1e-10)
+        absolute = cube_reference(table, values.flatten(), 0.3, 0.0, "euclidean", "batch_all")[1]
+        differs += int(out["valid_triplets"]) != len(absolute)
+    assert differs > 0  # the draws tell the two windows apart
+    # a window of 0.1 of the larger value: 0.05 and 0.054 match, 0.07 matches neither (absolute 0.1: all three match)
+    loss = TripletLoss(Lookup(TABLE), mining="batch_all", v_thresh=0.1, value_match="relative")
+    values = torch.tensor([[0.05, 0.054, 0.07]])
+    assert int(loss(batch_of([[0, 1, 2]], mc_value=values))["valid_triplets"]) == 2  # (0.05, 0.054, 0.07), (0.054, 0.05, 0.07)
+    absolute = TripletLoss(Lookup(TABLE), mining="batch_all", v_thresh=0.1)
+    assert int(absolute(batch_of([[0, 1, 2]], mc_value=values))["valid_triplets"]) == 0  # every pair a positive
+    with pytest.raises(ValueError, match=r"value_match must be one of \('absolute', 'relative'\), got 'ratio'"):
+        TripletLoss(Lookup(TABLE), mining="batch_all", value_match="ratio")
 
 
 @pytest.mark.parametrize("mining", MININGS)

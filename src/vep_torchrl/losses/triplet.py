@@ -14,12 +14,13 @@ from tensordict.utils import NestedKey
 from ..data.schema import EPISODE, PIXELS, STEP, VALUE
 from .base import EmbeddingLoss, in_open_unit
 
-__all__ = ["MINE_BY", "MINING", "TripletLoss", "pair_distance", "pairwise_distance"]
+__all__ = ["MINE_BY", "MINING", "VALUE_MATCH", "TripletLoss", "pair_distance", "pairwise_distance"]
 
 #: the in-batch mining choices of :class:`TripletLoss` ("none": the sampler's triplets only)
 MINING = ("none", "batch_all", "semi_hard", "hardest")
 #: what makes two frames of a batch a positive pair when mining: near values, or near time steps
 MINE_BY = ("value", "time")
+VALUE_MATCH = ("absolute", "relative")
 
 
 def pair_distance(a: torch.Tensor, b: torch.Tensor, distance: str) -> torch.Tensor:
@@ -168,6 +169,14 @@ class TripletLoss(EmbeddingLoss):
     need not be one: its anchor and positive lie within ``v_thresh`` of ``g``, so up to
     ``2 * v_thresh`` of each other.
 
+    ``value_match="relative"`` reads ``v_thresh`` as a share of the larger value instead:
+    ``|v_a - v_p| <= v_thresh * max(v_a, v_p)``. Most frames lie far from a reward, so most
+    values are small, and a window of fixed width spans very different frames there: with
+    values ``gamma^k`` (``k`` steps to the next reward, per reward segment) a window of 0.1
+    around 0.15 holds frames 27 to 58 steps from a reward at gamma 0.95, around 0.9 frames 0
+    to 4 steps from it. A relative window is the same number of steps wide at every value
+    (``v_thresh=0.3``: within 7 steps at gamma 0.95).
+
     - ``"batch_all"``: every valid ``(a, p, n)``; the loss is the mean hinge over the
       *active* ones (hinge > 0, Hermans et al.'s BA+), so the gradient does not fade as most
       triplets become easy. ``mean_hinge`` is the mean over all valid ones.
@@ -203,6 +212,7 @@ class TripletLoss(EmbeddingLoss):
         mining: ``"none"`` (the sampler's triplets, default), ``"batch_all"``,
             ``"semi_hard"`` or ``"hardest"``.
         mine_by: ``"value"`` (default) or ``"time"``, see above.
+        value_match: mining by value: ``"absolute"`` (default) or ``"relative"``, see above.
         v_thresh: the largest value distance of a positive pair, in (0, 1); used by mining
             by value only. 0.1 is the VEP sampler's window in the registered methods; set it
             with the sampler's (``loss.v_thresh`` beside ``sampler.v_thresh``), they do not
@@ -228,6 +238,7 @@ class TripletLoss(EmbeddingLoss):
         distance: Literal["squared_euclidean", "euclidean", "cosine"] = "squared_euclidean",
         mining: Literal["none", "batch_all", "semi_hard", "hardest"] = "none",
         mine_by: Literal["value", "time"] = "value",
+        value_match: Literal["absolute", "relative"] = "absolute",
         v_thresh: float = 0.1,
         d_thresh: int = 1,
         neg_radius: int | None = None,
@@ -241,6 +252,8 @@ class TripletLoss(EmbeddingLoss):
             raise ValueError(f"mining must be one of {MINING}, got {mining!r}.")
         if mine_by not in MINE_BY:
             raise ValueError(f"mine_by must be one of {MINE_BY}, got {mine_by!r}.")
+        if value_match not in VALUE_MATCH:
+            raise ValueError(f"value_match must be one of {VALUE_MATCH}, got {value_match!r}.")
         if mining != "none" and mine_by == "time":
             _check_radii(d_thresh, neg_radius)
         if mining != "none" and mine_by == "value" and not in_open_unit(v_thresh):
@@ -255,6 +268,7 @@ class TripletLoss(EmbeddingLoss):
         self.distance = distance
         self.mining = mining
         self.mine_by = mine_by
+        self.value_match = value_match
         self.v_thresh = v_thresh
         self.d_thresh = d_thresh
         self.neg_radius = d_thresh if neg_radius is None else neg_radius
@@ -296,7 +310,9 @@ class TripletLoss(EmbeddingLoss):
         if self.mine_by == "value":
             values = self._entry(tensordict, self.tensor_keys.value, frames, "matches the batch's frames by their Monte Carlo values")
             gap = (values[:, None] - values[None, :]).abs()
-            near, far = gap <= self.v_thresh, gap > self.v_thresh
+            width = self.v_thresh * torch.maximum(values[:, None], values[None, :]) if self.value_match == "relative" else self.v_thresh
+            near = gap <= width
+            far = ~near
         else:
             why = "matches the batch's frames by their episodes and time steps"
             episode = self._entry(tensordict, self.tensor_keys.episode, frames, why)
