@@ -22,7 +22,7 @@ can run parts of one stage side by side):
    augmentation), each a change to ``SEARCH_BASE``, ``--search-steps`` steps, one seed
    (``--executor ray``: in parallel on Ray, as the study);
 6. levers: the levers around the default vep (``LEVERS``: margin, learning rate,
-   v_thresh, normalisation, batch size, frame stacks), each a change to the study's ``vep``,
+   v_thresh, relative value windows, normalisation, batch size, frame stacks, budget), each a change to the study's ``vep``,
    ``--study-steps`` steps, seed 0, probed on the unseen games too;
 7. sources: the paper's five shooters as sources (``MORE_SOURCES`` collected at ``--frames``
    per game and joined to the large dataset), ``--sources-study`` variants at seed 0: do
@@ -108,6 +108,11 @@ LEVERS = {
     # as many frames as the default's 4000 steps of 64
     "batch_128": {"batch_size": 128, "steps_share": 0.5},
     "stack_4": {"frame_stack": 4},
+    # positives within 30% of the larger value: within 7 steps of each other at gamma 0.95,
+    # where a window of 0.1 spans 0-4 steps near a reward and 27-58 steps far from one
+    "relative_0.3": {"loss": {"value_match": "relative", "v_thresh": 0.3}},
+    # the curves still rise at 4000 steps
+    "steps_8000": {"steps_share": 2.0},
 }
 #: the other three of the paper's five shooters (stage "sources")
 MORE_SOURCES = ["AirRaid", "Carnival", "NameThisGame"]
