@@ -5,9 +5,10 @@ import math
 
 import numpy as np
 import pytest
+import torch
 
 from vep_torchrl.cli import main
-from vep_torchrl.experiment import ExperimentConfig, check_steps
+from vep_torchrl.experiment import ExperimentConfig, check_steps, experiment_graph
 from vep_torchrl.report import confidence_interval, make_report, t_quantile_975
 
 
@@ -78,6 +79,7 @@ def test_the_runner_skips_finished_steps_and_resumes_an_interrupted_one(tmp_path
     first = capsys.readouterr().out
     assert "[collect] SpaceInvaders, DemonAttack" in first and "[pretrain] vep" in first and "| vep |" in first
     assert (tmp_path / "pretrain" / "vep" / "encoder").exists() and not (tmp_path / "pretrain" / "random").exists()
+    assert not list((tmp_path / "pretrain" / "vep").glob("seed_*"))  # pretrain_per_seed is off: one encoder per method
     assert "## Encoder diagnostics (held-out data)" in first and "| random |" in first.split("Encoder diagnostics")[1]
     health = first.split("## Pretraining health")[1].split("##")[0]
     summary = json.loads((tmp_path / "pretrain" / "vep" / "summary.json").read_text())
@@ -95,6 +97,73 @@ def test_the_runner_skips_finished_steps_and_resumes_an_interrupted_one(tmp_path
     changed = [a if not a.startswith("pretrain=") else "pretrain={steps: 8, batch_size: 8}" for a in args]
     assert main(changed) == 2
     assert "was run with other settings (pretrain was" in capsys.readouterr().err
+
+
+def _per_seed(tmp_path, *overrides):
+    return ExperimentConfig.load(None, ["train_games=[SpaceInvaders]", "test_games=[Phoenix]", "methods=[vep, tcn, random, e2e]",
+                                        "seeds=[0, 1]", "pretrain_per_seed=true", *overrides, f"run_dir={tmp_path}"])
+
+
+def test_per_seed_pretraining_gives_each_seed_its_own_pretraining_job(tmp_path):
+    graph = experiment_graph(_per_seed(tmp_path))
+    deps = {job.name: list(job.deps) for job in graph}
+    pretrains = [f"pretrain/{m}/seed_{s}" for m in ("vep", "tcn") for s in (0, 1)]
+    assert [n for n in deps if n.startswith("pretrain/")] == pretrains and all(deps[n] == ["values"] for n in pretrains)
+    assert [(graph[n].kwargs["method"], graph[n].kwargs["seed"]) for n in pretrains] == [("vep", 0), ("vep", 1), ("tcn", 0), ("tcn", 1)]
+    assert deps["diagnostics"] == ["heldout", *pretrains]
+    assert deps["train/vep/Phoenix/seed_1"] == ["pretrain/vep/seed_1"] and deps["train/tcn/Phoenix/seed_0"] == ["pretrain/tcn/seed_0"]
+    assert deps["train/random/Phoenix/seed_1"] == deps["train/e2e/Phoenix/seed_0"] == []
+    grown = experiment_graph(_per_seed(tmp_path, "seeds=[0, 1, 2]")).names
+    assert "pretrain/vep/seed_2" in grown and "train/vep/Phoenix/seed_2" in grown
+
+
+def test_check_steps_builds_every_per_seed_pretraining(tmp_path, monkeypatch):
+    steps = []
+    monkeypatch.setattr("vep_torchrl.experiment._check_devices", steps.extend)
+    check_steps(_per_seed(tmp_path), tmp_path)
+    pretrain = [(c.method, c.seed, c.run_dir) for section, c in steps if section == "pretrain"]
+    assert pretrain == [(m, s, str(tmp_path / "pretrain" / m / f"seed_{s}")) for m in ("vep", "tcn") for s in (0, 1)]
+    train = {(c.env, c.seed): c.encoder for section, c in steps if section == "train" and c.encoder not in ("random", "e2e")}
+    assert train[("atari:Phoenix", 1)] in {str(tmp_path / "pretrain" / m / "seed_1" / "encoder") for m in ("vep", "tcn")}
+    with pytest.raises(ValueError, match=r"pretrain \(vep, seed 0\): unknown config key\(s\) \['stepz'\]"):
+        check_steps(_per_seed(tmp_path, "pretrain.stepz=5"), tmp_path)
+
+
+def test_per_seed_pretraining_trains_diagnoses_and_reports_each_seeds_encoder(tmp_path, capsys):
+    from vep_torchrl.models import load_encoder
+
+    args = ["experiment", *[a if a != "seeds=[0]" else "seeds=[0, 1]" for a in TINY], "pretrain_per_seed=true", f"run_dir={tmp_path}"]
+    assert main(args) == 0
+    first = capsys.readouterr().out
+    assert "[pretrain] vep, seed 1 -> " in first and not (tmp_path / "pretrain" / "vep" / "config.json").exists()
+    runs = [tmp_path / "pretrain" / "vep" / f"seed_{s}" for s in (0, 1)]
+    assert [json.loads((r / "config.json").read_text())["config"]["seed"] for r in runs] == [0, 1]
+    weights = [load_encoder(r / "encoder").state_dict() for r in runs]
+    assert any(not torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
+    for seed in (0, 1):
+        ppo = json.loads((tmp_path / "train" / "vep" / "Phoenix" / f"seed_{seed}" / "config.json").read_text())["config"]
+        assert ppo["encoder"] == str(runs[seed] / "encoder") and ppo["seed"] == seed
+        assert json.loads((tmp_path / "train" / "random" / "Phoenix" / f"seed_{seed}" / "config.json").read_text())["config"]["encoder"] == "random"
+    diagnostics = json.loads((tmp_path / "diagnostics" / "diagnostics.json").read_text())
+    assert set(diagnostics["encoders"]) == {"vep/seed_0", "vep/seed_1", "random"}
+    report = json.loads((tmp_path / "report" / "report.json").read_text())
+    assert list(report["pretraining"]) == ["vep/seed_0", "vep/seed_1"]
+    health = first.split("## Pretraining health")[1].split("##")[0]
+    assert "| vep/seed_0 |" in health and "| vep/seed_1 |" in health
+    assert main(args) == 0
+    second = capsys.readouterr().out
+    assert second.count("done, skipped") == 8 and "resuming" not in second and ": running" not in second  # collect, 2 pretrain, diagnostics, 4 PPO
+    assert main([a if a != "pretrain_per_seed=true" else "pretrain_per_seed=false" for a in args]) == 2
+    assert "was run with other settings (pretrain_per_seed was True, now False), and those steps have begun" in capsys.readouterr().err
+
+
+def test_the_report_orders_per_seed_pretrainings_by_method_then_seed(tmp_path):
+    from vep_torchrl.report import _pretrain_summaries
+
+    for name in ("vep/seed_10", "vep/seed_2", "tcn", "vep/seed_0"):
+        (tmp_path / name).mkdir(parents=True)
+        (tmp_path / name / "summary.json").write_text("{}")
+    assert [name for name, _ in _pretrain_summaries(tmp_path)] == ["tcn", "vep/seed_0", "vep/seed_2", "vep/seed_10"]
 
 
 def test_behaviour_agents_are_trained_per_game_and_play_the_data(tmp_path, capsys):

@@ -12,8 +12,10 @@ The runner then
 1. collects suboptimal data on the train games (``vep collect``) into ``RUN/data``;
 2. adds Monte Carlo values (paper Eq. 3; the authors' per-reward-segment Atari values);
 3. pretrains one encoder per pretraining method (``vep``, ``tcn``, ``vip``, ``som``,
-   ``vr``, ...) into ``RUN/pretrain/<method>``;
-4. trains PPO for every (method, game, seed) into ``RUN/train/<method>/<game>/seed_<s>``;
+   ``vr``, ...) into ``RUN/pretrain/<method>``, or with ``pretrain_per_seed`` one per
+   (method, seed) into ``RUN/pretrain/<method>/seed_<s>``;
+4. trains PPO for every (method, game, seed) into ``RUN/train/<method>/<game>/seed_<s>``,
+   on its method's encoder (with ``pretrain_per_seed``, its seed's);
    ``random`` (frozen random encoder) and ``e2e`` (trained end to end) need no pretraining;
 5. with ``diagnostics``, collects held-out data of every game (another seed) into
    ``RUN/eval_data`` and diagnoses each pretrained encoder and the random one there
@@ -87,6 +89,8 @@ class ExperimentConfig(YamlConfig):
     methods: list[str] = field(default_factory=lambda: ["vep", "tcn", "random"])
     #: PPO seeds per (method, task)
     seeds: list[int] = field(default_factory=lambda: [0])
+    #: one pretraining per (method, seed), RUN/pretrain/<method>/seed_<s>, for PPO's seed s (the seeds' spread then covers pretraining); false: one per method for every seed
+    pretrain_per_seed: bool = False
     #: also train PPO on the source tasks (in-distribution)
     rl_on_train_games: bool = False
     #: the suite's collector settings over its defaults (frames_per_task, policy, ...)
@@ -166,6 +170,17 @@ class ExperimentConfig(YamlConfig):
     def pretrain_methods(self) -> list[str]:
         return [m for m in self.methods if m not in BASELINE_ENCODERS]
 
+    def pretrain_runs(self) -> list[tuple[str, int | None]]:
+        """``(method, seed)`` of every pretraining: one per method (seed ``None``: PretrainConfig's
+        default, the encoder every PPO seed shares), or with ``pretrain_per_seed`` one per
+        (method, seed), so that repeating a seed repeats the pretraining as well."""
+        seeds = self.seeds if self.pretrain_per_seed else [None]
+        return [(method, seed) for method in self.pretrain_methods for seed in seeds]
+
+    def pretrain_seed(self, seed: int) -> int | None:
+        """The pretraining (of :meth:`pretrain_runs`) whose encoder the PPO runs of ``seed`` use."""
+        return seed if self.pretrain_per_seed else None
+
     @property
     def suite(self) -> Suite:
         return get_suite(self.benchmark)
@@ -189,6 +204,13 @@ class ExperimentConfig(YamlConfig):
 
     def train_dir(self, method: str, game: str, seed: int) -> Path:
         return Path(self.run_dir) / "train" / method / game / f"seed_{seed}"
+
+
+def _pretrain_name(method: str, seed: int | None) -> str:
+    """``vep``, or ``vep/seed_1`` for a per-seed pretraining: one name for its folder
+    (``RUN/pretrain/<name>``), its job (``pretrain/<name>``) and its encoder in the
+    diagnostics and the report, so that each is found from the others."""
+    return method if seed is None else f"{method}/seed_{seed}"
 
 
 #: the collectors' budget names before they shared ``frames_per_task``
@@ -230,17 +252,22 @@ def _behaviour_config(config: ExperimentConfig, root: Path, game: str):
     return _step_config(TrainConfig, spec, f"behaviour (agent for {game})")
 
 
-def _pretrain_config(config: ExperimentConfig, root: Path, method: str):
+def _pretrain_config(config: ExperimentConfig, root: Path, method: str, seed: int | None = None):
     from .pretrain import PretrainConfig
 
-    spec = {**config.pretrain, "dataset": str(root / "data"), "method": method, "run_dir": str(root / "pretrain" / method)}
-    return _step_config(PretrainConfig, spec, f"pretrain ({method})")
+    name = _pretrain_name(method, seed)
+    spec = {**config.pretrain, "dataset": str(root / "data"), "method": method, "run_dir": str(root / "pretrain" / name)}
+    if seed is not None:  # otherwise PretrainConfig's default, as before per-seed pretraining existed
+        spec["seed"] = seed
+    return _step_config(PretrainConfig, spec, f"pretrain ({method})" if seed is None else f"pretrain ({method}, seed {seed})")
 
 
 def _train_config(config: ExperimentConfig, root: Path, architecture: dict[str, Any], method: str, game: str, seed: int):
     from .rl.train import TrainConfig
 
-    encoder = method if method in BASELINE_ENCODERS else str(root / "pretrain" / method / "encoder")
+    # random is seeded by TrainConfig.seed itself: each PPO seed builds its own random encoder
+    pretrained = root / "pretrain" / _pretrain_name(method, config.pretrain_seed(seed)) / "encoder"
+    encoder = method if method in BASELINE_ENCODERS else str(pretrained)
     spec = {"encoder_arch": architecture, **config.train, "env": f"{config.benchmark}:{game}", "encoder": encoder,
             "seed": seed, "run_dir": str(config.train_dir(method, game, seed))}
     return _step_config(TrainConfig, spec, f"train ({method} on {game}, seed {seed})")
@@ -288,7 +315,7 @@ def check_steps(config: ExperimentConfig, root: Path) -> None:
     if unknown:
         raise ValueError(f"diagnostics: unknown setting(s) {unknown}; it takes {list(_DIAGNOSTICS_KEYS)}.")
     steps = [("behaviour", _behaviour_config(config, root, game)) for game in config.behaviour_games()]
-    steps += [("pretrain", _pretrain_config(config, root, method)) for method in config.pretrain_methods]
+    steps += [("pretrain", _pretrain_config(config, root, method, seed)) for method, seed in config.pretrain_runs()]
     architecture, _ = _architecture(config)
     steps += [("train", _train_config(config, root, architecture, method, game, seed))
               for method in config.methods for game in config.rl_games for seed in config.seeds]
@@ -316,7 +343,7 @@ def _merged(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
 
 def _started(root: Path) -> dict[str, bool]:
     """Which of the settings' steps have begun in ``root`` (their outputs exist)."""
-    pretrained = any(root.glob("pretrain/*/config.json"))
+    pretrained = any(root.glob("pretrain/*/config.json")) or any(root.glob("pretrain/*/seed_*/config.json"))
     diagnosed = (root / "eval_data").exists() or (root / "diagnostics").exists()
     collected = (root / "data").exists()
     return {
@@ -326,6 +353,8 @@ def _started(root: Path) -> dict[str, bool]:
         "collect": collected,
         "values": pretrained or diagnosed,
         "pretrain": pretrained,
+        # part of pretraining's settings: it decides which encoder each PPO seed reads
+        "pretrain_per_seed": pretrained,
         "train": any(root.glob("train/*/*/seed_*/config.json")),
         "diagnostics": diagnosed,
     }
@@ -342,6 +371,7 @@ def _check_unchanged(root: Path, config: ExperimentConfig) -> None:
     before, now = json.loads((root / "experiment.json").read_text())["config"], config.to_dict()
     before.setdefault("benchmark", "atari")  # runs from before navigation existed
     before.setdefault("behaviour", {})  # and from before behaviour agents
+    before.setdefault("pretrain_per_seed", False)  # and from before per-seed pretraining
     changed = [k for k, begun in _started(root).items() if begun and before.get(k) != now[k]]
     if changed:
         detail = "; ".join(f"{k} was {before.get(k)!r}, now {now[k]!r}" for k in changed)
@@ -388,10 +418,12 @@ def _executor(config: ExperimentConfig, root: Path) -> LocalExecutor | RayExecut
 
 def experiment_graph(config: ExperimentConfig) -> JobGraph:
     """The experiment's jobs, in the order the local executor runs them: the behaviour
-    agents, collection, values, pretraining per method, the held-out data, the diagnostics,
-    PPO per (method, game, seed), the report. Each depends only on what it reads: PPO on
-    its method's pretraining (``random`` and ``e2e`` on nothing), the held-out data on the
-    agents that play it, the report on every PPO run and the diagnostics."""
+    agents, collection, values, pretraining per method (per (method, seed) with
+    ``pretrain_per_seed``), the held-out data, the diagnostics, PPO per (method, game,
+    seed), the report. Each depends only on what it reads: PPO on the pretraining of its
+    encoder (``random`` and ``e2e`` on nothing), the held-out data on the agents that play
+    it, the diagnostics on every pretraining, the report on every PPO run and the
+    diagnostics."""
     root = Path(config.run_dir)
     spec = {"config": config.to_dict()}
     graph = JobGraph()
@@ -406,7 +438,9 @@ def experiment_graph(config: ExperimentConfig) -> JobGraph:
     # whether steps that read the values have begun, as the runner found the folder (the
     # held-out data, which may now start beside the values, does not count)
     values = add("values", "values", _values_job, [collect], begun=_started(root)["values"])
-    pretrained = {m: add(f"pretrain/{m}", "pretrain", _pretrain_job, [values], method=m) for m in config.pretrain_methods}
+    pretrained = {(m, s): add(f"pretrain/{_pretrain_name(m, s)}", "pretrain", _pretrain_job, [values], method=m,
+                              **({} if s is None else {"seed": s}))
+                  for m, s in config.pretrain_runs()}
     ends = []
     if config.diagnostics:
         games = list(dict.fromkeys(config.task_name(g) for g in (*config.train_games, *config.test_games)))
@@ -416,8 +450,9 @@ def experiment_graph(config: ExperimentConfig) -> JobGraph:
     for method in config.methods:
         for game in config.rl_games:
             for seed in config.seeds:
+                encoder = (method, config.pretrain_seed(seed))
                 ends.append(add(f"train/{method}/{game}/seed_{seed}", "train", _train_job,
-                                [pretrained[method]] if method in pretrained else [], method=method, game=game, seed=seed))
+                                [pretrained[encoder]] if encoder in pretrained else [], method=method, game=game, seed=seed))
     add("report", "report", _report_job, ends)
     return graph
 
@@ -475,7 +510,7 @@ def _values_job(config: dict[str, Any], begun: bool) -> None:
         dataset.add_values(**config.values)
 
 
-def _pretrain_job(config: dict[str, Any], method: str) -> None:
+def _pretrain_job(config: dict[str, Any], method: str, seed: int | None = None) -> None:
     import json
 
     from .data import OfflineDataset
@@ -484,15 +519,15 @@ def _pretrain_job(config: dict[str, Any], method: str) -> None:
 
     config = ExperimentConfig.from_dict(config)
     root = Path(config.run_dir)
-    run = root / "pretrain" / method
+    run = root / "pretrain" / _pretrain_name(method, seed)
     done, started = (run / "summary.json").exists(), (run / "config.json").exists()
-    print(f"[pretrain] {method} -> {run}: {_status(done, started)}")
+    print(f"[pretrain] {method}{'' if seed is None else f', seed {seed}'} -> {run}: {_status(done, started)}")
     if done:  # reused only on the frames and values it was trained on
         check_fingerprint(json.loads((run / "summary.json").read_text()).get("dataset_fingerprint"),
                           OfflineDataset.load(root / "data").fingerprint,
                           f"{run} is finished", "restore the values it trained on, or use a new run_dir")
     else:
-        Pretrainer(_pretrain_config(config, root, method), resume=started).run()
+        Pretrainer(_pretrain_config(config, root, method, seed), resume=started).run()
 
 
 def _heldout_job(config: dict[str, Any]) -> None:
@@ -522,7 +557,8 @@ def _heldout_job(config: dict[str, Any]) -> None:
 
 
 def _diagnostics_job(config: dict[str, Any]) -> None:
-    """Diagnose each pretrained encoder and the frozen random one on the held-out data."""
+    """Diagnose each pretrained encoder (each seed's, with ``pretrain_per_seed``: named
+    ``vep/seed_1``, ...) and the frozen random one on the held-out data."""
     import torch
 
     from .data import OfflineDataset
@@ -538,7 +574,8 @@ def _diagnostics_job(config: dict[str, Any]) -> None:
         return
     architecture, frame_stack = _architecture(config)
     dataset = OfflineDataset.load(data)
-    encoders = {m: load_encoder(root / "pretrain" / m / "encoder") for m in config.pretrain_methods}
+    encoders = {_pretrain_name(m, s): load_encoder(root / "pretrain" / _pretrain_name(m, s) / "encoder")
+                for m, s in config.pretrain_runs()}
     if "random" in config.methods:
         torch.manual_seed(0)  # the encoder of the seed-0 PPO runs
         c, h, w = dataset.frame_shape

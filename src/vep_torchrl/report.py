@@ -10,7 +10,9 @@ From ``RUN/experiment.json`` and every ``RUN/train/<method>/<game>/seed_<s>/metr
 - sample efficiency: the env frames each seed needs before its curve first reaches
   ``fraction`` of the best method's final return on that game (mean over the seeds that
   reach it, and how many do);
-- in-distribution (source) and out-of-distribution (target) games in separate tables.
+- in-distribution (source) and out-of-distribution (target) games in separate tables;
+- each pretraining's health (``RUN/pretrain/<method>/summary.json``; with
+  ``pretrain_per_seed``, one row per ``<method>/seed_<s>``) and the encoder diagnostics.
 
 Writes ``RUN/report/report.md``, ``report.json``, ``curves.png`` and ``finals.png``. The
 final return is the last evaluation's mean when the run evaluated, else the curve's last
@@ -132,11 +134,11 @@ def make_report(run_dir: str | Path, *, fraction: float = 0.8, grid_points: int 
     if (root / "diagnostics" / "diagnostics.json").exists():
         report["diagnostics"] = json.loads((root / "diagnostics" / "diagnostics.json").read_text())
     pretraining = {}
-    for summary_file in sorted((root / "pretrain").glob("*/summary.json")):
+    for name, summary_file in _pretrain_summaries(root / "pretrain"):
         summary = json.loads(summary_file.read_text())
         probe = summary.get("probe") or {}
-        pretraining[summary_file.parent.name] = {"collapse": summary.get("collapse"), "probe_last": probe.get("last"),
-                                                 "probe_first": (probe.get("curve") or [None])[0]}
+        pretraining[name] = {"collapse": summary.get("collapse"), "probe_last": probe.get("last"),
+                             "probe_first": (probe.get("curve") or [None])[0]}
     if pretraining:
         report["pretraining"] = pretraining
     markdown = _markdown(report, config, train_games)
@@ -144,6 +146,21 @@ def make_report(run_dir: str | Path, *, fraction: float = 0.8, grid_points: int 
     write_json_atomic(out / "report.json", report)
     report["markdown"] = markdown
     return report
+
+
+def _pretrain_summaries(folder: Path) -> list[tuple[str, Path]]:
+    """``(name, summary.json)`` of every finished pretraining: ``vep`` for
+    ``pretrain/vep``, ``vep/seed_1`` for a per-seed one (``pretrain_per_seed``), the names
+    the diagnostics give the same encoders; by method, then seed in numeric order (seed_2
+    before seed_10)."""
+    found = [*folder.glob("*/summary.json"), *folder.glob("*/seed_*/summary.json")]
+    names = {path: path.parent.relative_to(folder).parts for path in found}  # ("vep",) or ("vep", "seed_1")
+
+    def order(path: Path) -> tuple[str, int]:
+        seed = names[path][-1].removeprefix("seed_")
+        return names[path][0], int(seed) if len(names[path]) > 1 and seed.isdigit() else -1
+
+    return [("/".join(names[path]), path) for path in sorted(found, key=order)]
 
 
 def _markdown(report: dict, config: dict, train_games: set[str]) -> str:
