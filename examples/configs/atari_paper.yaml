@@ -9,6 +9,11 @@ train_games: [AirRaid, Carnival, DemonAttack, NameThisGame, SpaceInvaders]
 test_games: [Assault, BeamRider, Phoenix, Riverraid]
 methods: [vep, tcn, vip, som, vr, random, e2e]
 seeds: [0, 1, 2]
+# each seed pretrains its own encoder (RUN/pretrain/<method>/seed_<s>) for its PPO runs, so
+# the three seeds' spread covers pretraining too, not PPO alone (15 pretrainings, not 5).
+# A run begun without this key is refused with it (it changes which encoder PPO reads):
+# continue such a run with pretrain_per_seed=false.
+pretrain_per_seed: true
 rl_on_train_games: true          # in-distribution curves too, as in the paper's figures
 collect:
   frames_per_task: 1000000       # the authors' files hold 1M frames each
