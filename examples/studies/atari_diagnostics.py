@@ -184,7 +184,7 @@ def main() -> None:
     parser.add_argument("--out", default="runs/atari_diagnostics")
     parser.add_argument("--frames", type=int, default=300_000, help="random-play frames per game (the large dataset)")
     parser.add_argument("--small-frames", type=int, default=60_000, help="random-play frames per game (the small dataset)")
-    parser.add_argument("--planner-frames", type=int, default=10_000, help="planner frames per game")
+    parser.add_argument("--planner-frames", type=int, default=4_000, help="planner frames per game (the figures of docs/study_atari.md: 4k)")
     parser.add_argument("--steps", type=int, default=8000, help="pretraining steps per run")
     parser.add_argument("--probe-every", type=int, default=1000)
     parser.add_argument("--workers", type=int, default=2)
@@ -204,52 +204,58 @@ def main() -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     store = Results(out / "results.json")
-    results = store.data
     if args.stages:  # a run without stages only redraws the table and the plot of the recorded one
-        results.update({"config": vars(args), "versions": package_versions()})
+        store.data.update({"config": vars(args), "versions": package_versions()})
     datasets = {f"random_{args.frames // 1000}k": (RANDOM_PLAY, args.frames, 0),
                 f"random_{args.small_frames // 1000}k": (RANDOM_PLAY, args.small_frames, 1),
                 f"planner_{args.planner_frames // 1000}k": (PLANNER_PLAY, args.planner_frames, 2)}
     large, small = list(datasets)[:2]
     unseen = out / f"unseen_{args.unseen_frames // 1000}k"
 
-    if "data" in args.stages:
-        results["data"] = {name: collect(out / name, policy, frames, args.workers, seed)
-                           for name, (policy, frames, seed) in datasets.items()}
-        results["data"][unseen.name] = collect(unseen, RANDOM_PLAY, args.unseen_frames, args.workers, 3, UNSEEN)
-        store.save()
-    if "ceiling" in args.stages:
-        results["ceiling"] = {name: ceiling(out / name) for name in datasets}
-        # random play at the planner data's size: the ceiling depends on the data's size too
-        results["ceiling"][f"{large}_at_{args.planner_frames // 1000}k"] = ceiling(out / large, frames=args.planner_frames)
-        store.save()
-    if "vr" in args.stages:
-        results.setdefault("pretrain", {})
-        for name in (small, large):
-            for aug in ({"kind": "none"}, {"kind": "shift", "pad": 4}):
-                run = f"vr_{name}_{aug['kind']}"
-                results["pretrain"][run] = pretrain(out / name, out / "runs" / run, "vr", args.steps, args.probe_every, aug)
-                store.save()
-    if "triplets" in args.stages:
-        results["triplets"] = {"random": random_encoder(out / large)}
-        for name, (method, spec) in {"vep_eq1": ("vep_eq1", {}), "vep_mined": ("vep", {"loss": SEARCH_BASE}), "tcn": ("tcn", {})}.items():
-            run = f"{name}_{large}_none"
-            results["pretrain"][run] = pretrain(out / large, out / "runs" / run, method, args.steps, args.probe_every, {"kind": "none"}, **spec)
-            results["triplets"][name] = results["pretrain"][run]["last"]
-        results["triplets"]["vr"] = results["pretrain"][f"vr_{large}_none"]["last"]
-        store.save()
     jobs = Jobs.from_args(args, out / "logs")
+
+    def record(section: str, settings: dict | None = None):
+        """``store.merge`` of a job's result under ``section`` by the name after the job's
+        stage (``vr/<run>`` -> ``section[<run>]``), with its ``settings[name]`` where given."""
+        def merge(job: str, run: dict) -> None:
+            name = job.split("/", 1)[1]
+            store.merge([section, name], {"settings": settings[name], **run} if settings else run)
+        return merge
+
+    if "data" in args.stages:
+        for name, (policy, frames, seed) in datasets.items():
+            store.merge(["data", name], collect(out / name, policy, frames, args.workers, seed))
+        store.merge(["data", unseen.name], collect(unseen, RANDOM_PLAY, args.unseen_frames, args.workers, 3, UNSEEN))
+    if "ceiling" in args.stages:
+        for name in datasets:
+            store.merge(["ceiling", name], ceiling(out / name))
+        # random play at the planner data's size: the ceiling depends on the data's size too
+        store.merge(["ceiling", f"{large}_at_{args.planner_frames // 1000}k"], ceiling(out / large, frames=args.planner_frames))
+    if "vr" in args.stages:
+        plan = {f"vr/vr_{name}_{aug['kind']}": (pretrain, {"dataset": out / name, "run": out / "runs" / f"vr_{name}_{aug['kind']}",
+                                                           "method": "vr", "steps": args.steps, "probe_every": args.probe_every,
+                                                           "augment": aug})
+                for name in (small, large) for aug in ({"kind": "none"}, {"kind": "shift", "pad": 4})}
+        jobs.run(plan, record("pretrain"), str(out / "runs"))
+    if "triplets" in args.stages:
+        store.merge(["triplets", "random"], random_encoder(out / large))
+        encoders = {"vep_eq1": ("vep_eq1", {}), "vep_mined": ("vep", {"loss": SEARCH_BASE}), "tcn": ("tcn", {})}
+        plan = {f"triplets/{name}_{large}_none": (pretrain, {"dataset": out / large, "run": out / "runs" / f"{name}_{large}_none",
+                                                             "method": method, "steps": args.steps, "probe_every": args.probe_every,
+                                                             "augment": {"kind": "none"}, **spec})
+                for name, (method, spec) in encoders.items()}
+        jobs.run(plan, record("pretrain"), str(out / "runs"))
+        for name in (*encoders, "vr"):  # vr: the vr stage's run on the same data
+            store.merge(["triplets", name], store.data["pretrain"][f"{name}_{large}_none"]["last"])
     if "search" in args.stages:
-        plan, settings = {}, {}
+        plan = {}
         for name in args.search:
             spec = json.loads(json.dumps(SEARCH[name]))
             augment, steps = spec.pop("augment", {"kind": "none"}), spec.pop("steps", args.search_steps)
             spec["loss"] = {**SEARCH_BASE, **spec.get("loss", {})}
             plan[f"search/{name}"] = (pretrain, {"dataset": out / large, "run": out / "runs" / f"search_{name}", "method": "vep",
                                                  "steps": steps, "probe_every": steps // 2, "augment": augment, **spec})
-            settings[f"search/{name}"] = name
-        jobs.run(plan, lambda job, run: store.merge(["search", settings[job]], {"settings": SEARCH[settings[job]], **run}),
-                 str(out / "runs"))
+        jobs.run(plan, record("search", SEARCH), str(out / "runs"))
     if "levers" in args.stages:
         plan = {}
         for name in args.levers:
@@ -259,14 +265,12 @@ def main() -> None:
             plan[f"levers/{name}"] = (pretrain, {"dataset": out / large, "run": out / "runs" / f"levers_{name}", "method": "vep",
                                                  "steps": steps, "probe_every": steps // 2, "augment": {"kind": "none"},
                                                  "unseen": unseen, "batch_size": batch, **spec})
-        jobs.run(plan, lambda job, run: store.merge(["levers", job.split("/", 1)[1]], {"settings": LEVERS[job.split("/", 1)[1]], **run}),
-                 str(out / "runs"))
+        jobs.run(plan, record("levers", LEVERS), str(out / "runs"))
     if "sources" in args.stages:
         five = out / f"sources5_{args.frames // 1000}k"
         if not (five / "data").exists():
             more = out / f"more_sources_{args.frames // 1000}k"
-            results.setdefault("data", {})[more.name] = collect(more, RANDOM_PLAY, args.frames, args.workers, 4, MORE_SOURCES)
-            store.save()
+            store.merge(["data", more.name], collect(more, RANDOM_PLAY, args.frames, args.workers, 4, MORE_SOURCES))
             OfflineDataset.concat([OfflineDataset.load(out / large), OfflineDataset.load(more)], five).add_values(**VALUES)
         run_study(five, unseen, out / "runs" / "sources5", args.sources_study, [0], args.study_steps, args.probe_every,
                   lambda name, seed, run: store.merge(["sources", name, str(seed)], run), jobs)
@@ -276,9 +280,10 @@ def main() -> None:
     results = store.data
     (out / "results.md").write_text(table(results))
     # one panel per stage with curves: the runs of the vr/triplets stages, the search, the
-    # study (seed 0 of each variant, which every variant has)
+    # levers, the study (seed 0 of each variant, which every variant has)
     plot_curves({"data size, augmentation, objectives": results.get("pretrain", {}),
                  "mining search": {k: v for k, v in results.get("search", {}).items() if "curve" in v},
+                 "levers around the default vep": results.get("levers", {}),
                  "study (seed 0)": {k: v["0"] for k, v in results.get("study", {}).items() if "curve" in v.get("0", {})}},
                 out / "probe_curves.png")
     print(table(results))
