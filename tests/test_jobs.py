@@ -5,6 +5,7 @@ killed, and skipping the dependants of a job that always fails."""
 
 import json
 import os
+import re
 import signal
 import sys
 import threading
@@ -248,6 +249,21 @@ def test_a_job_that_always_fails_is_reported_and_its_dependants_skipped(ray_sess
         f"1 job(s) of the grid failed for good: broken ({broken.error.rstrip('.')}; log {broken.log}); not run, as they "
         "depend on them: after_broken, after_that. Fix the cause and run the grid again: the finished jobs are skipped.")
     raise_for_failures({"first": results["first"]}, "the grid", "the grid")  # nothing failed: nothing raised
+
+
+def test_a_job_asking_for_more_than_the_cluster_has_is_refused_before_any_job_starts(ray_session, tmp_path):
+    graph = JobGraph()
+    graph.add("fits", json.loads, {"s": "1"}, resources=Resources(cpus=1))
+    graph.add("train/vep/Phoenix/seed_0", json.loads, {"s": "2"}, resources=Resources(cpus=1, gpus=1))
+    done = []
+    with pytest.raises(ValueError, match=re.escape(
+            "job train/vep/Phoenix/seed_0 needs 1 gpus, and the Ray cluster has 0: lower ray.resources, or add gpus to the cluster.")):
+        RayExecutor(tmp_path / "logs").run(graph, on_done=lambda r: done.append(r.name))
+    graph = JobGraph()
+    graph.add("wide", json.loads, {"s": "1"}, resources=Resources(cpus=3))
+    with pytest.raises(ValueError, match="job wide needs 3 cpus, and the Ray cluster has 2"):
+        RayExecutor(tmp_path / "logs").run(graph)
+    assert done == [] and not (tmp_path / "logs").exists()  # Ray would have waited for them forever
 
 
 def test_an_experiment_whose_job_fails_for_good_names_it_and_what_it_held_back(ray_session, tmp_path, capsys):
