@@ -327,11 +327,11 @@ def test_flat_settings_are_dotted_scalars():
         "a": 1, "b.c": "[1, 2]", "b.d.e": "null", "f": "{}", "g": "x", "h": True}
 
 
-@pytest.mark.parametrize(("kind", "packages"), [("wandb", "the wandb package"), ("mlflow", "the mlflow and omegaconf packages"),
+@pytest.mark.parametrize(("kind", "packages"), [("wandb", "the wandb package"), ("mlflow", "the mlflow package"),
                                                 ("tensorboard", "the tensorboard package")])
 def test_a_tracker_without_its_package_names_the_extra(kind, packages, monkeypatch):
     real = importlib.util.find_spec
-    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name in ("wandb", "mlflow", "omegaconf",
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name in ("wandb", "mlflow",
                                                                                         "tensorboard") else real(name, *a))
     message = f"logger={kind} needs {packages}: pip install 'vep-torchrl[{kind}]', or use logger=csv."
     with pytest.raises(ValueError, match=re.escape(message)):
@@ -340,47 +340,185 @@ def test_a_tracker_without_its_package_names_the_extra(kind, packages, monkeypat
         TrainConfig.load(None, ["env=toy:2", f"logger={kind}"])
 
 
-def test_wandb_offline_writes_the_run_under_the_run_dir(tmp_path, monkeypatch):
-    pytest.importorskip("wandb")
-    monkeypatch.setenv("WANDB_MODE", "offline")
-    monkeypatch.setenv("WANDB_SILENT", "true")
-    logger = make_logger("wandb", tmp_path, {"steps": 4, "optimizer": {"lr": 1e-4}})
-    logger.log_scalar("loss", 0.5, step=1)
-    assert dict(logger.experiment.config)["optimizer.lr"] == 1e-4
-    run_id = logger.experiment.id
-    logger.close()
-    assert run_id == (tmp_path / "logs" / "wandb_run_id").read_text()
-    assert list((tmp_path / "logs" / "wandb").glob(f"offline-run-*-{run_id}"))
+SETTINGS = {"steps": 4, "optimizer": {"lr": 1e-4}}
 
 
-def test_mlflow_logs_to_a_file_store_under_the_run_dir(tmp_path):
-    pytest.importorskip("mlflow")
-    pytest.importorskip("omegaconf")
+def _killed_after_its_checkpoint(run_dir: Path, step: int) -> None:
+    """Leave ``run_dir`` as a run killed after its complete checkpoint at ``step``: the
+    checkpoint that a ``--resume`` goes on from."""
+    path = run_dir / "checkpoints" / f"step_{step:08d}"
+    path.mkdir(parents=True)
+    (path / "COMPLETE").write_text(str(step))
+
+
+def _mlflow_runs(store: str) -> list:
     from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(store)
+    return [run for experiment in client.search_experiments() for run in client.search_runs([experiment.experiment_id])]
+
+
+def test_csv_resume_appends_to_the_scalars_and_keeps_the_settings_of_each_start(tmp_path):
+    from vep_torchrl.runs import close_logger
+
+    logger = make_logger("csv", tmp_path, SETTINGS)
+    for step in (1, 2, 3):
+        logger.log_scalar("loss", step / 10, step=step)
+        logger.log_scalar("train/return", step, step=step)  # scalars/train/return.csv
+    close_logger(logger)
+    scalars, texts = tmp_path / "logs" / "scalars", tmp_path / "logs" / "texts"
+    with open(scalars / "loss.csv", "a") as f:
+        f.write("4,0.")  # the kill cut this row short
+    _killed_after_its_checkpoint(tmp_path, 2)
+    logger = make_logger("csv", tmp_path, SETTINGS)  # --resume
+    logger.log_scalar("loss", 0.3, step=3)  # a step after the checkpoint is done again
+    close_logger(logger)
+    assert (scalars / "loss.csv").read_text() == "1,0.1\n2,0.2\n3,0.3\n3,0.3\n"
+    assert (scalars / "train" / "return.csv").read_text() == "1,1.0\n2,2.0\n3,3.0\n"
+    assert [p.name for p in texts.iterdir()] == ["hparams0.txt"]  # the same settings: not written again
+    assert (texts / "hparams0.txt").read_text() == "optimizer.lr: 0.0001\nsteps: 4"
+    close_logger(make_logger("csv", tmp_path, {**SETTINGS, "steps": 8}))  # --resume with more steps
+    assert sorted(p.name for p in texts.iterdir()) == ["hparams0.txt", "hparams1.txt"]
+    assert (texts / "hparams0.txt").read_text().endswith("steps: 4") and (texts / "hparams1.txt").read_text().endswith("steps: 8")
+
+
+def test_tensorboard_resume_goes_on_in_the_same_run_without_the_points_after_its_checkpoint(tmp_path):
+    pytest.importorskip("tensorboard")
+    from tensorboard.backend.event_processing.event_multiplexer import EventMultiplexer
+    from tensorboard.plugins.hparams import plugin_data_pb2
 
     from vep_torchrl.runs import close_logger
 
-    logger = make_logger("mlflow", tmp_path, {"steps": 4, "optimizer": {"lr": 1e-4}})
+    logger = make_logger("tensorboard", tmp_path, SETTINGS)
+    for step in (1, 2, 3, 4):
+        logger.log_scalar("loss", step / 10, step=step)
+    close_logger(logger)
+    _killed_after_its_checkpoint(tmp_path, 2)
+    logger = make_logger("tensorboard", tmp_path, {**SETTINGS, "steps": 8})  # --resume with more steps
+    for step in (3, 4, 5):
+        logger.log_scalar("loss", step, step=step)
+    close_logger(logger)
+    assert len(list((tmp_path / "logs").glob("events.out.tfevents.*"))) == 2  # one file per start
+    runs = EventMultiplexer().AddRunsFromDirectory(str(tmp_path / "logs"))
+    runs.Reload()
+    assert [(e.step, e.value) for e in runs.Scalars(".", "loss")] == [(1, pytest.approx(0.1)), (2, pytest.approx(0.2)),
+                                                                        (3, 3), (4, 4), (5, 5)]
+    # each start's settings are an HParams session of its own (a folder named after its start time)
+    sessions = [plugin_data_pb2.HParamsPluginData.FromString(tags["_hparams_/session_start_info"]).session_start_info
+                for _, tags in sorted(runs.PluginRunToTagToContent("hparams").items())]
+    assert [(s.hparams["steps"].number_value, s.hparams["optimizer.lr"].number_value) for s in sessions] == [(4, 1e-4), (8, 1e-4)]
+
+
+def test_wandb_offline_keeps_its_runs_and_their_one_id_under_the_run_dir(tmp_path, monkeypatch):
+    pytest.importorskip("wandb")
+    from vep_torchrl.runs import close_logger
+
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    logger = make_logger("wandb", tmp_path, SETTINGS)
+    logger.log_scalar("loss", 0.5, step=1)
+    logger.log_scalar("loss", 0.25, step=2)
+    run = logger.experiment
+    assert run.offline and run.name == str(tmp_path) and run.project == "vep-torchrl"
+    assert dict(run.config)["optimizer.lr"] == 1e-4 and (run.summary["step"], run.summary["loss"]) == (2, 0.25)
+    run_id = run.id
+    close_logger(logger)
+    assert run_id == (tmp_path / "logs" / "wandb_run_id").read_text()
+    logger = make_logger("wandb", tmp_path, {**SETTINGS, "steps": 8})  # --resume with more steps
+    assert logger.experiment.id == run_id and logger.experiment.config["steps"] == 8
+    close_logger(logger)
+    # a folder per start (offline-run-<time>-<id>, with -1 after it for a second start in the same second)
+    folders = sorted((tmp_path / "logs" / "wandb").glob("offline-run-*"))
+    assert len(folders) == 2 and all(f"-{run_id}" in f.name and (f / f"run-{run_id}.wandb").is_file() for f in folders)
+
+
+def test_mlflow_resume_goes_on_in_the_same_run_of_a_file_store_under_the_run_dir(tmp_path):
+    pytest.importorskip("mlflow")
+    from vep_torchrl.runs import close_logger
+
+    logger = make_logger("mlflow", tmp_path, SETTINGS)
     logger.log_scalar("loss", 0.5, step=1)
     logger.log_scalar("loss", 0.25, step=2)
     run_id = logger.experiment.info.run_id
     close_logger(logger)
-    client = MlflowClient((tmp_path / "logs" / "mlruns").resolve().as_uri())
-    assert [(m.step, m.value) for m in client.get_metric_history(run_id, "loss")] == [(1, 0.5), (2, 0.25)]
-    assert client.get_run(run_id).data.params == {"steps": "4", "optimizer.lr": "0.0001"}
-    second = make_logger("mlflow", tmp_path)  # the next run of the same process gets a run of its own
-    assert second.experiment.info.run_id != run_id
-    close_logger(second)
+    assert (tmp_path / "logs" / "mlflow_run_id").read_text() == run_id
+    logger = make_logger("mlflow", tmp_path, {**SETTINGS, "steps": 8})  # --resume with more steps
+    assert logger.experiment.info.run_id == run_id
+    logger.log_scalar("loss", 0.125, step=3)
+    close_logger(logger)
+
+    from mlflow.tracking import MlflowClient
+
+    store = (tmp_path / "logs" / "mlruns").resolve().as_uri()
+    assert [r.info.run_id for r in _mlflow_runs(store)] == [run_id]
+    client = MlflowClient(store)
+    run = client.get_run(run_id)
+    assert run.info.status == "FINISHED" and client.get_experiment(run.info.experiment_id).name == str(tmp_path)
+    assert [(m.step, m.value) for m in client.get_metric_history(run_id, "loss")] == [(1, 0.5), (2, 0.25), (3, 0.125)]
+    assert run.data.params == {"steps": "4", "optimizer.lr": "0.0001"}  # MLflow's parameters never change
+    assert run.data.tags["resumed.steps"] == "8"
+
+    # the next run of the same process (an experiment's next step) is a run of its own, in its folder
+    other = make_logger("mlflow", tmp_path / "next")
+    assert other.experiment.info.run_id != run_id
+    close_logger(other)
+    assert len(_mlflow_runs((tmp_path / "next" / "logs" / "mlruns").resolve().as_uri())) == 1
 
 
-def test_tensorboard_writes_events_under_the_run_dir(tmp_path):
-    pytest.importorskip("tensorboard")
+def test_mlflow_starts_a_new_run_where_the_store_lost_the_saved_one(tmp_path):
+    pytest.importorskip("mlflow")
     from vep_torchrl.runs import close_logger
 
-    logger = make_logger("tensorboard", tmp_path, {"steps": 4})
-    logger.log_scalar("loss", 0.5, step=1)
+    logger = make_logger("mlflow", tmp_path, SETTINGS)
+    run_id = logger.experiment.info.run_id
     close_logger(logger)
-    assert list((tmp_path / "logs").rglob("events.out.tfevents.*"))
+    (tmp_path / "logs" / "mlflow_run_id").write_text("0123456789abcdef")
+    store = (tmp_path / "logs" / "mlruns").resolve().as_uri()
+    with pytest.warns(UserWarning, match=re.escape(f"names MLflow run 0123456789abcdef, which {store} does not hold")):
+        logger = make_logger("mlflow", tmp_path, SETTINGS)
+    new = logger.experiment.info.run_id
+    close_logger(logger)
+    assert new != run_id and (tmp_path / "logs" / "mlflow_run_id").read_text() == new
+    assert sorted(r.info.run_id for r in _mlflow_runs(store)) == sorted([run_id, new])
+
+
+@pytest.mark.parametrize("kind", ["csv", "tensorboard", "wandb", "mlflow"])
+def test_a_killed_and_resumed_pretraining_logs_to_one_tracker_run(toy, tmp_path, monkeypatch, kind):
+    import shutil
+
+    if kind != "csv":
+        pytest.importorskip(kind)
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    run_dir = tmp_path / "run"
+    assert main(_pretrain(toy, run_dir, f"logger={kind}")) == 0  # steps 1 to 4, checkpoints at 2 and 4
+    # killed after step 4, before its checkpoint there was complete
+    shutil.rmtree(run_dir / "checkpoints" / "step_00000004")
+    (run_dir / "summary.json").unlink()
+    assert main([*_pretrain(toy, run_dir, f"logger={kind}", steps=6), "--resume"]) == 0
+    logs = run_dir / "logs"
+    if kind == "csv":  # appended: the steps after the checkpoint twice (as tests/test_pretrain.py's kill test)
+        assert [int(line.split(",")[0]) for line in (logs / "scalars" / "loss.csv").read_text().splitlines()] == [1, 2, 3, 4, 3, 4, 5, 6]
+    elif kind == "tensorboard":
+        from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+        events = EventAccumulator(str(logs))
+        events.Reload()
+        assert [e.step for e in events.Scalars("loss")] == [1, 2, 3, 4, 5, 6]
+    elif kind == "wandb":
+        run_id = (logs / "wandb_run_id").read_text()
+        folders = list((logs / "wandb").glob("offline-run-*"))
+        assert len(folders) == 2 and all((f / f"run-{run_id}.wandb").is_file() for f in folders)
+    else:
+        from mlflow.tracking import MlflowClient
+
+        store = (logs / "mlruns").resolve().as_uri()
+        (run,) = _mlflow_runs(store)
+        assert run.info.run_id == (logs / "mlflow_run_id").read_text() and run.data.params["steps"] == "4"
+        assert run.data.tags["resumed.steps"] == "6"
+        # MLflow keeps the points the killed start logged after its checkpoint (steps 3 and 4)
+        steps = [m.step for m in MlflowClient(store).get_metric_history(run.info.run_id, "loss")]
+        assert sorted(steps) == [1, 2, 3, 3, 4, 4, 5, 6]
 
 
 # -- on a GPU -----------------------------------------------------------------------------------

@@ -20,6 +20,7 @@ import contextlib
 import io
 import json
 import os
+import re
 import shutil
 from pathlib import Path
 from typing import Any
@@ -239,9 +240,7 @@ def finish_checkpoint(path: Path, step: int, keep: int) -> None:
 
 #: the loggers :func:`make_logger` builds, and the pip extra each tracker's package comes with
 LOGGERS = ("csv", "tensorboard", "wandb", "mlflow", "none")
-_TRACKER_PACKAGES = {"tensorboard": ("tensorboard",), "wandb": ("wandb",),
-                     # torchrl's MLFlowLogger.log_hparams imports omegaconf
-                     "mlflow": ("mlflow", "omegaconf")}
+_TRACKER_PACKAGES = {"tensorboard": ("tensorboard",), "wandb": ("wandb",), "mlflow": ("mlflow",)}
 
 
 def check_logger(kind: str) -> None:
@@ -259,16 +258,22 @@ def check_logger(kind: str) -> None:
 
 def make_logger(kind: str, run_dir: str | os.PathLike, config: dict[str, Any] | None = None):
     """A TorchRL logger for the run in ``run_dir``, with ``config`` (the run's settings)
-    attached as its hyperparameters:
+    attached as its hyperparameters. A resumed run (``--resume``) goes on in the same
+    tracker run, resumed from its newest complete checkpoint:
 
-    - ``"csv"``: ``RUN/logs/scalars/<name>.csv`` (and the settings in ``RUN/logs/texts/``);
-    - ``"tensorboard"``: event files under ``RUN/logs``;
+    - ``"csv"``: ``RUN/logs/scalars/<name>.csv`` (a resume appends to them) and the
+      settings in ``RUN/logs/texts/hparams0.txt`` (a resume with other settings adds
+      ``hparams1.txt``...);
+    - ``"tensorboard"``: event files under ``RUN/logs``; a resume marks its start so that
+      TensorBoard drops the points a killed start logged after that checkpoint;
     - ``"wandb"``: a Weights & Biases run named after ``run_dir``, its files under
       ``RUN/logs/wandb``; ``WANDB_MODE=offline`` keeps it on this machine (``wandb sync``
-      uploads it later); ``WANDB_PROJECT`` names the project (default ``vep-torchrl``). A
-      resumed run goes on logging to the same W&B run (its id is kept in ``RUN/logs``);
+      uploads it later); ``WANDB_PROJECT`` names the project (default ``vep-torchrl``). Its
+      id is kept in ``RUN/logs/wandb_run_id``;
     - ``"mlflow"``: an MLflow run in the experiment named after ``run_dir``, in the local
-      file store ``RUN/logs/mlruns`` (``mlflow ui --backend-store-uri RUN/logs/mlruns``);
+      file store ``RUN/logs/mlruns``. Its id is kept in ``RUN/logs/mlflow_run_id``; a
+      resume that changes a setting tags the run ``resumed.<key>`` (MLflow's parameters
+      never change);
     - ``"none"``: ``None``.
 
     Close it with :func:`close_logger`."""
@@ -279,10 +284,22 @@ def make_logger(kind: str, run_dir: str | os.PathLike, config: dict[str, Any] | 
 
     run_dir = Path(run_dir)
     logs = run_dir / "logs"
+    settings = flat_settings(config) if config is not None else None
     if kind == "csv":
+        _drop_cut_rows(logs / "scalars")
         logger = loggers.CSVLogger(exp_name="logs", log_dir=str(run_dir))
-    elif kind == "tensorboard":
+        if settings is not None:
+            _write_csv_settings(logger, logs / "texts", settings)
+        return logger
+    if kind == "tensorboard":
+        resumed = any(logs.glob("events.out.tfevents.*"))
         logger = loggers.TensorboardLogger(exp_name="logs", log_dir=str(run_dir))
+        if resumed:  # what torch's SummaryWriter(purge_step=...) writes
+            from tensorboard.compat.proto.event_pb2 import Event, SessionLog
+
+            step = _resumed_step(run_dir)
+            logger.experiment.file_writer.add_event(Event(step=0 if step is None else step + 1,
+                                                          session_log=SessionLog(status=SessionLog.START)))
     elif kind == "wandb":
         logs.mkdir(parents=True, exist_ok=True)
         id_file = logs / "wandb_run_id"
@@ -294,14 +311,88 @@ def make_logger(kind: str, run_dir: str | os.PathLike, config: dict[str, Any] | 
                                      project=os.environ.get("WANDB_PROJECT", "vep-torchrl"),
                                      offline=os.environ.get("WANDB_MODE") in ("offline", "dryrun"))
     else:
-        logs.mkdir(parents=True, exist_ok=True)
-        # a file store keeps the run's tracking beside it, with no server or database;
-        # MLflow 3 asks for this opt-in to use one (docs/devices.md, Trackers)
-        os.environ.setdefault("MLFLOW_ALLOW_FILE_STORE", "true")
-        logger = loggers.MLFlowLogger(exp_name=str(run_dir), tracking_uri=(logs / "mlruns").resolve().as_uri())
-    if config is not None:
-        logger.log_hparams(flat_settings(config))
+        logger = _mlflow_logger(run_dir, logs)
+        if settings is not None:
+            _log_mlflow_settings(logger, settings)
+        return logger
+    if settings is not None:
+        logger.log_hparams(settings)
     return logger
+
+
+def _resumed_step(run_dir: Path) -> int | None:
+    """The step (frames for ``vep train``) of the checkpoint a run resumes from, its newest
+    complete one; ``None`` when it has none (it starts over, at step 0)."""
+    found = complete_checkpoints(run_dir)
+    return int(found[-1].name.removeprefix("step_")) if found else None
+
+
+def _drop_cut_rows(scalars: Path) -> None:
+    """Drop a CSV's last row where a kill cut it short: the resumed run appends after it."""
+    for file in scalars.rglob("*.csv") if scalars.is_dir() else ():
+        text = file.read_text()
+        if text and not text.endswith("\n"):
+            write_atomic(file, text[: text.rfind("\n") + 1].encode())
+
+
+def _write_csv_settings(logger, texts: Path, settings: dict[str, Any]) -> None:
+    """The settings as ``hparams<N>.txt`` (the text of TorchRL's ``CSVLogger.log_hparams``):
+    ``hparams0.txt`` for the first start, a new one for a resume whose settings differ
+    from the newest, none for a resume with the same settings."""
+    found = {int(m.group(1)): p for p in texts.glob("hparams*.txt") if (m := re.fullmatch(r"hparams(\d+)\.txt", p.name))}
+    text = "\n".join(f"{key}: {value}" for key, value in sorted(settings.items()))
+    if not found or found[max(found)].read_text() != text:
+        logger.experiment.add_text("hparams", text, global_step=max(found, default=-1) + 1)
+
+
+def _mlflow_logger(run_dir: Path, logs: Path):
+    """TorchRL's ``MLFlowLogger``, which opens a new MLflow run at each start, made to go
+    on in the run whose id ``RUN/logs/mlflow_run_id`` keeps."""
+    import warnings
+
+    import mlflow
+    from mlflow.exceptions import MlflowException
+    from torchrl.record.loggers import MLFlowLogger
+
+    logs.mkdir(parents=True, exist_ok=True)
+    id_file = logs / "mlflow_run_id"
+    # a file store keeps the run's tracking beside it, with no server or database; MLflow 3
+    # keeps file stores in maintenance mode behind this opt-in (docs/devices.md, Trackers)
+    os.environ.setdefault("MLFLOW_ALLOW_FILE_STORE", "true")
+    uri = (logs / "mlruns").resolve().as_uri()
+
+    class ResumedMLFlowLogger(MLFlowLogger):
+        def _create_experiment(self):
+            saved = id_file.read_text().strip() if id_file.exists() else ""
+            if saved:
+                try:
+                    run = mlflow.start_run(run_id=saved)
+                except MlflowException as err:
+                    warnings.warn(f"{id_file} names MLflow run {saved}, which {uri} does not hold ({err.error_code}): "
+                                  "this start logs to a new run.", stacklevel=2)
+                else:
+                    self.id = run.info.experiment_id
+                    return run
+            run = super()._create_experiment()
+            id_file.write_text(run.info.run_id)
+            return run
+
+    return ResumedMLFlowLogger(exp_name=str(run_dir), tracking_uri=uri)
+
+
+def _log_mlflow_settings(logger, settings: dict[str, Any]) -> None:
+    """The settings as the MLflow run's parameters: those a resumed run already has are
+    kept (MLflow refuses to change one), and a value a resume changed is the tag
+    ``resumed.<key>``."""
+    import mlflow
+
+    logged = mlflow.get_run(logger.experiment.info.run_id).data.params
+    new = {key: value for key, value in settings.items() if key not in logged}
+    if new:
+        mlflow.log_params(new)
+    changed = {f"resumed.{key}": value for key, value in settings.items() if key in logged and logged[key] != str(value)}
+    if changed:
+        mlflow.set_tags(changed)
 
 
 def close_logger(logger) -> None:
