@@ -97,7 +97,7 @@ SEARCH = {
 }
 #: the levers around the default vep (stage "levers"): each changes the study's ``vep`` (batch-all
 #: mining by value, Euclidean distances between L2-normalised embeddings, margin 0.2, v_thresh
-#: 0.1, batch 64, Adam 1e-3), seed 0; the study's vep seed 0 is their reference
+#: 0.1, batch 64, Adam 1e-3), seed 0, or names another method; the study's vep seed 0 is their reference
 LEVERS = {
     "margin_0.1": {"loss": {"margin": 0.1}},
     "margin_0.5": {"loss": {"margin": 0.5}},
@@ -113,6 +113,8 @@ LEVERS = {
     "relative_0.3": {"loss": {"value_match": "relative", "v_thresh": 0.3}},
     # the curves still rise at 4000 steps
     "steps_8000": {"steps_share": 2.0},
+    # value regression on the same stacks: is what stack_4 adds VEP's, or the stacks'?
+    "vr_stack_4": {"method": "vr", "frame_stack": 4},
 }
 #: the other three of the paper's five shooters (stage "sources")
 MORE_SOURCES = ["AirRaid", "Carnival", "NameThisGame"]
@@ -260,9 +262,9 @@ def main() -> None:
         plan = {}
         for name in args.levers:
             spec = json.loads(json.dumps(LEVERS[name]))
-            batch = spec.pop("batch_size", STUDY_BATCH)
+            batch, method = spec.pop("batch_size", STUDY_BATCH), spec.pop("method", "vep")
             steps = int(args.study_steps * spec.pop("steps_share", 1.0))
-            plan[f"levers/{name}"] = (pretrain, {"dataset": out / large, "run": out / "runs" / f"levers_{name}", "method": "vep",
+            plan[f"levers/{name}"] = (pretrain, {"dataset": out / large, "run": out / "runs" / f"levers_{name}", "method": method,
                                                  "steps": steps, "probe_every": steps // 2, "augment": {"kind": "none"},
                                                  "unseen": unseen, "batch_size": batch, **spec})
         jobs.run(plan, record("levers", LEVERS), str(out / "runs"))
