@@ -53,6 +53,8 @@ STUDY = {
                                             "normalize": True, "margin": 0.2}},
     "vr": {"method": "vr"},
     "vep_shift": {"method": "vep", "augment": {"kind": "shift", "pad": 4}},
+    # the default on stacks of the last 4 frames (the Atari levers' best source R², one seed)
+    "vep_stack4": {"method": "vep", "frame_stack": 4},
 }
 #: every variant of a study trains on batches of 64 (the Atari mining search's best batch size)
 STUDY_BATCH = 64
