@@ -20,6 +20,7 @@ __all__ = ["MINE_BY", "MINING", "VALUE_MATCH", "TripletLoss", "pair_distance", "
 MINING = ("none", "batch_all", "semi_hard", "hardest")
 #: what makes two frames of a batch a positive pair when mining: near values, or near time steps
 MINE_BY = ("value", "time")
+#: how mining by value reads v_thresh: a fixed window, or a share of the larger value
 VALUE_MATCH = ("absolute", "relative")
 
 
