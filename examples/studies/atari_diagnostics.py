@@ -25,9 +25,14 @@ can run parts of one stage side by side):
    v_thresh, relative value windows, normalisation, batch size, frame stacks, budget), each a change to the study's ``vep``,
    ``--study-steps`` steps, seed 0, probed on the unseen games too;
 7. sources: the paper's five shooters as sources (``MORE_SOURCES`` collected at ``--frames``
-   per game and joined to the large dataset), ``--sources-study`` variants at seed 0: do
-   more source games carry value to the unseen ones?
-8. study: every variant of ``STUDY`` (the default vep, vep_eq1, the authors' temporal
+   per game and joined to the large dataset), ``--sources-study`` variants at seed 0 for
+   ``--sources-steps`` steps: do more source games carry value to the unseen ones?
+8. play: better play at one size: planner play against random+sticky play at
+   ``--planner-frames`` per game (``--play-behaviours``, each collected where missing),
+   each dataset's state ceiling, and ``--play-study`` variants at seed 0 on each, probed on
+   the unseen games too: does better play make value more readable, to the state and to
+   the encoders?
+9. study: every variant of ``STUDY`` (the default vep, vep_eq1, the authors' temporal
    variant, TCN plain and mined, value regression, a random encoder...) for each of
    ``--seeds``, with the online probe on held-out source episodes and on the unseen games
    (a probe fit on their own episodes, and their state ceiling); ``--executor ray`` runs them
@@ -39,6 +44,8 @@ Writes ``OUT/results.json``, ``OUT/results.md`` and ``OUT/probe_curves.png``.
     python examples/studies/atari_diagnostics.py --stages data search study
     python examples/studies/atari_diagnostics.py --stages search study --executor ray --ray-num-cpus 8
     python examples/studies/atari_diagnostics.py --stages levers sources
+    python examples/studies/atari_diagnostics.py --stages sources --sources-steps 16000 --sources-study vep vr
+    python examples/studies/atari_diagnostics.py --stages play --planner-frames 60000
 """
 
 from __future__ import annotations
@@ -118,6 +125,9 @@ LEVERS = {
 }
 #: the other three of the paper's five shooters (stage "sources")
 MORE_SOURCES = ["AirRaid", "Carnival", "NameThisGame"]
+#: the behaviours of the stage play, with the seed of their collection (random: the small
+#: dataset's, so that at its size the stage reuses it)
+PLAY = {"planner": (PLANNER_PLAY, 2), "random": (RANDOM_PLAY, 1)}
 
 
 def collect(path: Path, policy: dict, frames: int, workers: int, seed: int, games: list[str] = GAMES) -> dict:
@@ -173,8 +183,11 @@ def table(results: dict) -> str:
         reference = {"vep (the default)": {"0": results["study"]["vep"]["0"]}} if "0" in results.get("study", {}).get("vep", {}) else {}
         lines += study_table({**reference, **{name: {"0": run} for name, run in results["levers"].items()}})
     if results.get("sources"):
-        lines += ["", "## Five source games (the paper's shooters), seed 0", ""]
+        lines += ["", "## Five source games (the paper's shooters), seed 0 (variant_<steps>steps)", ""]
         lines += study_table(results["sources"])
+    for name, study in results.get("play", {}).items():
+        lines += ["", f"## Better play: {name} (state ceiling {results['ceiling'][name]['r2']:.3f}), seed 0", ""]
+        lines += study_table(study)
     if results.get("study"):
         lines += ["", "## The study: mean ± 95% interval over pretraining seeds (online probe at the last step)", ""]
         lines += study_table(results["study"])
@@ -191,13 +204,18 @@ def main() -> None:
     parser.add_argument("--probe-every", type=int, default=1000)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--stages", nargs="*", default=["data", "ceiling", "vr", "triplets", "search", "study"],
-                        help="data, ceiling, vr, triplets, search, levers, sources, study")
+                        help="data, ceiling, vr, triplets, search, levers, sources, play, study")
     parser.add_argument("--search-steps", type=int, default=4000, help="pretraining steps per setting of the mining search")
     parser.add_argument("--search", nargs="*", default=list(SEARCH), help="which settings of the search to run")
     parser.add_argument("--unseen-frames", type=int, default=20_000, help="random-play frames per unseen game")
     parser.add_argument("--levers", nargs="*", default=list(LEVERS), help="which levers of the stage levers to run")
     parser.add_argument("--sources-study", nargs="*", default=["vep", "vr", "tcn"],
                         help="which variants of STUDY the stage sources trains on the five shooters (seed 0)")
+    parser.add_argument("--sources-steps", type=int, default=4000, help="pretraining steps per run of the stage sources")
+    parser.add_argument("--play-behaviours", nargs="*", default=list(PLAY), choices=list(PLAY),
+                        help="which behaviours the stage play collects and trains on, at --planner-frames per game")
+    parser.add_argument("--play-study", nargs="*", default=["vep", "vr"],
+                        help="which variants of STUDY the stage play trains on each behaviour's data (seed 0)")
     parser.add_argument("--study", nargs="*", default=list(STUDY), help="which variants of the study to run")
     parser.add_argument("--seeds", nargs="*", type=int, default=[0, 1, 2], help="pretraining seeds of the study")
     parser.add_argument("--study-steps", type=int, default=4000, help="pretraining steps per run of the study")
@@ -274,8 +292,18 @@ def main() -> None:
             more = out / f"more_sources_{args.frames // 1000}k"
             store.merge(["data", more.name], collect(more, RANDOM_PLAY, args.frames, args.workers, 4, MORE_SOURCES))
             OfflineDataset.concat([OfflineDataset.load(out / large), OfflineDataset.load(more)], five).add_values(**VALUES)
-        run_study(five, unseen, out / "runs" / "sources5", args.sources_study, [0], args.study_steps, args.probe_every,
-                  lambda name, seed, run: store.merge(["sources", name, str(seed)], run), jobs)
+        steps = args.sources_steps
+        run_study(five, unseen, out / "runs" / f"sources5_{steps}steps", args.sources_study, [0], steps, args.probe_every,
+                  lambda name, seed, run: store.merge(["sources", f"{name}_{steps}steps", str(seed)], run), jobs)
+    if "play" in args.stages:
+        for behaviour in args.play_behaviours:
+            policy, seed = PLAY[behaviour]
+            data = out / f"{behaviour}_{args.planner_frames // 1000}k"
+            store.merge(["data", data.name], collect(data, policy, args.planner_frames, args.workers, seed))
+            if data.name not in store.data.get("ceiling", {}):
+                store.merge(["ceiling", data.name], ceiling(data))
+            run_study(data, unseen, out / "runs" / "play" / data.name, args.play_study, [0], args.study_steps, args.probe_every,
+                      lambda name, seed, run, data=data: store.merge(["play", data.name, name, str(seed)], run), jobs)
     if "study" in args.stages:
         run_study(out / large, unseen, out / "runs", args.study, args.seeds, args.study_steps, args.probe_every,
                   lambda name, seed, run: store.merge(["study", name, str(seed)], run), jobs)
