@@ -157,6 +157,24 @@ def test_per_seed_pretraining_trains_diagnoses_and_reports_each_seeds_encoder(tm
     assert "was run with other settings (pretrain_per_seed was True, now False), and those steps have begun" in capsys.readouterr().err
 
 
+def test_seeds_added_to_a_diagnosed_run_are_diagnosed_with_the_others_on_the_same_frames(tmp_path, capsys):
+    one = ["experiment", *TINY, "pretrain_per_seed=true", f"run_dir={tmp_path}"]
+    assert main(one) == 0
+    file = tmp_path / "diagnostics" / "diagnostics.json"
+    before = json.loads(file.read_text())["encoders"]
+    assert set(before) == {"vep/seed_0", "random"}
+    capsys.readouterr()
+    assert main([a if a != "seeds=[0]" else "seeds=[0, 1]" for a in one]) == 0
+    out = capsys.readouterr().out
+    assert "[diagnostics] encoders on" in out and ": again, for the encoder(s) added since: vep/seed_1" in out
+    after = json.loads(file.read_text())["encoders"]
+    assert set(after) == {"vep/seed_0", "vep/seed_1", "random"}
+    # the same held-out frames and encoders: the earlier figures come back unchanged
+    assert after["vep/seed_0"] == before["vep/seed_0"] and after["random"] == before["random"]
+    report = json.loads((tmp_path / "report" / "report.json").read_text())
+    assert set(report["diagnostics"]["encoders"]) == {"vep/seed_0", "vep/seed_1", "random"}
+
+
 def test_the_report_orders_per_seed_pretrainings_by_method_then_seed(tmp_path):
     from vep_torchrl.report import _pretrain_summaries
 

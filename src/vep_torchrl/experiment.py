@@ -538,7 +538,7 @@ def _heldout_job(config: dict[str, Any]) -> None:
     config = ExperimentConfig.from_dict(config)
     root = Path(config.run_dir)
     data = root / "eval_data"
-    if (root / "diagnostics" / "diagnostics.json").exists():
+    if not _undiagnosed(config, root):
         print(f"[heldout] -> {data}: not needed, the diagnostics are finished")
         return
     done, started = (data / "metadata.json").exists(), (data / "chunks").exists()
@@ -556,9 +556,25 @@ def _heldout_job(config: dict[str, Any]) -> None:
         dataset.add_values(**config.values)
 
 
+def _diagnosed_names(config: ExperimentConfig) -> list[str]:
+    """The encoders the diagnostics hold: each pretraining's and the random one's."""
+    return [_pretrain_name(m, s) for m, s in config.pretrain_runs()] + (["random"] if "random" in config.methods else [])
+
+
+def _undiagnosed(config: ExperimentConfig, root: Path) -> list[str]:
+    """The encoders that ``RUN/diagnostics`` lacks: all of them before it is written, then
+    those of the methods and seeds added to the run since."""
+    import json
+
+    file = root / "diagnostics" / "diagnostics.json"
+    before = set(json.loads(file.read_text())["encoders"]) if file.exists() else set()
+    return [name for name in _diagnosed_names(config) if name not in before]
+
+
 def _diagnostics_job(config: dict[str, Any]) -> None:
     """Diagnose each pretrained encoder (each seed's, with ``pretrain_per_seed``: named
-    ``vep/seed_1``, ...) and the frozen random one on the held-out data."""
+    ``vep/seed_1``, ...) and the frozen random one on the held-out data; again, every
+    encoder on the same frames, where methods or seeds were added since."""
     import torch
 
     from .data import OfflineDataset
@@ -568,14 +584,14 @@ def _diagnostics_job(config: dict[str, Any]) -> None:
     config = ExperimentConfig.from_dict(config)
     root = Path(config.run_dir)
     out, data = root / "diagnostics", root / "eval_data"
-    done = (out / "diagnostics.json").exists()
-    print(f"[diagnostics] encoders on {data} -> {out}: {_status(done, out.exists())}")
-    if done:
+    missing, written = _undiagnosed(config, root), (out / "diagnostics.json").exists()
+    status = f"again, for the encoder(s) added since: {', '.join(missing)}" if written and missing else _status(not missing, out.exists())
+    print(f"[diagnostics] encoders on {data} -> {out}: {status}")
+    if not missing:
         return
     architecture, frame_stack = _architecture(config)
     dataset = OfflineDataset.load(data)
-    encoders = {_pretrain_name(m, s): load_encoder(root / "pretrain" / _pretrain_name(m, s) / "encoder")
-                for m, s in config.pretrain_runs()}
+    encoders = {name: load_encoder(root / "pretrain" / name / "encoder") for name in _diagnosed_names(config) if name != "random"}
     if "random" in config.methods:
         torch.manual_seed(0)  # the encoder of the seed-0 PPO runs
         c, h, w = dataset.frame_shape
