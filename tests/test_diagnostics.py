@@ -104,6 +104,23 @@ def test_vep_evaluate_writes_diagnostics_and_a_tsne_map(tmp_path, capsys):
     assert "unknown task 'nope'" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("encoders, grid", [(2, (1, 2)), (5, (2, 4)), (9, (3, 4))])
+def test_the_tsne_figure_wraps_many_encoders_into_rows(tmp_path, encoders, grid):
+    import struct
+
+    from vep_torchrl.diagnostics import TSNE_COLUMNS, tsne_map
+
+    frames = _frames("value", tasks=2, episodes=2, length=20)
+    maps = {f"vep/seed_{i}": {"z": frames["z"], "task": frames["task"], "value": frames["value"]} for i in range(encoders)}
+    tsne_map(maps, ["a", "b"], tmp_path / "tsne.png")
+    png = (tmp_path / "tsne.png").read_bytes()
+    width, height = struct.unpack(">II", png[16:24])  # the IHDR chunk
+    rows, cols = grid
+    assert cols <= TSNE_COLUMNS
+    # 4.6 x 4.2 inches a map at 110 dpi
+    assert (width, height) == (round(4.6 * cols * 110), round(4.2 * rows * 110))
+
+
 # -- triplet accuracy and the state ceiling ---------------------------------------------------
 def test_triplet_accuracy_matches_a_hand_count_and_ties_count_half():
     from vep_torchrl.diagnostics import triplet_accuracy

@@ -411,6 +411,10 @@ def evaluate_encoders(
     return report
 
 
+#: the most t-SNE maps side by side in one row of the figure
+TSNE_COLUMNS = 4
+
+
 def tsne_map(maps: dict[str, dict[str, torch.Tensor]], task_names: list[str], path, *, seed: int = 0, perplexity: float = 30.0) -> None:
     """t-SNE maps (scikit-learn) of several encoders' embeddings side by side, coloured by
     value and marked by task (the paper's Fig. 6)."""
@@ -421,8 +425,13 @@ def tsne_map(maps: dict[str, dict[str, torch.Tensor]], task_names: list[str], pa
     from sklearn.manifold import TSNE
 
     markers, points = "o^sDvP*X", None
-    fig, axes = plt.subplots(1, len(maps), figsize=(4.6 * len(maps), 4.2), squeeze=False)
-    for ax, (name, frames) in zip(axes[0], maps.items(), strict=True):
+    # rows of at most TSNE_COLUMNS maps: per-seed pretrainings make many encoders
+    cols = min(len(maps), TSNE_COLUMNS)
+    rows = -(-len(maps) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.6 * cols, 4.2 * rows), squeeze=False)
+    for ax in axes.flat[len(maps):]:
+        ax.set_visible(False)
+    for ax, (name, frames) in zip(axes.flat[: len(maps)], maps.items(), strict=True):
         z = _normalise(frames["z"]).numpy()
         distinct = torch.unique(torch.from_numpy(z).float(), dim=0).shape[0]
         if distinct < 10:  # scikit-learn's Barnes-Hut t-SNE crashes on (nearly) all-equal points
@@ -444,6 +453,6 @@ def tsne_map(maps: dict[str, dict[str, torch.Tensor]], task_names: list[str], pa
         for handle in legend.legend_handles:  # markers name tasks; colour is the value
             handle.set_color("gray")
     if points is not None:
-        fig.colorbar(points, ax=axes[0].tolist(), label="Monte Carlo value", shrink=0.8)
+        fig.colorbar(points, ax=axes.ravel().tolist(), label="Monte Carlo value", shrink=0.8)
     fig.savefig(path, dpi=110)
     plt.close(fig)
