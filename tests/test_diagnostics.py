@@ -33,6 +33,16 @@ def _frames(kind: str, tasks: int = 3, episodes: int = 8, length: int = 40, seed
     return {"z": z, "value": value, "task": task, "episode": episode, "step": step}
 
 
+def test_the_probe_over_episode_splits_is_the_probe_at_each_split_seed():
+    f = _frames("value", episodes=4)
+    f["z"] = f["z"] + 0.3 * torch.randn(f["z"].shape, generator=torch.Generator().manual_seed(1))
+    probe = value_probe(f["z"], f["value"], f["task"], f["episode"], fit_tasks=[0, 1], seed=5, splits=4)
+    each = [value_probe(f["z"], f["value"], f["task"], f["episode"], fit_tasks=[0, 1], seed=s)["r2_fit_tasks"] for s in (5, 6, 7, 8)]
+    assert probe["r2_fit_tasks_splits"] == pytest.approx(each, abs=1e-12) and probe["r2_fit_tasks"] == each[0]
+    assert len(set(round(r, 9) for r in each)) > 1  # the partitions score other episodes
+    assert "r2_fit_tasks_splits" not in value_probe(f["z"], f["value"], f["task"], f["episode"], fit_tasks=[0, 1])
+
+
 def test_value_only_embeddings_probe_align_and_hide_the_task():
     f = _frames("value")
     probe = value_probe(f["z"], f["value"], f["task"], f["episode"], fit_tasks=[0, 1])

@@ -300,3 +300,23 @@ def test_the_health_table_gives_the_fraction_of_a_positive_ceiling_and_says_why_
     tcn = next(line for line in health.splitlines() if line.startswith("| tcn |"))
     assert "| -0.060 -> 0.060 | none: the ceiling is -0.100 (too few episodes to read value even from the state) |" in tcn
     assert "| vr | not monitored | 0.000 -> 0.100 | no state |" in health
+
+
+@pytest.mark.parametrize(("splits", "says"), [
+    ({"vep": [0.30, 0.25, 0.35], "tcn": [0.20, 0.26, 0.10]}, "the probe R² of vep overlaps that of tcn: at this size the held-out probe does not rank them"),
+    ({"vep": [0.30, 0.25, 0.35], "tcn": [0.20, 0.24, 0.10]}, "the probe R² of vep stays above every other encoder's"),
+])
+def test_the_held_out_table_gives_each_probes_range_over_episode_splits_and_whether_it_ranks_them(splits, says):
+    from vep_torchrl.report import _markdown
+
+    def encoder(r2s):
+        return {"value_probe": {"r2_fit_tasks": r2s[0], "r2_unseen_tasks": 0.0, "r2_fit_tasks_splits": r2s, "r2_of_ceiling": r2s[0] / 0.5},
+                "cross_task_alignment": {"mean_ratio": 0.9}, "task_identifiability": {"accuracy": 0.9, "chance": 0.5},
+                "temporal_smoothness": {"ratio": 0.2}}
+
+    diagnostics = {"fit_tasks": ["a"], "state_ceiling": {"available": True, "r2": 0.5}, "encoders": {n: encoder(r) for n, r in splits.items()}}
+    report = {"run_dir": "r", "scale": "smoke", "cells": {}, "methods": ["vep", "tcn"], "games": [], "diagnostics": diagnostics, "pretraining": {}}
+    held = _markdown(report, {"train_games": ["a"], "seeds": [0]}, {"a"}).split("## Encoder diagnostics")[1]
+    assert "| vep | 0.300 (0.250..0.350) / 0.000 | 0.60 |" in held
+    assert f"| tcn | 0.200 (0.100..{max(splits['tcn']):.3f}) / 0.000 | 0.40 |" in held
+    assert f"Over 3 partitions of the held-out episodes, {says}." in held

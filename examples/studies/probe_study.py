@@ -136,7 +136,7 @@ def probe_splits(dataset: Path, encoder: Path | None, seed: int = 0, splits: int
     z = embed_rows(net.eval(), data, rows)
     value, task, episode = data["mc_value"][rows].float(), data["task"][rows], data["episode"][rows]
     sources = torch.unique(task).tolist()
-    return [value_probe(z, value, task, episode, sources, seed=s)["r2_fit_tasks"] for s in range(splits)]
+    return value_probe(z, value, task, episode, sources, splits=splits)["r2_fit_tasks_splits"]
 
 
 def add_executor_args(parser: argparse.ArgumentParser) -> None:

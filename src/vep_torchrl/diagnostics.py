@@ -96,21 +96,33 @@ def probe_split(task: torch.Tensor, episode: torch.Tensor, fit_tasks, *, seed: i
 
 
 def value_probe(
-    z: torch.Tensor, value: torch.Tensor, task: torch.Tensor, episode: torch.Tensor, fit_tasks, *, ridge: float = 1e-3, seed: int = 0
-) -> dict[str, float]:
+    z: torch.Tensor, value: torch.Tensor, task: torch.Tensor, episode: torch.Tensor, fit_tasks, *, ridge: float = 1e-3, seed: int = 0,
+    splits: int = 1,
+) -> dict[str, Any]:
     """R² of a linear probe fit on the ``fit_tasks``' frames outside held-out episodes:
-    on their held-out episodes (``r2_fit_tasks``) and on the other tasks (``r2_unseen_tasks``)."""
+    on their held-out episodes (``r2_fit_tasks``) and on the other tasks (``r2_unseen_tasks``).
+
+    ``splits`` > 1 adds ``r2_fit_tasks_splits``: the held-out R² over that many seeded
+    partitions of the episodes (seeds ``seed``, ``seed + 1``, ...; the first is
+    ``r2_fit_tasks``), how much of the figure is the draw of the scored episodes where a
+    dataset holds few long ones."""
     x = torch.cat([z.double(), torch.ones(len(z), 1, dtype=torch.float64)], 1)
     v = value.double()
-    fitting = torch.isin(task, torch.as_tensor(list(fit_tasks)))
-    train_idx, test_idx = probe_split(task, episode, fit_tasks, seed=seed)
-    a = x[train_idx]
     reg = ridge * torch.eye(x.shape[1], dtype=torch.float64)
     reg[-1, -1] = 0.0  # the bias is not shrunk
-    w = torch.linalg.solve(a.T @ a + reg * len(a), a.T @ v[train_idx])
+
+    def fit(s: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        train_idx, test_idx = probe_split(task, episode, fit_tasks, seed=s)
+        a = x[train_idx]
+        return torch.linalg.solve(a.T @ a + reg * len(a), a.T @ v[train_idx]), train_idx, test_idx
+
+    w, train_idx, test_idx = fit(seed)
     out = {"r2_fit_tasks": _r2(x[test_idx] @ w, v[test_idx]), "frames_fit": len(train_idx)}
-    unseen = ~fitting
+    unseen = ~torch.isin(task, torch.as_tensor(list(fit_tasks)))
     out["r2_unseen_tasks"] = _r2(x[unseen] @ w, v[unseen]) if unseen.any() else math.nan
+    if splits > 1:
+        others = (fit(seed + k) for k in range(1, splits))
+        out["r2_fit_tasks_splits"] = [out["r2_fit_tasks"], *(_r2(x[scored] @ w_k, v[scored]) for w_k, _, scored in others)]
     return out
 
 
@@ -357,11 +369,16 @@ def embed_rows(encoder: nn.Module, data, index: torch.Tensor, *, batch: int = 25
     return torch.cat(z) if z else torch.empty(0, int(getattr(encoder, "embed_dim", 0)))
 
 
+#: the seeded partitions of the held-out episodes that :func:`diagnose`'s value probe is also scored on
+PROBE_SPLITS = 4
+
+
 def diagnose(frames: dict[str, torch.Tensor], fit_tasks, *, seed: int = 0) -> dict[str, Any]:
-    """All four measures on ``embed_frames`` output; the probe is fit on ``fit_tasks``."""
+    """All four measures on ``embed_frames`` output; the probe is fit on ``fit_tasks`` (and
+    scored on ``PROBE_SPLITS`` partitions of their episodes)."""
     z, v, t, e, s = (frames[k] for k in ("z", "value", "task", "episode", "step"))
     return {
-        "value_probe": value_probe(z, v, t, e, fit_tasks, seed=seed),
+        "value_probe": value_probe(z, v, t, e, fit_tasks, seed=seed, splits=PROBE_SPLITS),
         "cross_task_alignment": cross_task_alignment(z, v, t, seed=seed),
         "task_identifiability": task_identifiability(z, t, e, seed=seed),
         "temporal_smoothness": temporal_smoothness(z, e, s, seed=seed),
