@@ -29,7 +29,7 @@ can run parts of one stage side by side):
    ``--sources-steps`` steps: do more source games carry value to the unseen ones?
 8. play: better play at one size: planner play against random+sticky play at
    ``--planner-frames`` per game (``--play-behaviours``, each collected where missing),
-   each dataset's state ceiling, and ``--play-study`` variants at seed 0 on each, probed on
+   each dataset's state ceiling, and ``--play-study`` variants for each of ``--play-seeds`` on each, probed on
    the unseen games too: does better play make value more readable, to the state and to
    the encoders?
 9. study: every variant of ``STUDY`` (the default vep, vep_eq1, the authors' temporal
@@ -186,7 +186,7 @@ def table(results: dict) -> str:
         lines += ["", "## Five source games (the paper's shooters), seed 0 (variant_<steps>steps)", ""]
         lines += study_table(results["sources"])
     for name, study in results.get("play", {}).items():
-        lines += ["", f"## Better play: {name} (state ceiling {results['ceiling'][name]['r2']:.3f}), seed 0", ""]
+        lines += ["", f"## Better play: {name} (state ceiling {results['ceiling'][name]['r2']:.3f})", ""]
         lines += study_table(study)
     if results.get("study"):
         lines += ["", "## The study: mean ± 95% interval over pretraining seeds (online probe at the last step)", ""]
@@ -215,7 +215,8 @@ def main() -> None:
     parser.add_argument("--play-behaviours", nargs="*", default=list(PLAY), choices=list(PLAY),
                         help="which behaviours the stage play collects and trains on, at --planner-frames per game")
     parser.add_argument("--play-study", nargs="*", default=["vep", "vr"],
-                        help="which variants of STUDY the stage play trains on each behaviour's data (seed 0)")
+                        help="which variants of STUDY the stage play trains on each behaviour's data")
+    parser.add_argument("--play-seeds", nargs="*", type=int, default=[0], help="pretraining seeds of the stage play")
     parser.add_argument("--study", nargs="*", default=list(STUDY), help="which variants of the study to run")
     parser.add_argument("--seeds", nargs="*", type=int, default=[0, 1, 2], help="pretraining seeds of the study")
     parser.add_argument("--study-steps", type=int, default=4000, help="pretraining steps per run of the study")
@@ -302,7 +303,7 @@ def main() -> None:
             store.merge(["data", data.name], collect(data, policy, args.planner_frames, args.workers, seed))
             if data.name not in store.data.get("ceiling", {}):
                 store.merge(["ceiling", data.name], ceiling(data))
-            run_study(data, unseen, out / "runs" / "play" / data.name, args.play_study, [0], args.study_steps, args.probe_every,
+            run_study(data, unseen, out / "runs" / "play" / data.name, args.play_study, args.play_seeds, args.study_steps, args.probe_every,
                       lambda name, seed, run, data=data: store.merge(["play", data.name, name, str(seed)], run), jobs)
     if "study" in args.stages:
         run_study(out / large, unseen, out / "runs", args.study, args.seeds, args.study_steps, args.probe_every,
