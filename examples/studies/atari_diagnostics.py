@@ -311,10 +311,13 @@ def main() -> None:
     results = store.data
     (out / "results.md").write_text(table(results))
     # one panel per stage with curves: the runs of the vr/triplets stages, the search, the
-    # levers, the study (seed 0 of each variant, which every variant has)
+    # levers, the five sources and better play, the study (seed 0 of each variant, which every variant has)
     plot_curves({"data size, augmentation, objectives": results.get("pretrain", {}),
                  "mining search": {k: v for k, v in results.get("search", {}).items() if "curve" in v},
                  "levers around the default vep": results.get("levers", {}),
+                 "five sources, better play (seed 0)": {**{f"sources5 {k}": v["0"] for k, v in results.get("sources", {}).items()},
+                                                        **{f"{data} {k}": v["0"] for data, study in results.get("play", {}).items()
+                                                           for k, v in study.items() if "0" in v}},
                  "study (seed 0)": {k: v["0"] for k, v in results.get("study", {}).items() if "curve" in v.get("0", {})}},
                 out / "probe_curves.png")
     print(table(results))
