@@ -45,7 +45,7 @@ Writes ``OUT/results.json``, ``OUT/results.md`` and ``OUT/probe_curves.png``.
     python examples/studies/atari_diagnostics.py --stages search study --executor ray --ray-num-cpus 8
     python examples/studies/atari_diagnostics.py --stages levers sources
     python examples/studies/atari_diagnostics.py --stages sources --sources-steps 16000 --sources-study vep vr
-    python examples/studies/atari_diagnostics.py --stages play --planner-frames 60000
+    python examples/studies/atari_diagnostics.py --stages play --planner-frames 40000 --play-seeds 0 1
 """
 
 from __future__ import annotations
