@@ -226,35 +226,33 @@ def _markdown(report: dict, config: dict, train_games: set[str]) -> str:
                   else f"State ceiling: none ({ceiling['reason']})", "",
                   "| encoder | probe R² fit (range over episode splits) / unseen | of ceiling | triplet accuracy (cosine) | NN value error ratio "
                   "| task accuracy (chance) | smoothness |", "|---|---|---|---|---|---|---|"]
-        ranges = {}
         for name, r in diag["encoders"].items():
             p, a, t, s = r["value_probe"], r["cross_task_alignment"], r["task_identifiability"], r["temporal_smoothness"]
             acc = r.get("triplet_accuracy") or {"euclidean": float("nan"), "cosine": float("nan")}
             splits = p.get("r2_fit_tasks_splits")  # absent from diagnostics of older versions
-            if splits:
-                ranges[name] = (min(splits), max(splits))
             spread = f" ({min(splits):.3f}..{max(splits):.3f})" if splits else ""
             lines.append(f"| {name} | {p['r2_fit_tasks']:.3f}{spread} / {p['r2_unseen_tasks']:.3f} | {p.get('r2_of_ceiling', float('nan')):.2f} | "
                          f"{acc['euclidean']:.3f} ({acc['cosine']:.3f}) | {a['mean_ratio']:.3f} | "
                          f"{t['accuracy']:.3f} ({t['chance']:.2f}) | {s['ratio']:.3f} |")
-        lines += ["", *_probe_ranking(ranges, diag["encoders"])]
+        lines += ["", *_probe_ranking(diag["encoders"])]
     lines += ["Plots: `curves.png` (learning curves, 95% bands), `finals.png` (final returns). Data: `report.json`."]
     return "\n".join(lines) + "\n"
 
 
-def _probe_ranking(ranges: dict[str, tuple[float, float]], encoders: dict) -> list[str]:
+def _probe_ranking(encoders: dict) -> list[str]:
     """Whether the held-out probe ranks the encoders: the best one's R² range over the
     episode splits against the others' (a few long held-out episodes make the figure
     mostly the draw of the scored ones)."""
-    if len(ranges) < 2:
+    splits = {n: r["value_probe"]["r2_fit_tasks_splits"] for n, r in encoders.items() if r["value_probe"].get("r2_fit_tasks_splits")}
+    if len(splits) < 2:
         return []
-    best = max(ranges, key=lambda n: encoders[n]["value_probe"]["r2_fit_tasks"])
-    overlapping = [n for n in ranges if n != best and ranges[n][1] >= ranges[best][0]]
-    splits = len(encoders[best]["value_probe"]["r2_fit_tasks_splits"])
+    best = max(splits, key=lambda n: encoders[n]["value_probe"]["r2_fit_tasks"])
+    overlapping = [n for n in splits if n != best and max(splits[n]) >= min(splits[best])]
+    count = len(splits[best])
     if overlapping:
-        return [f"Over {splits} partitions of the held-out episodes, the probe R² of {best} overlaps that of "
+        return [f"Over {count} partitions of the held-out episodes, the probe R² of {best} overlaps that of "
                 f"{', '.join(overlapping)}: at this size the held-out probe does not rank them.", ""]
-    return [f"Over {splits} partitions of the held-out episodes, the probe R² of {best} stays above every other encoder's.", ""]
+    return [f"Over {count} partitions of the held-out episodes, the probe R² of {best} stays above every other encoder's.", ""]
 
 
 def _plot_curves(runs, methods, games, path: Path, grid_points: int) -> dict:
