@@ -55,6 +55,8 @@ STUDY = {
     "vep_shift": {"method": "vep", "augment": {"kind": "shift", "pad": 4}},
     # the default on stacks of the last 4 frames (the Atari levers' best source R², one seed)
     "vep_stack4": {"method": "vep", "frame_stack": 4},
+    # value regression on the same stacks, so that the stacks' gain is compared on equal inputs
+    "vr_stack4": {"method": "vr", "frame_stack": 4},
 }
 #: every variant of a study trains on batches of 64 (the Atari mining search's best batch size)
 STUDY_BATCH = 64
