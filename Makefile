@@ -27,8 +27,8 @@ demo-toy: $(BIN)/.installed
 	$(BIN)/vep toy $(DEMO_DIR)_toy/toy --tasks 2 --episodes 40 --seed 0
 	$(BIN)/vep values $(DEMO_DIR)_toy/toy --gamma 0.95
 	$(BIN)/vep inspect $(DEMO_DIR)_toy/toy --json $(DEMO_DIR)_toy/toy_summary.json
-	$(BIN)/vep pretrain dataset=$(DEMO_DIR)_toy/toy method=vep steps=200 batch_size=32 \
-		optimizer.lr=0.001 checkpoint_every=100 run_dir=$(DEMO_DIR)_toy/pretrain_vep
+	$(BIN)/vep pretrain dataset=$(DEMO_DIR)_toy/toy method=vep steps=200 checkpoint_every=100 \
+		run_dir=$(DEMO_DIR)_toy/pretrain_vep
 	$(BIN)/vep train env=toy:2 encoder=$(DEMO_DIR)_toy/pretrain_vep/encoder ppo.total_frames=4096 \
 		eval_episodes=5 run_dir=$(DEMO_DIR)_toy/ppo_toy
 

@@ -205,7 +205,7 @@ def test_bf16_pretraining_is_finite_resumes_exactly_and_loads_a_gpu_checkpoint(t
 
     # the run's settings attached to its CSV log, one dotted key each
     hparams = (tmp_path / "whole" / "logs" / "texts" / "hparams0.txt").read_text().splitlines()
-    for line in ("amp: bf16", "device: cpu", "optimizer.lr: 0.0001", "optimizer.betas: [0.5, 0.999]", "steps: 4",
+    for line in ("amp: bf16", "device: cpu", "optimizer.lr: 0.001", "optimizer.betas: [0.9, 0.999]", "steps: 4",
                  "encoder.class: ConvEncoder", "sampler: {}"):
         assert line in hparams
 

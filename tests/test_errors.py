@@ -144,7 +144,7 @@ def test_missing_config_file_is_named(tmp_path, capsys):
         ("train", "ppo.extra_keys=[1]", "ppo.extra_keys[0] must be a string, got 1 (int)."),
         ("experiment", "seeds=[0, a]", "seeds[1] must be an integer, got 'a' (str)."),
         ("experiment", "rl_on_train_games=3", "rl_on_train_games must be true or false, got 3 (int)."),
-        ("experiment", "pretrain.optimizer.lr=abc", "pretrain.optimizer.lr must be a number, got 'abc' (str)."),
+        ("experiment", "pretrain.optimizer.lr=abc", "pretrain (vep): optimizer.lr must be a number, got 'abc' (str)."),
         ("experiment", "train.ppo.total_frames=many", "train.ppo.total_frames must be an integer, got 'many' (str)."),
     ],
 )

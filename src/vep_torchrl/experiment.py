@@ -97,8 +97,8 @@ class ExperimentConfig(YamlConfig):
     collect: dict[str, Any] = field(default_factory=dict)  # over the benchmark's collect_defaults
     #: Monte Carlo value settings (OfflineDataset.add_values: gamma, reset_on_reward, ...)
     values: dict[str, Any] = field(default_factory=lambda: {"gamma": 0.95, "reset_on_reward": True})
-    #: PretrainConfig settings for every method (dataset, method, run_dir and seed are set)
-    pretrain: dict[str, Any] = field(default_factory=lambda: {"steps": 300, "batch_size": 64, "checkpoint_every": 100, "optimizer": {"lr": 1e-3}})
+    #: PretrainConfig settings for every method (dataset, method, run_dir and seed are set); by default the smoke budget of 300 steps over PretrainConfig's defaults
+    pretrain: dict[str, Any] = field(default_factory=lambda: {"steps": 300, "checkpoint_every": 100})
     #: TrainConfig settings for every PPO run (env, encoder, run_dir and seed are set)
     train: dict[str, Any] = field(default_factory=lambda: {"ppo": {"total_frames": 16_384}, "eval_episodes": 4, "eval_every": 8192})
     #: held-out encoder diagnostics: frames_per_game, frames_per_task, policy; {} turns them off

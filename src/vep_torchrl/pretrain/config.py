@@ -34,8 +34,8 @@ class PretrainConfig(YamlConfig):
     method: str = "vep"
     #: the run folder: new or empty, or this run with --resume
     run_dir: str = "runs/pretrain"
-    #: optimiser steps
-    steps: int = 1000
+    #: optimiser steps (4,000 of 64: the Atari study's budget, where the default vep reads value)
+    steps: int = 4000
     #: samples (triplets, tuples or frames) per step; 64, not the authors' 32: in-batch mining
     #: forms its triplets among the batch's frames, and 64 learned faster per frame seen
     batch_size: int = 64
@@ -47,8 +47,10 @@ class PretrainConfig(YamlConfig):
     sampler: dict[str, Any] = field(default_factory=dict)
     #: overrides of the method's loss settings (e.g. margin, temperature)
     loss: dict[str, Any] = field(default_factory=dict)
-    #: adam or adamw and its settings (the authors': Adam, lr 1e-4, betas 0.5, 0.999)
-    optimizer: dict[str, Any] = field(default_factory=lambda: {"name": "adam", "lr": 1e-4, "betas": [0.5, 0.999], "weight_decay": 0.0})
+    #: adam or adamw and its settings: Adam at lr 1e-3, the settings every method of the Atari
+    #: study learned at (the authors' lr 1e-4, betas 0.5 learned almost nothing in 4,000 steps;
+    #: they are the preset examples/configs/atari_paper.yaml)
+    optimizer: dict[str, Any] = field(default_factory=lambda: {"name": "adam", "lr": 1e-3, "betas": [0.9, 0.999], "weight_decay": 0.0})
     #: steps between checkpoints
     checkpoint_every: int = 500
     #: complete checkpoints kept (the newest)
