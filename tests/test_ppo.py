@@ -67,6 +67,88 @@ def test_end_to_end_trains_the_encoder_and_multisync_collection_matches_the_fram
     assert not all(torch.equal(a, b) for a, b in zip(before, encoder.parameters(), strict=True))
 
 
+def _e2e_rollout(steps: int = 30, envs: int = 3) -> torch.Tensor:
+    """``[envs, steps, 4, 36, 36]`` frame stacks of the e2e pipeline, episodes of 12 steps (resets inside)."""
+    env = make_pipeline(TOY, envs, ConvEncoder(1, 36, 16), trainable=True, num_frames=4)
+    td, out = env.reset(), []
+    for a in torch.randint(0, 2, (steps, envs), generator=torch.Generator().manual_seed(0)):
+        td["action"] = a
+        td, td_next = env.step_and_maybe_reset(td)
+        out.append(td["pixels_stack"].clone())
+        td = td_next
+    return torch.stack(out, 1)
+
+
+class _Counting(ConvEncoder):
+    def forward(self, x):
+        self.frames = getattr(self, "frames", 0) + x[..., 0, 0, 0].numel()
+        return super().forward(x)
+
+
+def test_embedding_sequences_gives_every_frames_embedding_and_gradient_from_fewer_passes():
+    torch.manual_seed(0)
+    stacks = _e2e_rollout()
+    encoder = _Counting(1, 36, 16)
+    stack = FrameStackEncoder(encoder, 4)
+    weights = torch.randn(3, 30, 64)
+    grads = []
+    for embed in (stack, stack.embed_sequences):
+        encoder.zero_grad()
+        encoder.frames = 0
+        out = embed(stacks)
+        (out * weights).sum().backward()
+        grads.append((out.detach(), [p.grad.clone() for p in encoder.parameters()], encoder.frames))
+    (plain, plain_grads, plain_frames), (seq, seq_grads, seq_frames) = grads
+    torch.testing.assert_close(seq, plain)
+    for a, b in zip(seq_grads, plain_grads, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+    assert plain_frames == 3 * 30 * 4
+    # the rollout starts at a reset and resets pad the stack with the episode's first frame:
+    # every stacked frame is the newest frame of a step of its sequence, embedded once
+    assert seq_frames == 3 * 30
+    encoder.frames = 0
+    # sequences that begin inside episodes: also their first 3 stacks' older frames (3 + 2 + 1),
+    # but for those that happen to equal a frame already embedded (the toy's frames repeat)
+    torch.testing.assert_close(stack.embed_sequences(stacks[:, 5:]), plain[:, 5:])
+    assert 3 * 25 < encoder.frames <= 3 * 25 + 3 * 6
+    with torch.no_grad():  # one step (no time dimension): the plain forward
+        torch.testing.assert_close(stack.embed_sequences(stacks[:, 0]), stack(stacks[:, 0]))
+
+
+def test_the_shared_encoder_pass_gives_the_gradients_of_one_pass_per_head():
+    from torchrl.objectives import ClipPPOLoss
+
+    torch.manual_seed(0)
+    encoder = ConvEncoder(1, 36, 16)
+    ppo = PPO(TOY, encoder, PPOConfig(**FAST), trainable_encoder=True)
+    data = next(ppo.batches(512))
+    with torch.no_grad():
+        ppo.advantage(data.set("embedding_stack", ppo._stack(data["pixels_stack"]))
+                      .set(("next", "embedding_stack"), ppo._stack(data["next", "pixels_stack"])))
+    batch = data.reshape(-1)[:64].exclude("embedding_stack", ("next", "embedding_stack"))
+    reference = ClipPPOLoss(ppo.actor, ppo.critic, clip_epsilon=0.1, entropy_coeff=0.01, critic_coeff=0.5, clip_value=None)
+    grads = []
+    for run in (lambda b: reference(b), lambda b: ppo.loss(b.set("embedding_stack", ppo._stack(b["pixels_stack"])))):
+        for p in ppo._params:
+            p.grad = None
+        out = run(batch.clone())
+        (out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]).backward()
+        grads.append([p.grad.clone() for p in ppo._params])
+    assert any(p is q for p in ppo._params for q in encoder.parameters())
+    for a, b in zip(*grads, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+
+
+def test_end_to_end_trains_on_sequences():
+    torch.manual_seed(0)
+    encoder = ConvEncoder(1, 36, 16)
+    before = [p.clone() for p in encoder.parameters()]
+    ppo = train_ppo(TOY, encoder, PPOConfig(total_frames=1024, sequence_length=16, **FAST), trainable_encoder=True)
+    # 512 frames a batch: 32 sequences of 16 steps, 8 per minibatch of 128 frames
+    assert ppo.frames == 1024 and ppo.updates == 2 * 4 * 4
+    assert not all(torch.equal(a, b) for a, b in zip(before, encoder.parameters(), strict=True))
+
+
 class _BrokenToy(ToyClimbEnv):
     def _step(self, tensordict):
         self.calls = getattr(self, "calls", 0) + 1
@@ -87,6 +169,11 @@ def test_ppo_config_errors():
         PPOConfig(frames_per_batch=100).validate()
     with pytest.raises(ValueError, match=r"ppo.collector_workers must be 0 or divide ppo.num_envs \(8\), got 3"):
         PPOConfig(collector_workers=3).validate()
+    with pytest.raises(ValueError, match=r"ppo.sequence_length must be 0 or divide both the steps per env of a batch "
+                       r"\(ppo.frames_per_batch / ppo.num_envs = 512\) and ppo.minibatch \(512\), got 100"):
+        PPOConfig(sequence_length=100).validate()
+    with pytest.raises(ValueError, match=r"ppo.minibatch \(100\), got 8"):
+        PPOConfig(minibatch=100, sequence_length=8).validate()
     with pytest.raises(ValueError, match="takes frames of shape"):
         PPO(TOY, ConvEncoder(1, 84, 16), PPOConfig(**FAST), trainable_encoder=True)
 

@@ -66,8 +66,49 @@ class FrameStackEncoder(nn.Module):
 
     def forward(self, stack: torch.Tensor) -> torch.Tensor:
         *lead, fc, h, w = stack.shape
-        frames = stack.reshape(*lead, self.num_frames, fc // self.num_frames, h, w)
-        return self.encoder(frames).flatten(-2)
+        return self.encoder(stack.reshape(*lead, self.num_frames, fc // self.num_frames, h, w)).flatten(-2)
+
+    def embed_sequences(self, stack: torch.Tensor) -> torch.Tensor:
+        """:meth:`forward` of sequences ``[..., L, F*C, H, W]`` (the last batch dimension is
+        time, as in the minibatches of :attr:`PPOConfig.sequence_length`), each distinct
+        frame of a sequence embedded once: a stacked frame that is, byte for byte, the newest
+        frame of an earlier step of its sequence reuses that step's embedding. Consecutive
+        stacks share ``F - 1`` frames, so ``L`` steps cost about ``L + F - 1`` encoder passes
+        instead of ``F * L``. The output and its gradients are :meth:`forward`'s (the encoder
+        maps each frame alone, with no batch statistics), only cheaper."""
+        *lead, fc, h, w = stack.shape
+        if len(lead) < 2 or self.num_frames == 1:
+            return self(stack)
+        return self._along_time(stack.reshape(*lead, self.num_frames, fc // self.num_frames, h, w)).flatten(-2)
+
+    def _along_time(self, frames: torch.Tensor) -> torch.Tensor:
+        """``[..., L, F, C, H, W]`` -> ``[..., L, F, D]``, each distinct frame of a sequence embedded once."""
+        *outer, length, count = frames.shape[:-3]
+        x = frames.reshape(-1, length, count, *frames.shape[-3:])
+        n = x.shape[0]
+        newest = self.encoder(x[:, :, -1]).reshape(n * length, -1)
+        # per stacked frame, its row of a table: the newest frames' embeddings, then the frames embedded anew
+        index = torch.arange(n * length, device=x.device).reshape(n, length, 1).repeat(1, 1, count)
+        anew = torch.zeros(n, length, count, dtype=torch.bool, device=x.device)
+        for k in range(count - 1):
+            # stacked frame k was the newest frame `count - 1 - k` steps earlier; fewer after a
+            # reset, which pads the stack with the episode's first frame
+            found = torch.zeros(n, length, dtype=torch.bool, device=x.device)
+            for back in range(count - 1 - k, -1, -1):
+                if back >= length:
+                    continue
+                same = torch.zeros(n, length, dtype=torch.bool, device=x.device)
+                same[:, back:] = (x[:, back:, k] == x[:, : length - back, -1]).flatten(2).all(-1)
+                same &= ~found
+                index[:, :, k] -= back * same
+                found |= same
+            anew[:, :, k] = ~found
+        rows = anew.nonzero(as_tuple=True)
+        table = newest
+        if rows[0].numel():
+            index[rows] = n * length + torch.arange(rows[0].numel(), device=x.device)
+            table = torch.cat([newest, self.encoder(x[rows]).reshape(rows[0].numel(), -1)])
+        return table[index].reshape(*outer, length, count, -1)
 
 
 def serial_envs(make_one: Callable[[], EnvBase], num_envs: int) -> EnvBase:
@@ -211,25 +252,32 @@ class PPO:
             encoder.to(self.device)
         if self.continuous:  # the action bounds, where the distribution is built
             dist_kwargs = {k: v.to(self.device) for k, v in dist_kwargs.items()}
-        self.actor = ProbabilisticActor(
-            TensorDictSequential(*common, TensorDictModule(self.policy_head, inputs, params)),
-            in_keys=params,
-            spec=action_spec.clone().to(self.device),
-            distribution_class=distribution,
-            distribution_kwargs=dist_kwargs,
-            return_log_prob=True,
-        )
-        self.critic = TensorDictSequential(*common, ValueOperator(self.value_head, in_keys=inputs))
-        self.advantage = GAE(gamma=config.gamma, lmbda=config.lmbda, value_network=self.critic, average_gae=True)
+        policy = TensorDictModule(self.policy_head, inputs, params)
+        value = ValueOperator(self.value_head, in_keys=inputs)
+
+        def actor(module: TensorDictModule) -> ProbabilisticActor:
+            return ProbabilisticActor(module, in_keys=params, spec=action_spec.clone().to(self.device),
+                                      distribution_class=distribution, distribution_kwargs=dist_kwargs, return_log_prob=True)
+
+        # acting (collector, evaluation) and GAE embed the frames themselves
+        self.actor = actor(TensorDictSequential(*common, policy))
+        self.critic = TensorDictSequential(*common, value)
+        # GAE and the loss read the embedding stacks that each update computes (GAE's once per
+        # batch, each frame once; the loss's once per minibatch): a trainable encoder then runs
+        # one pass for both heads, not one per head (the same gradients, half the cost)
+        self._stack = stack if self.trainable else None
+        self.advantage = GAE(gamma=config.gamma, lmbda=config.lmbda, value_network=value if common else self.critic,
+                             average_gae=True)
         self.loss = ClipPPOLoss(
-            self.actor,
-            self.critic,
+            actor(policy) if common else self.actor,
+            value if common else self.critic,
             clip_epsilon=config.clip_epsilon,
             entropy_coeff=config.entropy_coeff,
             critic_coeff=config.critic_coeff,
             clip_value=config.clip_value,
         )
-        self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=config.lr)
+        self._params = [*self.loss.parameters(), *(encoder.parameters() if self.trainable else ())]
+        self.optimizer = torch.optim.Adam(self._params, lr=config.lr)
         self.scaler = grad_scaler(self.device, self.amp)
         self.frames = 0
         self.updates = 0
@@ -320,28 +368,38 @@ class PPO:
         """GAE, then ``epochs`` passes of shuffled minibatches of ClipPPOLoss."""
         cfg = self.config
         with torch.no_grad():
+            if self._stack is not None:
+                for key in ((), ("next",)):
+                    data.set((*key, "embedding_stack"), self._stack.embed_sequences(data[(*key, "pixels_stack")]))
             self.advantage(data)
         flat = data.reshape(-1)
+        # minibatches of single steps, or of whole sequences of one env's consecutive steps
+        length = cfg.sequence_length or 1
+        units = flat.reshape(-1, length) if cfg.sequence_length else flat
+        per_batch = max(1, cfg.minibatch // length)
         sums: dict[str, float] = {}
         for _ in range(cfg.epochs):
-            order = torch.randperm(flat.numel())
-            for start in range(0, flat.numel(), cfg.minibatch):
+            order = torch.randperm(units.shape[0])
+            for start in range(0, units.shape[0], per_batch):
+                batch = units[order[start : start + per_batch]]
                 with autocast(self.device, self.amp):
-                    out = self.loss(flat[order[start : start + cfg.minibatch]])
+                    if self._stack is not None:  # one encoder pass for both heads (and each frame of a sequence once)
+                        batch.set("embedding_stack", self._stack.embed_sequences(batch["pixels_stack"]))
+                    out = self.loss(batch.reshape(-1))
                 total = (out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]).float()
                 if not torch.isfinite(total):
                     raise FloatingPointError(f"the PPO loss is {float(total)} after {self.frames} frames; lower ppo.lr.")
                 self.optimizer.zero_grad(set_to_none=True)
                 self.scaler.scale(total).backward()  # as is unless amp is float16
                 self.scaler.unscale_(self.optimizer)  # the clip reads true gradients
-                nn.utils.clip_grad_norm_(self.loss.parameters(), cfg.max_grad_norm)
+                nn.utils.clip_grad_norm_(self._params, cfg.max_grad_norm)
                 self.scaler.step(self.optimizer)
                 self.scaler.update()
                 self.updates += 1
                 for key in ("loss_objective", "loss_critic", "loss_entropy", "entropy", "clip_fraction", "kl_approx"):
                     if key in out.keys():
                         sums[key] = sums.get(key, 0.0) + float(out[key].detach())
-        steps = cfg.epochs * math.ceil(flat.numel() / cfg.minibatch)
+        steps = cfg.epochs * math.ceil(units.shape[0] / per_batch)
         return {key: value / steps for key, value in sums.items()}
 
     def train(self, frames: int, *, on_batch: Callable[[dict], None] | None = None) -> None:

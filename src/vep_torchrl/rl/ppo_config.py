@@ -22,6 +22,10 @@ class PPOConfig:
     total_frames: int = 1_000_000
     epochs: int = 10
     minibatch: int = 512
+    # 0: minibatches of shuffled single steps; L > 0: of shuffled L-step sequences of one env
+    # (minibatch / L of them), along which an end-to-end encoder embeds each frame once
+    # instead of once per stacked position (FrameStackEncoder: ~num_frames x fewer passes)
+    sequence_length: int = 0
     lr: float = 1e-4
     gamma: float = 0.95
     lmbda: float = 0.95
@@ -65,6 +69,12 @@ class PPOConfig:
             raise ValueError(
                 f"ppo.frames_per_batch ({self.frames_per_batch}) must be a multiple of ppo.num_envs ({self.num_envs})."
             )
+        steps = self.frames_per_batch // self.num_envs
+        if self.sequence_length < 0 or (self.sequence_length and (steps % self.sequence_length
+                                                                  or self.minibatch % self.sequence_length)):
+            raise ValueError(f"ppo.sequence_length must be 0 or divide both the steps per env of a batch "
+                             f"(ppo.frames_per_batch / ppo.num_envs = {steps}) and ppo.minibatch ({self.minibatch}), "
+                             f"got {self.sequence_length!r}.")
         workers = self.collector_workers
         if workers < 0 or (workers and self.num_envs % workers):
             raise ValueError(f"ppo.collector_workers must be 0 or divide ppo.num_envs ({self.num_envs}), got {workers!r}.")
