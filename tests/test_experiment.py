@@ -320,3 +320,22 @@ def test_the_held_out_table_gives_each_probes_range_over_episode_splits_and_whet
     assert "| vep | 0.300 (0.250..0.350) / 0.000 | 0.60 |" in held
     assert f"| tcn | 0.200 (0.100..{max(splits['tcn']):.3f}) / 0.000 | 0.40 |" in held
     assert f"Over 3 partitions of the held-out episodes, {says}." in held
+
+
+def test_learning_figures_read_a_runs_training_episodes():
+    from vep_torchrl.report import learning_figures
+
+    rng = np.random.default_rng(0)
+    ends = np.sort(rng.integers(1, 10_001, 200))
+    returns = rng.normal(100, 30, 200)
+    figures = learning_figures(list(zip(ends.tolist(), returns.tolist(), strict=True)), 10_000, windows=10)
+    assert figures["episodes"] == 200 and figures["agent_steps"] == 10_000
+    assert figures["auc"] == pytest.approx(returns.mean())
+    assert figures["final_return"] == pytest.approx(returns[-20:].mean())  # the last 10% of the episodes
+    for (edge, mean), lo in zip(figures["curve"], range(0, 10_000, 1000), strict=True):
+        assert edge == lo + 1000
+        assert mean == pytest.approx(returns[(ends > lo) & (ends <= lo + 1000)].mean())
+    one = learning_figures([(5, 3.0)], 100)
+    assert (one["auc"], one["final_return"], one["curve"]) == (3.0, 3.0, [[8.0, 3.0]])  # the window (4, 8] of 25
+    with pytest.raises(ValueError, match="no training episode finished in 100 agent steps"):
+        learning_figures([], 100)

@@ -31,7 +31,7 @@ import numpy as np
 from .data.schema import write_json_atomic
 from .suite import get_suite
 
-__all__ = ["confidence_interval", "make_report", "t_quantile_975"]
+__all__ = ["confidence_interval", "learning_figures", "make_report", "t_quantile_975"]
 
 # Student t 97.5% quantiles for 1..30 degrees of freedom (standard tables)
 _T975 = (
@@ -60,6 +60,31 @@ def confidence_interval(values) -> tuple[float, float, int]:
     if x.size == 1:
         return float(x[0]), math.nan, 1
     return float(x.mean()), float(t_quantile_975(x.size - 1) * x.std(ddof=1) / math.sqrt(x.size)), int(x.size)
+
+
+def learning_figures(episode_returns, agent_steps: int, *, tail: float = 0.1, windows: int = 25) -> dict[str, Any]:
+    """A PPO run's figures from its training episodes ``[(agent_steps_when_it_ended, return), ...]``
+    (``metrics.json``'s ``episode_returns``) over a run of ``agent_steps``:
+
+    - ``auc``: the mean return of all training episodes (the area under the learning curve
+      in episodes, the paper's reading of "more reward over training");
+    - ``final_return``: the mean return of the last ``tail`` share of the episodes (at least one);
+    - ``curve``: ``[[agent_steps, mean return], ...]`` of the episodes that ended in each of
+      ``windows`` equal windows of agent steps (windows with no episode left out).
+
+    Raises ``ValueError`` for a run with no finished episode."""
+    pts = np.asarray(episode_returns, dtype=np.float64).reshape(-1, 2)
+    if not len(pts):
+        raise ValueError(f"no training episode finished in {agent_steps} agent steps: nothing to measure; train longer.")
+    if not 0.0 < tail <= 1.0:
+        raise ValueError(f"tail is the share of episodes the final return averages, in (0, 1]; got {tail!r}.")
+    returns = pts[:, 1]
+    last = max(1, math.ceil(tail * len(returns)))
+    edges = np.linspace(0, agent_steps, windows + 1)
+    which = np.clip(np.searchsorted(edges, pts[:, 0], side="left") - 1, 0, windows - 1)
+    curve = [[float(edges[w + 1]), float(returns[which == w].mean())] for w in range(windows) if (which == w).any()]
+    return {"agent_steps": int(agent_steps), "episodes": len(returns), "auc": float(returns.mean()),
+            "final_return": float(returns[-last:].mean()), "curve": curve}
 
 
 def _final(metrics: dict) -> float:
