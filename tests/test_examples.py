@@ -21,6 +21,29 @@ def test_pretrain_example_writes_a_loadable_encoder(tmp_path):
     assert load_encoder(tmp_path / "enc").embed_dim == 64
 
 
+def test_pretrain_example_trains_the_default_vep_and_refuses_a_used_folder(tmp_path):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("pretrain_vep", EXAMPLES / "pretrain_vep.py")
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    from vep_torchrl.pretrain import PretrainConfig, get_method
+
+    args, vep, defaults = example.Args(), get_method("vep"), PretrainConfig()
+    assert vep.sampler_kwargs == {"v_thresh": args.v_thresh}
+    assert vep.loss_kwargs == {"mining": "batch_all", "distance": "euclidean", "normalize": True, "margin": args.margin,
+                               "v_thresh": args.v_thresh}
+    assert (args.batch_size, args.lr, args.embed_dim) == (defaults.batch_size, defaults.optimizer["lr"], defaults.encoder["embed_dim"])
+    assert defaults.optimizer["betas"] == [0.9, 0.999]  # torch.optim.Adam's own, which the example uses
+    (tmp_path / "used").mkdir()
+    (tmp_path / "used" / "mine.txt").write_text("precious")
+    done = subprocess.run([sys.executable, str(EXAMPLES / "pretrain_vep.py"), "--steps", "1", "--out", str(tmp_path / "used")],
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 1 and "exists and is not an empty folder" in done.stderr
+    assert (tmp_path / "used" / "mine.txt").read_text() == "precious"
+    assert "(default: 0.2)" in _run("pretrain_vep.py", "--help")
+
+
 def test_ppo_example_trains_on_a_shooter():
     out = _run("ppo_frozen_encoder.py", "--total-frames", "256", "--frames-per-batch", "128", "--num-envs", "2", "--epochs", "1")
     assert "episodes; mean score of the last 20" in out
