@@ -29,10 +29,12 @@ def test_confidence_intervals_by_hand():
     assert confidence_interval([])[2] == 0
 
 
-def _fake_run(root, method, game, seed, final, curve):
+def _fake_run(root, method, game, seed, final, curve, episodes=None):
     run = root / "train" / method / game / f"seed_{seed}"
     run.mkdir(parents=True)
     metrics = {"curve": [{"frames": f, "mean_return": r} for f, r in curve], "evaluations": [{"frames": curve[-1][0], "mean_return": final, "episodes": 2}]}
+    if episodes is not None:
+        metrics.update(episode_returns=episodes, frames=curve[-1][0])
     (run / "metrics.json").write_text(json.dumps(metrics))
 
 
@@ -339,3 +341,36 @@ def test_learning_figures_read_a_runs_training_episodes():
     assert (one["auc"], one["final_return"], one["curve"]) == (3.0, 3.0, [[8.0, 3.0]])  # the window (4, 8] of 25
     with pytest.raises(ValueError, match="no training episode finished in 100 agent steps"):
         learning_figures([], 100)
+
+
+def test_report_reward_over_training_bootstrap_intervals_and_sample_efficiency(tmp_path):
+    from vep_torchrl.report import bootstrap_interval
+
+    config = ExperimentConfig(run_dir=str(tmp_path), train_games=["SpaceInvaders"], test_games=["Phoenix"],
+                              methods=["vep", "e2e", "random"], seeds=[0, 1, 2])
+    (tmp_path / "experiment.json").write_text(json.dumps({"config": config.to_dict()}))
+    # one episode per window of 40 steps (25 windows of 1000 steps): e2e's return climbs by 1 a
+    # window, vep's by 2, random's stays at 5; seed s adds s to every return
+    returns = {"e2e": lambda k: k, "vep": lambda k: 2 * k, "random": lambda k: 5}
+    for method, ret in returns.items():
+        for s in range(3):
+            episodes = [[40 * k, ret(k) + s] for k in range(1, 26)]
+            _fake_run(tmp_path, method, "Phoenix", s, 0.0, [(500, 0.0), (1000, 0.0)], episodes)
+    report = make_report(tmp_path)
+    vep, e2e = report["cells"]["vep/Phoenix"], report["cells"]["e2e/Phoenix"]
+    assert vep["auc"]["seeds"] == [26.0, 27.0, 28.0] and vep["auc"]["mean"] == 27.0
+    assert e2e["final_return"]["seeds"] == [24.0, 25.0, 26.0]  # the last 3 of 25 episodes: 23, 24, 25 (+ s)
+    assert 26.0 <= vep["auc"]["low"] <= 27.0 <= vep["auc"]["high"] <= 28.0
+    assert (vep["auc"]["mean"], vep["auc"]["low"], vep["auc"]["high"]) == bootstrap_interval([26.0, 27.0, 28.0])
+    # e2e's mean curve (k + 1) reaches its final 25 at window 24 (960 steps), vep's (2k + 1) at 12 (480);
+    # random's (6) reaches its 6 at once (40), vep at window 3 (120)
+    assert vep["sample_efficiency"]["e2e"] == {"target": 25.0, "steps": 480.0, "baseline_steps": 960.0, "ratio": 2.0}
+    assert vep["sample_efficiency"]["random"]["ratio"] == pytest.approx(40 / 120)
+    assert report["cells"]["random/Phoenix"]["sample_efficiency"]["e2e"] == {"target": 25.0, "steps": None,
+                                                                             "baseline_steps": 960.0, "ratio": None}
+    runs = {(r["method"], r["seed"]): r for r in report["runs"]}
+    assert len(runs) == 9 and runs[("vep", 2)]["final_return"] == 2 * 24 + 2 and runs[("vep", 2)]["agent_steps"] == 1000
+    md = (tmp_path / "report" / "report.md").read_text()
+    assert "| Phoenix | vep | 3 | 27 [" in md and "| 2.00 | 0.33 |" in md and "| Phoenix | random | 3 |" in md
+    mean, low, high = bootstrap_interval([5.0])
+    assert mean == 5.0 and math.isnan(low) and math.isnan(high)

@@ -31,7 +31,11 @@ import numpy as np
 from .data.schema import write_json_atomic
 from .suite import get_suite
 
-__all__ = ["confidence_interval", "learning_figures", "make_report", "t_quantile_975"]
+__all__ = ["BASELINES", "bootstrap_interval", "confidence_interval", "learning_figures", "make_report", "steps_to_reach",
+           "t_quantile_975"]
+
+#: the baselines each method's sample efficiency is read against: agent steps to reach their final return
+BASELINES = ("e2e", "random")
 
 # Student t 97.5% quantiles for 1..30 degrees of freedom (standard tables)
 _T975 = (
@@ -87,6 +91,74 @@ def learning_figures(episode_returns, agent_steps: int, *, tail: float = 0.1, wi
             "final_return": float(returns[-last:].mean()), "curve": curve}
 
 
+def bootstrap_interval(values, *, resamples: int = 10_000, seed: int = 0) -> tuple[float, float, float]:
+    """``(mean, low, high)``: the mean of ``values`` and the 2.5 and 97.5 percentiles of the
+    means of ``resamples`` resamples with replacement (a percentile bootstrap over seeds,
+    seeded); ``low`` and ``high`` are NaN for fewer than two values."""
+    x = np.asarray([v for v in values if not math.isnan(v)], dtype=np.float64)
+    if x.size == 0:
+        return math.nan, math.nan, math.nan
+    if x.size == 1:
+        return float(x[0]), math.nan, math.nan
+    means = np.random.default_rng(seed).choice(x, size=(resamples, x.size), replace=True).mean(axis=1)
+    return float(x.mean()), float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
+
+
+def steps_to_reach(curve, threshold: float) -> float:
+    """The agent steps at which a ``[[agent_steps, return], ...]`` curve first reaches
+    ``threshold`` (NaN if it never does)."""
+    for steps, value in curve:
+        if value >= threshold:
+            return float(steps)
+    return math.nan
+
+
+def _mean_curve(figures: list[dict]) -> list[list[float]]:
+    """The seeds' windowed curves (:func:`learning_figures`) averaged on the windows of the
+    shortest run (a seed's windows without an episode are interpolated)."""
+    grid = min((f["curve"] for f in figures), key=lambda c: c[-1][0])
+    steps = np.asarray([p[0] for p in grid])
+    stacked = [np.interp(steps, [p[0] for p in f["curve"]], [p[1] for p in f["curve"]]) for f in figures]
+    return [[float(a), float(b)] for a, b in zip(steps, np.mean(stacked, axis=0), strict=True)]
+
+
+def _transfer_figures(cells: dict, runs: dict, methods: list[str], games: list[str]) -> list[dict]:
+    """Per (method, game) with training episodes recorded: area under the curve and final
+    return (mean and 95% bootstrap interval over seeds) and, against each of
+    :data:`BASELINES` run on the game, the sample efficiency: the agent steps the baseline's
+    mean curve takes to reach its own final return over those the method's takes (> 1: the
+    method gets there sooner; the paper's "3x"). Returns one record per run."""
+    records, figures = [], {}
+    for (method, game), group in runs.items():
+        if not all(m.get("episode_returns") for m in group):
+            continue  # runs from before metrics held every episode, or with none finished
+        figures[(method, game)] = [learning_figures(m["episode_returns"], m["frames"]) for m in group]
+        for m, f in zip(group, figures[(method, game)], strict=True):
+            evaluation = (m.get("evaluations") or [{}])[-1].get("mean_return")
+            records.append({"game": game, "method": method, "seed": m.get("seed"), **f, "evaluation": evaluation})
+    for (method, game), group in figures.items():
+        cell = cells[f"{method}/{game}"]
+        for key in ("auc", "final_return"):
+            mean, low, high = bootstrap_interval([f[key] for f in group])
+            cell[key] = {"mean": mean, "low": low, "high": high, "seeds": [f[key] for f in group]}
+        cell["curve"] = _mean_curve(group)
+    for game in games:
+        for baseline in BASELINES:
+            if (baseline, game) not in figures:
+                continue
+            target = cells[f"{baseline}/{game}"]["final_return"]["mean"]
+            own = steps_to_reach(cells[f"{baseline}/{game}"]["curve"], target)
+            for method in methods:
+                cell = cells.get(f"{method}/{game}")
+                if cell is None or "curve" not in cell:
+                    continue
+                steps = steps_to_reach(cell["curve"], target)
+                cell.setdefault("sample_efficiency", {})[baseline] = {
+                    "target": target, "steps": None if math.isnan(steps) else steps, "baseline_steps": own,
+                    "ratio": None if math.isnan(steps) or math.isnan(own) else own / steps}
+    return records
+
+
 def _final(metrics: dict) -> float:
     evals = metrics.get("evaluations") or []
     if evals:
@@ -123,7 +195,8 @@ def make_report(run_dir: str | Path, *, fraction: float = 0.8, grid_points: int 
     runs: dict[tuple[str, str], list[dict]] = {}
     for path in sorted((root / "train").glob("*/*/seed_*/metrics.json")):
         method, game = path.parts[-4], path.parts[-3]
-        runs.setdefault((method, game), []).append(json.loads(path.read_text()))
+        seed = path.parts[-2].removeprefix("seed_")
+        runs.setdefault((method, game), []).append({**json.loads(path.read_text()), "seed": int(seed) if seed.isdigit() else seed})
     if not runs:
         raise FileNotFoundError(f"{root / 'train'} holds no finished PPO run (metrics.json).")
     methods = [m for m in config["methods"] if any(k[0] == m for k in runs)]
@@ -151,11 +224,14 @@ def make_report(run_dir: str | Path, *, fraction: float = 0.8, grid_points: int 
             cell["frames_to_reach"] = {"fraction": fraction, "threshold": fraction * best if best > 0 else None,
                                        "mean": float(np.mean(reached)) if reached else None, "reached": len(reached), "of": len(reach)}
 
+    records = _transfer_figures(cells, runs, methods, games)
+
     out = root / "report"
     out.mkdir(parents=True, exist_ok=True)
     curves = _plot_curves(runs, methods, games, out / "curves.png", grid_points)
     _plot_finals(cells, methods, games, out / "finals.png")
-    report = {"run_dir": str(root), "scale": config.get("scale", "smoke"), "methods": methods, "games": games, "cells": cells, "curves": curves}
+    report = {"run_dir": str(root), "scale": config.get("scale", "smoke"), "methods": methods, "games": games, "cells": cells,
+              "curves": curves, "runs": records}
     if (root / "diagnostics" / "diagnostics.json").exists():
         report["diagnostics"] = json.loads((root / "diagnostics" / "diagnostics.json").read_text())
     pretraining = {}
@@ -220,6 +296,7 @@ def _markdown(report: dict, config: dict, train_games: set[str]) -> str:
             lines.append(f"| {method} | " + " | ".join(row) + " |")
         lines += ["", f"(return ± CI (normalised score); env frames to reach {cells[next(iter(cells))]['frames_to_reach']['fraction']:.0%} "
                       "of the best method's final return)", ""]
+    lines += _transfer_markdown(report, train_games)
     pre = report.get("pretraining")
     if pre:
         lines += ["## Pretraining health", "",
@@ -262,6 +339,39 @@ def _markdown(report: dict, config: dict, train_games: set[str]) -> str:
         lines += ["", *_probe_ranking(diag["encoders"])]
     lines += ["Plots: `curves.png` (learning curves, 95% bands), `finals.png` (final returns). Data: `report.json`."]
     return "\n".join(lines) + "\n"
+
+
+def _interval(figure: dict) -> str:
+    if math.isnan(figure["low"]):
+        return f"{figure['mean']:.0f}"
+    return f"{figure['mean']:.0f} [{figure['low']:.0f}, {figure['high']:.0f}]"
+
+
+def _transfer_markdown(report: dict, train_games: set[str]) -> list[str]:
+    """The reward over training per (method, game): area under the curve, final return and
+    sample efficiency against the baselines (where the runs recorded their episodes)."""
+    cells = report["cells"]
+    games = [g for g in report["games"] if any("auc" in c for c in cells.values() if c["game"] == g)]
+    if not games:
+        return []
+    lines = ["## Reward over training", "",
+             "Area under the curve (the mean return of every training episode) and final return (the mean of the last 10% "
+             "of training episodes), mean over seeds [95% bootstrap interval]; sample efficiency: the agent steps the "
+             "baseline's mean curve takes to reach its own final return, over the steps the method's takes (> 1: sooner; "
+             "'-': never within the run).", "",
+             "| game | method | seeds | area under the curve | final return | x e2e | x random |", "|---|---|---|---|---|---|---|"]
+    for game in sorted(games, key=lambda g: (g not in train_games, g)):
+        for method in report["methods"]:
+            cell = cells.get(f"{method}/{game}")
+            if cell is None or "auc" not in cell:
+                continue
+            ratios = []
+            for baseline in BASELINES:
+                r = (cell.get("sample_efficiency") or {}).get(baseline)
+                ratios.append("" if r is None else ("-" if r["ratio"] is None else f"{r['ratio']:.2f}"))
+            lines.append(f"| {game} | {method} | {len(cell['auc']['seeds'])} | {_interval(cell['auc'])} | "
+                         f"{_interval(cell['final_return'])} | {ratios[0]} | {ratios[1]} |")
+    return [*lines, ""]
 
 
 def _probe_ranking(encoders: dict) -> list[str]:
