@@ -149,6 +149,38 @@ def test_end_to_end_trains_on_sequences():
     assert not all(torch.equal(a, b) for a, b in zip(before, encoder.parameters(), strict=True))
 
 
+def test_embedding_norm_standardises_the_frozen_stack_and_travels_with_the_agent():
+    torch.manual_seed(0)
+    encoder = ConvEncoder(1, 36, 16).eval()
+    ppo = PPO(TOY, encoder, PPOConfig(**FAST, embedding_norm=256))
+    loc, scale = ppo.norm
+    assert loc.shape == scale.shape == (4 * 16,) and bool((scale > 0).all())
+    actions = torch.randint(0, 2, (20, 4), generator=torch.Generator().manual_seed(1))
+    stacks = []
+    for env in (make_pipeline(TOY, 4, encoder, trainable=False, num_frames=4), ppo.env()):
+        env.set_seed(3)
+        td, out = env.reset(), []
+        for a in actions:
+            td["action"] = a
+            td, td_next = env.step_and_maybe_reset(td)
+            out.append(td["next", "embedding_stack"].clone())
+            td = td_next
+        stacks.append(torch.stack(out))
+    torch.testing.assert_close(stacks[1], (stacks[0] - loc) / scale)
+    # over random play, the standardised stack is centred and of unit spread (the statistics' own kind of data)
+    flat = stacks[1].reshape(-1, 64)
+    assert float(flat.mean(0).abs().mean()) < 0.5 and 0.5 < float(flat.std(0).mean()) < 1.5
+    # a learner without the setting, loaded from this one's state, sees the same stack
+    loaded = PPO(TOY, encoder, PPOConfig(**FAST))
+    assert loaded.norm is None
+    loaded.load_state_dict(ppo.state_dict())
+    assert all(torch.equal(a, b) for a, b in zip(loaded.norm, ppo.norm, strict=True))
+    # an end-to-end encoder learns its own scale: the setting leaves it alone
+    assert PPO(TOY, ConvEncoder(1, 36, 16), PPOConfig(**FAST, embedding_norm=256), trainable_encoder=True).norm is None
+    with pytest.raises(ValueError, match=r"ppo.embedding_norm must be an integer >= 0 \(0: no standardisation\), got -1"):
+        PPOConfig(embedding_norm=-1).validate()
+
+
 class _BrokenToy(ToyClimbEnv):
     def _step(self, tensordict):
         self.calls = getattr(self, "calls", 0) + 1

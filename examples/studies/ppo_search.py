@@ -46,6 +46,9 @@ SETTINGS: dict[str, dict] = {
     "cleanrl_lr1e-3": {"lr": 1e-3, "gamma": 0.99, "epochs": 4, "frames_per_batch": 1024, "minibatch": 256,
                        "sequence_length": 64},
 }
+# each with the frozen embedding stack standardised (ppo.embedding_norm: the statistics of 4,096
+# random-action steps); an end-to-end run ignores it, so e2e runs only under these names
+SETTINGS.update({f"{name}_norm": {**spec, "embedding_norm": 4096} for name, spec in list(SETTINGS.items())})
 #: what every run shares: one worker thread, no collector processes (two runs share the 2 cores)
 COMMON = {"threads": 1, "eval_episodes": 8, "checkpoint_every": 50_000, "logger": "csv"}
 

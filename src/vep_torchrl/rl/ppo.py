@@ -35,6 +35,7 @@ from torchrl.envs import (
     EnvBase,
     ExcludeTransform,
     ExplorationType,
+    ObservationNorm,
     RewardSum,
     SerialEnv,
     TransformedEnv,
@@ -119,14 +120,15 @@ def serial_envs(make_one: Callable[[], EnvBase], num_envs: int) -> EnvBase:
 
 def make_pipeline(
     make_env: EnvFactory, num_envs: int, encoder: nn.Module | None, trainable: bool, num_frames: int, frame_stack: int = 1,
-    device: torch.device | str | None = None,
+    device: torch.device | str | None = None, norm: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> TransformedEnv:
     """``make_env(num_envs)`` seen through the encoder: ``"embedding_stack"`` when frozen,
     ``"pixels_stack"`` when trainable, the env's own observations without an encoder
     (``None``); always an ``"episode_return"`` (the env's own, for envs that report
     unclipped returns, else a ``RewardSum`` of the training reward). ``frame_stack > 1``
     stacks that many observations on channels into each encoder input. A frozen encoder
-    runs on ``device`` (None: where it is)."""
+    runs on ``device`` (None: where it is); ``norm``, a frozen encoder's ``(loc, scale)``,
+    standardises its embedding stack (TorchRL's ``ObservationNorm``: ``(z - loc) / scale``)."""
     env = make_env(num_envs)
     if encoder is None:
         transform = Compose()
@@ -143,6 +145,8 @@ def make_pipeline(
         )
     else:
         transform = encoder_transforms(encoder, num_frames=num_frames, device=device)
+    if norm is not None and encoder is not None and not trainable:
+        transform.append(ObservationNorm(loc=norm[0], scale=norm[1], in_keys=["embedding_stack"], standard_normal=True))
     env = TransformedEnv(env, transform)
     if trainable:
         shape = env.observation_spec["pixels_stack"].shape
@@ -282,6 +286,31 @@ class PPO:
         self.frames = 0
         self.updates = 0
         self.episode_returns: list[tuple[int, float]] = []  # (frames when it ended, return)
+        self.norm: tuple[torch.Tensor, torch.Tensor] | None = None
+        if config.embedding_norm and encoder is not None and not self.trainable:
+            self._set_norm(self._embedding_stats(config.embedding_norm))
+
+    def _embedding_stats(self, steps: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-dimension mean and standard deviation of the embedding stack over ``steps``
+        agent steps of uniformly random actions in this env (its own seed): the frozen
+        encoder's scale, whatever it is, before any learning. Standardising by them is an
+        affine map of the heads' input, so the heads (linear layers) can express the same
+        policies as without it: it conditions the optimisation only (a random encoder's
+        embeddings vary by ~0.003 from frame to frame, far too little for Adam to move a
+        linear policy within a CPU budget)."""
+        env = self._pipeline(self.config.num_envs)
+        try:
+            env.set_seed(self.config.seed + 2)  # neither the training nor the evaluation envs' seeds
+            with torch.no_grad():
+                stack = env.rollout(max(1, steps // self.config.num_envs), break_when_any_done=False)["embedding_stack"]
+        finally:
+            env.close(raise_if_closed=False)
+        flat = stack.reshape(-1, stack.shape[-1]).double()
+        return flat.mean(0).float(), flat.std(0).clamp_min(1e-8).float()
+
+    def _set_norm(self, norm: tuple[torch.Tensor, torch.Tensor]) -> None:
+        self.norm = norm
+        self._pipeline = functools.partial(self._pipeline, norm=norm)
 
     # -- state --------------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -295,6 +324,8 @@ class PPO:
             "frames": self.frames,
             "updates": self.updates,
             "episode_returns": torch.tensor(self.episode_returns, dtype=torch.float64).reshape(-1, 2),
+            # the embedding stack's standardisation, so that a resumed or loaded agent sees what it learned on
+            "embedding_norm": None if self.norm is None else torch.stack(self.norm),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -307,6 +338,8 @@ class PPO:
             self.scaler.load_state_dict(state["scaler"])
         self.frames, self.updates = int(state["frames"]), int(state["updates"])
         self.episode_returns = [(int(f), float(r)) for f, r in state["episode_returns"].tolist()]
+        if state.get("embedding_norm") is not None:
+            self._set_norm((state["embedding_norm"][0], state["embedding_norm"][1]))
 
     # -- collection and updates -----------------------------------------------------------
     def env(self, num_envs: int | None = None) -> TransformedEnv:

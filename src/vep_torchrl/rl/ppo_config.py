@@ -26,6 +26,9 @@ class PPOConfig:
     # (minibatch / L of them), along which an end-to-end encoder embeds each frame once
     # instead of once per stacked position (FrameStackEncoder: ~num_frames x fewer passes)
     sequence_length: int = 0
+    # > 0: agent steps of random actions whose per-dimension mean and standard deviation of
+    # a frozen encoder's embedding stack standardise the heads' input (ObservationNorm); 0: none
+    embedding_norm: int = 0
     lr: float = 1e-4
     gamma: float = 0.95
     lmbda: float = 0.95
@@ -52,6 +55,8 @@ class PPOConfig:
         for name in ("num_envs", "frames_per_batch", "total_frames", "epochs", "minibatch", "num_frames", "frame_stack"):
             if getattr(self, name) < 1:
                 raise ValueError(f"ppo.{name} must be an integer >= 1, got {getattr(self, name)!r}.")
+        if self.embedding_norm < 0:
+            raise ValueError(f"ppo.embedding_norm must be an integer >= 0 (0: no standardisation), got {self.embedding_norm!r}.")
         if self.hidden < 0:
             raise ValueError(f"ppo.hidden must be an integer >= 0 (0: one linear layer per head), got {self.hidden!r}.")
         for name in ("gamma", "lmbda"):
