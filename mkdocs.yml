@@ -81,6 +81,7 @@ nav:
       - Ant maze: ant_maze.md
       - The Atari study: study_atari.md
       - The navigation and ant-maze study: study_nav_ant.md
+      - The transfer study: study_transfer.md
   - API reference:
       - api/index.md
       - vep_torchrl.data: api/data.md

@@ -138,6 +138,34 @@ def test_unknown_keys_are_rejected_with_the_known_keys(tmp_path):
     file.write_text("steps: 3\nlr: 0.1\nbogus: 1\n")
     with pytest.raises(ValueError, match=re.escape("unknown config key(s) ['bogus', 'lr']; known keys: [")):
         PretrainConfig.load(file)
+    with pytest.raises(ValueError, match=re.escape("known keys: ") + ".* Did you mean 'steps' for 'stepz'\\?$"):
+        PretrainConfig.load(None, ["stepz=3"])
+
+
+@pytest.mark.parametrize("override, message", [
+    ("loss.margn=0.3", "unknown setting loss.margn (did you mean loss.margin?): TripletLoss (method 'vep') takes margin, "
+                       "distance, mining, mine_by, value_match, v_thresh, d_thresh, neg_radius, normalize."),
+    ("sampler.q_thresh=0.1", "unknown setting sampler.q_thresh (did you mean sampler.v_thresh?): ValueTripletSampler "
+                             "(method 'vep') takes v_thresh, "),
+    ("encoder.embed_dims=32", "unknown setting encoder.embed_dims (did you mean encoder.embed_dim?): ConvEncoder takes "
+                              "in_channels, image_size, embed_dim."),
+    ("loss={bogus: 1, zzz: 2}", "unknown settings loss.bogus, loss.zzz: TripletLoss (method 'vep') takes margin, "),
+])
+def test_unknown_section_settings_name_what_the_section_takes(override, message):
+    with pytest.raises(ValueError, match="^" + re.escape(message)):
+        PretrainConfig.load(None, [override])
+
+
+def test_section_settings_are_read_through_a_samplers_base_class():
+    from vep_torchrl.config_checks import accepted_keywords
+    from vep_torchrl.samplers import TimeContrastiveSampler
+
+    # TCN's own arguments, then those its **keys pass to its base
+    assert accepted_keywords(TimeContrastiveSampler) == ["d_thresh", "neg_radius", "same_side", "episode_key", "done_key",
+                                                         "task_key", "draw_ahead"]
+    config = PretrainConfig.load(None, ["method=tcn", "sampler.draw_ahead=2", "sampler.d_thresh=3"])
+    assert config.sampler == {"draw_ahead": 2, "d_thresh": 3}
+    assert accepted_keywords(lambda **anything: None) is None  # takes any keyword: nothing to check
 
 
 @pytest.mark.parametrize(
@@ -225,7 +253,7 @@ def test_list_shows_every_method_with_its_defaults(capsys):
         ("encoder.image_size=84", f"encoder ConvEncoder is configured for 1x84x84 frames but the dataset has (1, {SIZE}, {SIZE})"),
         ("encoder.in_channels=3", f"encoder ConvEncoder is configured for 3x{SIZE}x{SIZE} frames but the dataset has (1, {SIZE}, {SIZE})"),
         ("optimizer.name=sgd", "optimizer.name must be one of ['adam', 'adamw'], got 'sgd'."),
-        ("sampler.nope=1", "unexpected keyword argument 'nope'"),
+        ("sampler.nope=1", "unknown setting sampler.nope: ValueTripletSampler (method 'vep') takes v_thresh, "),
         ("steps=0", "steps must be a positive integer, got 0."),
     ],
 )

@@ -113,6 +113,15 @@ def _parse(text: str, source: str | None = None) -> Any:
         raise YamlSyntaxError(f"{where}: {problem} (not valid YAML: fix the syntax there)") from None
 
 
+def _near(unknown: list, known) -> str:
+    """`` Did you mean 'steps' for 'step'?`` for the unknown keys with a close known one ('' if none)."""
+    import difflib
+
+    pairs = [(difflib.get_close_matches(str(k), [str(n) for n in known], n=1, cutoff=0.6), k) for k in unknown]
+    hints = [f"{close[0]!r} for {key!r}" for close, key in pairs if close]
+    return f" Did you mean {', '.join(hints)}?" if hints else ""
+
+
 class YamlConfig:
     """Mixin for dataclass configs: ``load`` (YAML + overrides, merged into the defaults),
     ``from_dict`` (unknown keys rejected, values checked against the fields' types),
@@ -156,7 +165,7 @@ class YamlConfig:
                 raise ValueError(f"{path} must hold a mapping of config keys, got {type(loaded).__name__}.")
             unknown = sorted(set(loaded) - set(data), key=str)
             if unknown:
-                raise ValueError(f"{path}: unknown config key(s) {unknown}; known keys: {sorted(data)}.")
+                raise ValueError(f"{path}: unknown config key(s) {unknown}; known keys: {sorted(data)}.{_near(unknown, data)}")
             merge_sections(data, loaded)
         for item in overrides:
             key, sep, raw = item.partition("=")
@@ -178,7 +187,7 @@ class YamlConfig:
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - known, key=str)
         if unknown:
-            raise ValueError(f"unknown config key(s) {unknown}; known keys: {sorted(known)}.")
+            raise ValueError(f"unknown config key(s) {unknown}; known keys: {sorted(known)}.{_near(unknown, known)}")
         cls.check_types(data)
         config = cls(**data)
         config.validate()

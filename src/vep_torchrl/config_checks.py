@@ -1,16 +1,19 @@
 """Type checks of config values: a value against its dataclass field's annotation, or a
-section's setting against its default, with messages that name the key."""
+section's setting against its default, with messages that name the key; and the keys of a
+section against the keyword arguments of what it configures."""
 
 from __future__ import annotations
 
 import collections.abc
 import dataclasses
+import difflib
+import inspect
 import numbers
 import types
 import typing
 from typing import Any
 
-__all__ = ["check_fields", "check_like", "check_type"]
+__all__ = ["accepted_keywords", "check_fields", "check_keywords", "check_like", "check_type"]
 
 
 def _describe(annotation: Any) -> str:
@@ -118,3 +121,47 @@ def check_fields(config: Any, prefix: str = "") -> None:
     for f in dataclasses.fields(config):
         if f.name in hints:
             check_type(f"{prefix}{f.name}", getattr(config, f.name), hints[f.name])
+
+
+def accepted_keywords(target: Any, *, skip: collections.abc.Collection[str] = ()) -> list[str] | None:
+    """The keyword arguments ``target`` accepts, in signature order: a class's ``__init__``
+    followed along its bases for as long as each passes ``**kwargs`` on (as a sampler's
+    ``**keys`` reach its base class); ``None`` when it takes any keyword (a ``**kwargs`` that
+    ends nowhere known, or no signature to read). ``skip`` leaves out arguments the caller
+    sets itself (a loss's ``encoder``)."""
+    if isinstance(target, type):
+        chain = [c.__dict__["__init__"] for c in target.__mro__ if "__init__" in c.__dict__ and c is not object]
+    else:
+        chain = [target]
+    names: list[str] = []
+    for function in chain:
+        try:
+            params = list(inspect.signature(function).parameters.values())
+        except (TypeError, ValueError):
+            return None
+        if params and params[0].name == "self":
+            params = params[1:]
+        names += [p.name for p in params if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)
+                  and p.name not in skip and p.name not in names]
+        if not any(p.kind is p.VAR_KEYWORD for p in params):
+            return names
+    return None
+
+
+def check_keywords(section: str, given: collections.abc.Iterable[str], target: Any, *, what: str,
+                   skip: collections.abc.Collection[str] = ()) -> None:
+    """Raise one ``ValueError`` line for every key of ``given`` that ``target`` does not take:
+    ``<section>.<key>`` named, the accepted arguments listed, and the nearest one offered
+    for a near miss (``steps`` for ``step``)."""
+    accepted = accepted_keywords(target, skip=skip)
+    if accepted is None:
+        return
+    unknown = [k for k in given if k not in accepted]
+    if not unknown:
+        return
+    hints = []
+    for key in unknown:
+        close = difflib.get_close_matches(str(key), accepted, n=1, cutoff=0.6)
+        hints.append(f"{section}.{key}" + (f" (did you mean {section}.{close[0]}?)" if close else ""))
+    takes = ", ".join(accepted) if accepted else "no settings"
+    raise ValueError(f"unknown setting{'s' if len(unknown) > 1 else ''} {', '.join(hints)}: {what} takes {takes}.")

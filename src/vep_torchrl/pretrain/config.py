@@ -118,6 +118,25 @@ class PretrainConfig(YamlConfig):
         if embed_dim is not None and (not _is_int(embed_dim) or embed_dim < 1):
             raise ValueError(f"encoder.embed_dim must be an integer >= 1, got {embed_dim!r}.")
         self._validate_v_thresh()
+        self._validate_keywords()
+
+    def _validate_keywords(self) -> None:
+        """The ``sampler``, ``loss`` and ``encoder`` sections' keys against the keyword
+        arguments of the method's sampler and loss and of the encoder class (a method
+        registered after the config is read is checked when the run builds it)."""
+        from ..config_checks import check_keywords
+        from ..models.encoders import ENCODERS
+        from .methods import METHODS
+
+        method = METHODS.get(self.method)
+        if method is not None:
+            for section, target in (("sampler", method.sampler), ("loss", method.loss)):
+                name = getattr(target, "__name__", repr(target))
+                check_keywords(section, getattr(self, section), target, what=f"{name} (method {self.method!r})",
+                               skip=("encoder",))
+        cls = ENCODERS.get(self.encoder.get("class"))
+        if cls is not None:
+            check_keywords("encoder", [k for k in self.encoder if k != "class"], cls, what=cls.__name__)
 
     def _validate_probe(self) -> None:
         probe = self.probe_settings
