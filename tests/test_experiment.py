@@ -356,7 +356,15 @@ def test_report_reward_over_training_bootstrap_intervals_and_sample_efficiency(t
         for s in range(3):
             episodes = [[40 * k, ret(k) + s] for k in range(1, 26)]
             _fake_run(tmp_path, method, "Phoenix", s, 0.0, [(500, 0.0), (1000, 0.0)], episodes)
+    for s in range(3):  # vep's pretrainings: a probe that rises with the seed, a ratio that falls
+        run = tmp_path / "pretrain" / "vep" / f"seed_{s}"
+        run.mkdir(parents=True)
+        last = {"step": 10, "probe_r2": 0.1 * s, "probe_nn_ratio": 1.0 - 0.1 * s, "probe_triplet_acc": 0.5}
+        (run / "summary.json").write_text(json.dumps({"collapse": {}, "probe": {"last": last, "curve": [last]}}))
     report = make_report(tmp_path)
+    correlation = report["probe_correlation"]["Phoenix"]
+    assert correlation["probe_r2"] == {"figure": "source R²", "rho": pytest.approx(1.0), "runs": 3}
+    assert correlation["probe_nn_ratio"]["rho"] == pytest.approx(-1.0) and math.isnan(correlation["probe_triplet_acc"]["rho"])
     vep, e2e = report["cells"]["vep/Phoenix"], report["cells"]["e2e/Phoenix"]
     assert vep["auc"]["seeds"] == [26.0, 27.0, 28.0] and vep["auc"]["mean"] == 27.0
     assert e2e["final_return"]["seeds"] == [24.0, 25.0, 26.0]  # the last 3 of 25 episodes: 23, 24, 25 (+ s)
@@ -374,3 +382,20 @@ def test_report_reward_over_training_bootstrap_intervals_and_sample_efficiency(t
     assert "| Phoenix | vep | 3 | 27 [" in md and "| 2.00 | 0.33 |" in md and "| Phoenix | random | 3 |" in md
     mean, low, high = bootstrap_interval([5.0])
     assert mean == 5.0 and math.isnan(low) and math.isnan(high)
+
+
+def test_rank_correlation_matches_scipy_with_ties():
+    from scipy.stats import spearmanr
+
+    from vep_torchrl.report import rank_correlation
+
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        n = int(rng.integers(3, 12))
+        x, y = rng.integers(0, 4, n).astype(float), rng.normal(size=n)  # x has ties
+        expected = spearmanr(x, y).statistic
+        got = rank_correlation(x, y)
+        assert (math.isnan(got) and math.isnan(expected)) or got == pytest.approx(expected)
+    assert math.isnan(rank_correlation([1, 2], [2, 1]))
+    with pytest.raises(ValueError, match="two sequences of one length, got 3 and 2"):
+        rank_correlation([1, 2, 3], [1, 2])

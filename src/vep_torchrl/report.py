@@ -31,11 +31,14 @@ import numpy as np
 from .data.schema import write_json_atomic
 from .suite import get_suite
 
-__all__ = ["BASELINES", "bootstrap_interval", "confidence_interval", "learning_figures", "make_report", "steps_to_reach",
-           "t_quantile_975"]
+__all__ = ["BASELINES", "PROBE_FIGURES", "bootstrap_interval", "confidence_interval", "learning_figures", "make_report",
+           "rank_correlation", "steps_to_reach", "t_quantile_975"]
 
 #: the baselines each method's sample efficiency is read against: agent steps to reach their final return
 BASELINES = ("e2e", "random")
+#: the online probe's last figures (docs/pretraining.md) read against PPO's area under the curve
+PROBE_FIGURES = {"probe_r2": "source R²", "probe_r2_unseen_own": "unseen own-probe R²", "probe_nn_ratio": "NN ratio",
+                 "probe_triplet_acc": "triplet accuracy"}
 
 # Student t 97.5% quantiles for 1..30 degrees of freedom (standard tables)
 _T975 = (
@@ -159,6 +162,50 @@ def _transfer_figures(cells: dict, runs: dict, methods: list[str], games: list[s
     return records
 
 
+def rank_correlation(x, y) -> float:
+    """Spearman's rank correlation of two sequences (ties share their mean rank); NaN for
+    fewer than 3 pairs or a constant sequence."""
+    a, b = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    if a.size != b.size:
+        raise ValueError(f"rank_correlation needs two sequences of one length, got {a.size} and {b.size}.")
+    if a.size < 3:
+        return math.nan
+
+    def ranks(v: np.ndarray) -> np.ndarray:
+        order = np.argsort(v, kind="stable")
+        r = np.empty(v.size)
+        r[order] = np.arange(v.size, dtype=np.float64)
+        for value in np.unique(v):  # ties: their mean rank
+            r[v == value] = r[v == value].mean()
+        return r
+
+    ra, rb = ranks(a), ranks(b)
+    if ra.std() == 0 or rb.std() == 0:
+        return math.nan
+    return float(np.corrcoef(ra, rb)[0, 1])
+
+
+def _probe_correlations(pretraining: dict, records: list[dict]) -> dict[str, dict]:
+    """Per game, Spearman's correlation between each pretraining's last probe figures
+    (:data:`PROBE_FIGURES`) and the area under the curve of the PPO run on its encoder (a
+    per-seed pretraining ``vep/seed_1`` with PPO seed 1; a shared one ``vep`` with every seed)."""
+    out: dict[str, dict] = {}
+    for game in sorted({r["game"] for r in records}):
+        pairs = []
+        for r in records:
+            if r["game"] != game:
+                continue
+            probe = (pretraining.get(f"{r['method']}/seed_{r['seed']}") or pretraining.get(r["method"]) or {}).get("probe_last")
+            if probe:
+                pairs.append((probe, r["auc"]))
+        for key, label in PROBE_FIGURES.items():
+            found = [(p[key], auc) for p, auc in pairs if isinstance(p.get(key), (int, float))]
+            if len(found) >= 3:
+                rho = rank_correlation(*zip(*found, strict=True))
+                out.setdefault(game, {})[key] = {"figure": label, "rho": rho, "runs": len(found)}
+    return out
+
+
 def _final(metrics: dict) -> float:
     evals = metrics.get("evaluations") or []
     if evals:
@@ -242,6 +289,7 @@ def make_report(run_dir: str | Path, *, fraction: float = 0.8, grid_points: int 
                              "probe_first": (probe.get("curve") or [None])[0]}
     if pretraining:
         report["pretraining"] = pretraining
+        report["probe_correlation"] = _probe_correlations(pretraining, records)
     markdown = _markdown(report, config, train_games)
     (out / "report.md").write_text(markdown)
     write_json_atomic(out / "report.json", report)
@@ -297,6 +345,16 @@ def _markdown(report: dict, config: dict, train_games: set[str]) -> str:
         lines += ["", f"(return ± CI (normalised score); env frames to reach {cells[next(iter(cells))]['frames_to_reach']['fraction']:.0%} "
                       "of the best method's final return)", ""]
     lines += _transfer_markdown(report, train_games)
+    correlations = report.get("probe_correlation")
+    if correlations:
+        lines += ["## Do the probes predict PPO's reward?", "",
+                  "Spearman's rank correlation, over the PPO runs on pretrained encoders, between each pretraining's last "
+                  "online-probe figure and the area under the curve of the run on that encoder.", "",
+                  "| game | " + " | ".join(PROBE_FIGURES.values()) + " | runs |", "|---" * (len(PROBE_FIGURES) + 2) + "|"]
+        for game, row in correlations.items():
+            cells_ = [f"{row[k]['rho']:.2f}" if k in row and not math.isnan(row[k]["rho"]) else "" for k in PROBE_FIGURES]
+            lines.append(f"| {game} | " + " | ".join(cells_) + f" | {max(r['runs'] for r in row.values())} |")
+        lines.append("")
     pre = report.get("pretraining")
     if pre:
         lines += ["## Pretraining health", "",
