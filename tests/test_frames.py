@@ -1,6 +1,8 @@
 """GrayFrames and ResizeFrames: a user's own gymnasium Atari env composed with TorchRL
 transforms and the frozen encoder, and the values checked against computations by hand."""
 
+import re
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -116,7 +118,7 @@ def test_resize_of_a_constant_image_is_constant():
             assert out.shape == (2, 3, 1, 84, 84) and out.dtype == dtype
             assert torch.allclose(out.double(), torch.full(out.shape, value, dtype=torch.float64), rtol=0, atol=1e-6), mode
             assert dtype != torch.uint8 or torch.all(out == value)  # integers exactly
-    up = ResizeFrames(40, 50)._apply_transform(torch.full((3, 20, 10), 9, dtype=torch.uint8))
+    up = ResizeFrames(height=40, width=50)._apply_transform(torch.full((3, 20, 10), 9, dtype=torch.uint8))
     assert up.shape == (3, 40, 50) and torch.all(up == 9)
 
 
@@ -124,15 +126,15 @@ def test_area_resize_averages_blocks_and_layouts_agree():
     torch.manual_seed(0)
     frames = torch.randint(0, 256, (4, 3, 8, 6), dtype=torch.uint8)
     blocks = frames.double().reshape(4, 3, 4, 2, 3, 2).mean((3, 5))  # 2x2 block means
-    out = ResizeFrames(4, 3, mode="area")._apply_transform(frames)
+    out = ResizeFrames(height=4, width=3, mode="area")._apply_transform(frames)
     assert out.shape == (4, 3, 4, 3) and out.dtype == torch.uint8
     assert torch.equal(out, blocks.round().to(torch.uint8))
     # channels-last frames and extra leading dimensions give the same pixels
-    hwc = ResizeFrames(4, 3, mode="area", channels_last=True)._apply_transform(frames.permute(0, 2, 3, 1).contiguous())
+    hwc = ResizeFrames(height=4, width=3, mode="area", channels_last=True)._apply_transform(frames.permute(0, 2, 3, 1).contiguous())
     assert torch.equal(hwc.permute(0, 3, 1, 2), out)
-    stacked = ResizeFrames(4, 3, mode="area")._apply_transform(frames.reshape(2, 2, 3, 8, 6))
+    stacked = ResizeFrames(height=4, width=3, mode="area")._apply_transform(frames.reshape(2, 2, 3, 8, 6))
     assert torch.equal(stacked.reshape(4, 3, 4, 3), out)
-    assert ResizeFrames(8, 6)._apply_transform(frames) is frames  # already the size
+    assert ResizeFrames(height=8, width=6)._apply_transform(frames) is frames  # already the size
 
 
 def test_default_resize_is_close_to_ale_preprocessing():
@@ -167,7 +169,7 @@ def test_specs_keep_kind_dtype_and_bounds():
     gray = GrayFrames().transform_observation_spec(spec.clone())["pixels"]
     assert isinstance(gray, Bounded) and gray.shape == (2, 1, 100, 120) and gray.dtype == torch.uint8
     assert torch.all(gray.space.low == 0) and torch.all(gray.space.high == 255)
-    small = ResizeFrames(84, 64).transform_observation_spec(Composite(pixels=gray))["pixels"]
+    small = ResizeFrames(height=84, width=64).transform_observation_spec(Composite(pixels=gray))["pixels"]
     assert isinstance(small, Bounded) and small.shape == (2, 1, 84, 64) and small.dtype == torch.uint8
     assert torch.all(small.space.high == 255)
     # bounds that differ per channel map to the gray of the bounds
@@ -198,6 +200,28 @@ def test_errors_say_what_is_wrong():
         ResizeFrames(84, mode="area", antialias=True)
     with pytest.raises(ValueError, match="positive integer"):
         ResizeFrames(0)
+
+
+def test_resize_frames_takes_torchrls_resize_names_and_refuses_the_ambiguous_call():
+    frames = torch.arange(2 * 3 * 8 * 6, dtype=torch.uint8).reshape(2, 3, 8, 6)
+    named = ResizeFrames(height=4, width=3, mode="area")
+    # TorchRL's Resize(w, h, interpolation=) names give the same transform
+    for same in (ResizeFrames(w=3, h=4, interpolation="area"), ResizeFrames(width=3, height=4, mode="area")):
+        assert torch.equal(same._apply_transform(frames), named._apply_transform(frames))
+    assert (ResizeFrames(84).height, ResizeFrames(84).width) == (84, 84) == (ResizeFrames(w=84).height, ResizeFrames(h=84).width)
+    assert (ResizeFrames(height=84).width, ResizeFrames(84, 84).width) == (84, 84)
+    message = re.escape("ResizeFrames(4, 3) is ambiguous: TorchRL's Resize reads two sizes as (w, h), this transform read "
+                        "them as (height, width). Name them: ResizeFrames(height=4, width=3) or ResizeFrames(w=3, h=4).")
+    with pytest.raises(ValueError, match=message):
+        ResizeFrames(4, 3)
+    with pytest.raises(ValueError, match="not both"):
+        ResizeFrames(84, w=84)
+    with pytest.raises(ValueError, match="not both"):
+        ResizeFrames(height=84, h=84)
+    with pytest.raises(ValueError, match="mode or interpolation"):
+        ResizeFrames(84, mode="area", interpolation="area")
+    with pytest.raises(ValueError, match="needs a size"):
+        ResizeFrames()
     with pytest.raises(KeyError, match="does not observe"):
         GrayFrames(["rgb"]).transform_observation_spec(Composite(pixels=Unbounded(shape=(3, 4, 4))))
 

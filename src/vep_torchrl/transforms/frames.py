@@ -172,18 +172,50 @@ class GrayFrames(_FrameTransform):
         return f"{type(self).__name__}(in_keys={self.in_keys}, out_keys={self.out_keys}, channels_last={self.channels_last})"
 
 
+def _resize_size(size: tuple, height, width, w, h) -> tuple:
+    """``(height, width)`` from ResizeFrames' arguments; refuses the calls a reader of
+    TorchRL's ``Resize(w, h)`` could misread."""
+    if (w is not None or h is not None) and (height is not None or width is not None or size):
+        raise ValueError("ResizeFrames takes its size as height= / width= (or one positional size), or as TorchRL "
+                         "Resize's w= / h=, not both.")
+    if w is not None or h is not None:
+        return (w if h is None else h), (h if w is None else w)
+    if len(size) > 2:
+        raise ValueError(f"ResizeFrames takes one or two sizes, got {len(size)}: {size}.")
+    if size and (height is not None or width is not None):
+        raise ValueError("ResizeFrames takes a positional size or height= / width=, not both.")
+    if len(size) == 2:
+        if size[0] != size[1]:
+            raise ValueError(f"ResizeFrames{size} is ambiguous: TorchRL's Resize reads two sizes as (w, h), this "
+                             f"transform read them as (height, width). Name them: ResizeFrames(height={size[0]}, "
+                             f"width={size[1]}) or ResizeFrames(w={size[1]}, h={size[0]}).")
+        return size[0], size[1]
+    if size:
+        return size[0], size[0]
+    if height is None and width is None:
+        raise ValueError("ResizeFrames needs a size: ResizeFrames(84), or height= and width=.")
+    return (width if height is None else height), (height if width is None else width)
+
+
 class ResizeFrames(_FrameTransform):
     """Resize frames to ``height`` x ``width`` with ``torch.nn.functional.interpolate``.
 
     Args:
-        height: the output height (rows).
-        width: the output width (columns); default ``height``.
+        size: one positional size for square frames (``ResizeFrames(84)``), or two equal
+            ones. Two different positional sizes are refused: TorchRL's ``Resize`` reads
+            them as ``(w, h)``, and a swap would transpose every frame silently; name them.
+        height, width: the output height (rows) and width (columns); either defaults to
+            the other.
+        w, h: the same sizes under TorchRL ``Resize``'s names (``ResizeFrames(w=160, h=84)``),
+            so that a pipeline can swap one transform for the other; not mixed with
+            ``height`` / ``width``.
         mode: ``"bilinear"`` (default, with ``antialias``: a triangle filter as wide as the
             scale, what torchvision's and PIL's bilinear resize do, good for shrinking and
             enlarging), ``"area"`` (averages over source pixels; for shrinking),
             ``"nearest"`` or ``"nearest-exact"``. Modes that overshoot (bicubic) are not
             offered: every output pixel stays within the range of the input pixels, so the
-            bounds of the spec stay true.
+            bounds of the spec stay true. ``interpolation`` is the same setting under
+            TorchRL ``Resize``'s name.
         antialias: low-pass filter when shrinking (``bilinear`` only); default: on for
             ``bilinear``.
         channels_last: ``False`` for ``[..., C, H, W]``, ``True`` for ``[..., H, W, C]``;
@@ -198,19 +230,25 @@ class ResizeFrames(_FrameTransform):
 
     def __init__(
         self,
-        height: int,
+        *size: int,
+        height: int | None = None,
         width: int | None = None,
-        *,
-        mode: str = "bilinear",
+        w: int | None = None,
+        h: int | None = None,
+        mode: str | None = None,
+        interpolation: str | None = None,
         antialias: bool | None = None,
         channels_last: bool | None = None,
         in_keys: Sequence[NestedKey] | None = None,
         out_keys: Sequence[NestedKey] | None = None,
     ):
-        width = height if width is None else width
-        for name, size in (("height", height), ("width", width)):
-            if isinstance(size, bool) or not isinstance(size, int) or size < 1:
-                raise ValueError(f"ResizeFrames' {name} must be a positive integer, got {size!r}.")
+        height, width = _resize_size(size, height, width, w, h)
+        if mode is not None and interpolation is not None:
+            raise ValueError("ResizeFrames takes mode or interpolation (TorchRL Resize's name for it), not both.")
+        mode = mode or interpolation or "bilinear"
+        for name, value in (("height", height), ("width", width)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"ResizeFrames' {name} must be a positive integer, got {value!r}.")
         if mode not in _MODES:
             raise ValueError(f"ResizeFrames' mode must be one of {list(_MODES)}, got {mode!r}.")
         if antialias is None:
