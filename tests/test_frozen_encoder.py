@@ -2,6 +2,7 @@
 Compose, replay buffers and check_env_specs."""
 
 import functools
+import re
 
 import pytest
 import torch
@@ -169,3 +170,23 @@ def test_a_plain_module_gets_its_embedding_width_from_the_spec():
     env = TransformedEnv(toy_env(), Compose(FrozenEncoder(Mean()), CatFrames(N=2, dim=-1, in_keys=["embedding"], out_keys=["stack"])))
     check_env_specs(env)
     assert env.observation_spec["embedding"].shape == (1,) and env.rollout(3)["stack"].shape == (3, 2)
+
+
+@pytest.mark.parametrize("shape, fix", [
+    ((210, 160, 3), "put ToTensorImage(from_int=False, dtype=torch.uint8) (channels-last frames to [C, H, W]), GrayFrames() "
+                    "(RGB to gray), ResizeFrames(84) before the encoder"),
+    ((3, 84, 84), "put GrayFrames() (RGB to gray) before the encoder"),
+    ((1, 64, 64), "put ResizeFrames(84) before the encoder"),
+    ((2, 84, 84), "2 channels where the encoder takes 1, which no resizing fixes"),
+])
+def test_a_frame_mismatch_names_the_env_transforms_that_fix_it(shape, fix):
+    from vep_torchrl.transforms.frozen_encoder import check_frame_shape
+
+    with pytest.raises(ValueError, match=re.escape(f"the encoder takes frames of shape (1, 84, 84) but the env's 'pixels' are {shape}: {fix}")):
+        check_frame_shape(ConvEncoder(1, 84, 16), shape)
+
+
+def test_the_repr_names_the_checkpoint(tmp_path):
+    path = save_encoder(ConvEncoder(1, 36, 8), tmp_path / "enc")
+    assert f"checkpoint={str(path)!r}" in repr(FrozenEncoder(path))
+    assert "checkpoint" not in repr(FrozenEncoder(ConvEncoder(1, 36, 8)))

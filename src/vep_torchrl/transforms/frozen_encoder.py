@@ -53,11 +53,16 @@ class FrozenEncoder(Transform):
     ):
         if len(in_keys) != len(out_keys):
             raise ValueError(f"in_keys {list(in_keys)} and out_keys {list(out_keys)} must pair up one to one.")
+        #: the checkpoint folder the encoder was loaded from (None: given as a module)
+        self.checkpoint = None
         if isinstance(encoder, (str, os.PathLike)):
-            encoder = load_encoder(encoder)
+            checkpoint, encoder = os.fspath(encoder), load_encoder(encoder)
+        else:
+            checkpoint = None
         if not isinstance(encoder, nn.Module):
             raise TypeError(f"encoder must be an nn.Module or a checkpoint path, got {type(encoder).__name__}.")
         super().__init__(in_keys=list(in_keys), out_keys=list(out_keys))
+        self.checkpoint = checkpoint
         self.encoder = encoder.to(device) if device is not None else encoder
         self.encoder.eval().requires_grad_(False)
         self.del_keys = bool(del_keys)
@@ -112,21 +117,36 @@ class FrozenEncoder(Transform):
         return observation_spec
 
     def __repr__(self) -> str:
+        source = f", checkpoint={str(self.checkpoint)!r}" if self.checkpoint is not None else ""
         return (
-            f"{type(self).__name__}(encoder={type(self.encoder).__name__}, in_keys={self.in_keys}, "
+            f"{type(self).__name__}(encoder={type(self.encoder).__name__}{source}, in_keys={self.in_keys}, "
             f"out_keys={self.out_keys}, del_keys={self.del_keys})"
         )
 
 
 def check_frame_shape(encoder: nn.Module, shape: Sequence[int], key: NestedKey = PIXELS) -> None:
-    """Raise if ``encoder`` (with an ``input_shape``) cannot take frames of ``shape[-3:]``."""
+    """Raise if ``encoder`` (with an ``input_shape``) cannot take frames of ``shape[-3:]``,
+    naming the env transforms that would make them fit."""
     expected = getattr(encoder, "input_shape", None)
-    if expected is not None and tuple(shape[-3:]) != tuple(expected):
-        raise ValueError(
-            f"the encoder takes frames of shape {tuple(expected)} but the env's {key!r} are "
-            f"{tuple(shape[-3:])}: build the env with matching frames (grayscale, size) "
-            "or pretrain an encoder on them."
-        )
+    if expected is None or tuple(shape[-3:]) == tuple(expected):
+        return
+    c, h, w = (int(v) for v in expected)
+    frames = [int(v) for v in shape[-3:]]
+    add = []
+    if frames[-1] in (1, 3) and frames[-1] < min(frames[:2]) and frames[0] not in (1, 3):  # channels-last [H, W, C]
+        add.append("ToTensorImage(from_int=False, dtype=torch.uint8) (channels-last frames to [C, H, W])")
+        frames = [frames[2], frames[0], frames[1]]
+    channels = frames[0] == c or (frames[0] == 3 and c == 1)
+    if frames[0] == 3 and c == 1:
+        add.append("GrayFrames() (RGB to gray)")
+    if tuple(frames[1:]) != (h, w):
+        add.append(f"ResizeFrames({h})" if h == w else f"ResizeFrames(height={h}, width={w})")
+    head = f"the encoder takes frames of shape {tuple(expected)} but the env's {key!r} are {tuple(shape[-3:])}"
+    if not channels:
+        raise ValueError(f"{head}: {frames[0]} channels where the encoder takes {c}, which no resizing fixes; build the env "
+                         "with the frames the encoder was pretrained on, or pretrain an encoder on these frames.")
+    raise ValueError(f"{head}: put {', '.join(add)} before the encoder in the env's transforms (docs/composing.md), or "
+                     "pretrain an encoder on these frames.")
 
 
 def encoder_transforms(
