@@ -45,10 +45,19 @@ class Args:
     seed: int = 0
 
 
+HELP = {"game": "the shooter to train on", "encoder": "a checkpoint folder (empty: a frozen random ConvEncoder)",
+        "num_envs": "envs stepped side by side", "total_frames": "agent steps to train for",
+        "frames_per_batch": "agent steps per rollout batch", "epochs": "passes over each batch",
+        "minibatch": "samples per gradient step", "lr": "Adam's learning rate", "gamma": "the discount",
+        "lmbda": "GAE's lambda", "clip_epsilon": "PPO's ratio clip", "entropy_coeff": "the entropy bonus's weight",
+        "max_grad_norm": "the gradient-norm clip", "seed": "seeds the envs and the weights"}
+
+
 def parse() -> Args:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     for f in dataclasses.fields(Args):
-        parser.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=f.default)
+        parser.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=f.default,
+                            help=f"{HELP[f.name]} (default: {f.default!r})")
     return Args(**vars(parser.parse_args()))
 
 
@@ -73,7 +82,7 @@ def main(args: Args) -> None:
                           auto_register_policy_transforms=False)
 
     scores = []
-    bar = tqdm(total=args.total_frames, desc=f"ppo {args.game}", unit="frame")
+    bar = tqdm(total=args.total_frames, desc=f"ppo {args.game}", unit="frame", disable=None)  # quiet when not a terminal
     for data in collector:
         done = data["next", "done"].squeeze(-1)
         scores += data["next", "episode_return"][done].flatten().tolist()  # unclipped game scores

@@ -5,6 +5,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 import torch
 
 from vep_torchrl import OfflineDataset
@@ -96,3 +97,16 @@ def test_module_entry_point_errors_are_one_line(tmp_path):
     done = subprocess.run([sys.executable, "-m", "vep_torchrl.cli", "inspect"], capture_output=True, text=True)
     assert done.returncode == 2
     assert done.stderr == "error: vep inspect: the following arguments are required: path (see `vep inspect --help`)\n"
+
+
+def test_help_gives_each_flag_its_default_and_lists_every_method(capsys):
+    from vep_torchrl.pretrain import METHODS
+
+    with pytest.raises(SystemExit):
+        main(["toy", "--help"])
+    text = capsys.readouterr().out
+    assert "episodes per task (default: 20)" in text and "seeds the episodes (default: 0)" in text
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert all(name in text for name in METHODS)

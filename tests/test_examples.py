@@ -47,6 +47,7 @@ def test_pretrain_example_trains_the_default_vep_and_refuses_a_used_folder(tmp_p
 def test_ppo_example_trains_on_a_shooter():
     out = _run("ppo_frozen_encoder.py", "--total-frames", "256", "--frames-per-batch", "128", "--num-envs", "2", "--epochs", "1")
     assert "episodes; mean score of the last 20" in out
+    assert "Adam's learning rate (default: 0.0001)" in _run("ppo_frozen_encoder.py", "--help")
 
 
 def test_navigation_data_quality_study_runs_and_plots(tmp_path):

@@ -26,6 +26,11 @@ class _Parser(argparse.ArgumentParser):
     #: (imported only then, so that ``vep --help`` stays fast)
     config_class: str | None = None
 
+    def __init__(self, *args, **kwargs):
+        # every flag's --help line ends with its default
+        kwargs.setdefault("formatter_class", argparse.ArgumentDefaultsHelpFormatter)
+        super().__init__(*args, **kwargs)
+
     def error(self, message: str):
         raise UsageError(f"{self.prog}: {message} (see `{self.prog} --help`)")
 
@@ -74,12 +79,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="treat a final episode without done as truncated")
     p.set_defaults(func=commands.cmd_values)
 
-    p = sub.add_parser("toy", help="generate the toy dataset (value visible in the frames)")
-    p.add_argument("path")
-    p.add_argument("--tasks", type=int, default=2)
+    p = sub.add_parser("toy", help="generate the toy dataset (value visible in the frames)",
+                       description="Generate the toy dataset: a marker's random walk up a track to a goal line, its "
+                                   "height the value; each task draws the track with its own background, brightness "
+                                   "and marker (docs/datasets.md). Writes an OfflineDataset into PATH.")
+    p.add_argument("path", help="the dataset folder to write (new or empty)")
+    p.add_argument("--tasks", type=int, default=2, help="tasks (each its own look)")
     p.add_argument("--episodes", type=int, default=20, help="episodes per task")
-    p.add_argument("--max-steps", type=int, default=100)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-steps", type=int, default=100, help="the longest episode, in steps")
+    p.add_argument("--seed", type=int, default=0, help="seeds the episodes")
     p.set_defaults(func=commands.cmd_toy)
 
     p = sub.add_parser("import", help="import a published dataset from a local folder")
@@ -136,7 +144,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = _config_command(
         sub,
         "pretrain",
-        "pretrain an encoder (vep, vep_temporal, tcn, vip, som, vr)",
+        "pretrain an encoder (vep, vep_eq1, vep_infonce, vep_temporal, tcn, vip, som, vr; --list)",
         "Pretrain an encoder, e.g. `vep pretrain dataset=data/toy method=vep steps=500 "
         "sampler.v_thresh=0.05`. Runs unchanged under torchrun.",
         "vep_torchrl.pretrain:PretrainConfig",
