@@ -275,7 +275,7 @@ def make_report(run_dir: str | Path, *, fraction: float = 0.8, grid_points: int 
 
     out = root / "report"
     out.mkdir(parents=True, exist_ok=True)
-    curves = _plot_curves(runs, methods, games, out / "curves.png", grid_points)
+    curves = _plot_curves(runs, methods, games, out / "curves.png", grid_points, suite.reference_score)
     _plot_finals(cells, methods, games, out / "finals.png")
     report = {"run_dir": str(root), "scale": config.get("scale", "smoke"), "methods": methods, "games": games, "cells": cells,
               "curves": curves, "runs": records}
@@ -448,15 +448,20 @@ def _probe_ranking(encoders: dict) -> list[str]:
     return [f"Over {count} partitions of the held-out episodes, the probe R² of {best} stays above every other encoder's.", ""]
 
 
-def _plot_curves(runs, methods, games, path: Path, grid_points: int) -> dict:
+def _plot_curves(runs, methods, games, path: Path, grid_points: int, reference=None) -> dict:
+    """Learning curves per game (mean and 95% band over seeds); with ``reference`` (a
+    game's reference score, or None), a second row normalised by it."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     summary: dict[str, dict] = {}
-    fig, axes = plt.subplots(1, len(games), figsize=(4.5 * len(games), 3.4), squeeze=False)
-    for ax, game in zip(axes[0], games, strict=True):
+    scores = {game: reference(game) if reference else None for game in games}
+    rows = 2 if any(scores.values()) else 1
+    fig, axes = plt.subplots(rows, len(games), figsize=(4.5 * len(games), 3.4 * rows), squeeze=False)
+    for column, game in enumerate(games):
+        ax = axes[0][column]
         for method in methods:
             group = [_curve(m) for m in runs.get((method, game), [])]
             group = [(f, r) for f, r in group if f.size]
@@ -470,11 +475,16 @@ def _plot_curves(runs, methods, games, path: Path, grid_points: int) -> dict:
             ax.plot(grid, mean, label=method)
             ax.fill_between(grid, mean - half, mean + half, alpha=0.2)
             summary[f"{method}/{game}"] = {"frames": grid.tolist(), "mean": mean.tolist(), "ci95": half.tolist()}
+            if rows == 2 and scores[game]:
+                axes[1][column].plot(grid, mean / scores[game], label=method)
+                axes[1][column].fill_between(grid, (mean - half) / scores[game], (mean + half) / scores[game], alpha=0.2)
         ax.set_title(game)
         ax.set_xlabel("env frames")
         ax.set_ylabel("return (last 20 episodes)")
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=8)
+        if rows == 2:
+            axes[1][column].set(xlabel="env frames", ylabel=f"normalised return (/ {scores[game]:g})" if scores[game] else "")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
