@@ -32,6 +32,10 @@ pretrain:
   probe: {every: 1000, held_out: 0.1, frames_per_task: 2000}
 diagnostics: {frames_per_game: 20000, frames_per_task: 2000}
 train:
+  # PPO's settings are chosen on the baselines (e2e, random) by examples/studies/ppo_search.py
+  # and are not chosen yet: at 250k agent steps on SpaceInvaders no candidate learned
+  # (docs/study_transfer.md). Until they are, this section holds the budget floor and the
+  # authors' RLlib settings (PPOConfig's defaults), and no PPO run of this config is a result.
   threads: 1
   ppo: {total_frames: 250000, collector_workers: 0}
   eval_every: 0
