@@ -399,3 +399,12 @@ def test_rank_correlation_matches_scipy_with_ties():
     assert math.isnan(rank_correlation([1, 2], [2, 1]))
     with pytest.raises(ValueError, match="two sequences of one length, got 3 and 2"):
         rank_correlation([1, 2, 3], [1, 2])
+
+
+def test_the_reports_docstring_examples_run():
+    import doctest
+
+    import vep_torchrl.report
+
+    result = doctest.testmod(vep_torchrl.report, optionflags=doctest.ELLIPSIS)
+    assert result.attempted >= 4 and result.failed == 0

@@ -79,7 +79,14 @@ def learning_figures(episode_returns, agent_steps: int, *, tail: float = 0.1, wi
     - ``curve``: ``[[agent_steps, mean return], ...]`` of the episodes that ended in each of
       ``windows`` equal windows of agent steps (windows with no episode left out).
 
-    Raises ``ValueError`` for a run with no finished episode."""
+    Raises ``ValueError`` for a run with no finished episode.
+
+    Examples:
+        >>> from vep_torchrl.report import learning_figures
+        >>> figures = learning_figures([(100, 1.0), (300, 3.0), (900, 5.0), (1000, 7.0)], 1000, windows=2)
+        >>> figures["auc"], figures["final_return"], figures["curve"]
+        (4.0, 7.0, [[500.0, 2.0], [1000.0, 6.0]])
+    """
     pts = np.asarray(episode_returns, dtype=np.float64).reshape(-1, 2)
     if not len(pts):
         raise ValueError(f"no training episode finished in {agent_steps} agent steps: nothing to measure; train longer.")
@@ -97,7 +104,14 @@ def learning_figures(episode_returns, agent_steps: int, *, tail: float = 0.1, wi
 def bootstrap_interval(values, *, resamples: int = 10_000, seed: int = 0) -> tuple[float, float, float]:
     """``(mean, low, high)``: the mean of ``values`` and the 2.5 and 97.5 percentiles of the
     means of ``resamples`` resamples with replacement (a percentile bootstrap over seeds,
-    seeded); ``low`` and ``high`` are NaN for fewer than two values."""
+    seeded); ``low`` and ``high`` are NaN for fewer than two values.
+
+    Examples:
+        >>> from vep_torchrl.report import bootstrap_interval
+        >>> mean, low, high = bootstrap_interval([26.0, 27.0, 28.0])
+        >>> mean, 26.0 <= low <= mean <= high <= 28.0
+        (27.0, True)
+    """
     x = np.asarray([v for v in values if not math.isnan(v)], dtype=np.float64)
     if x.size == 0:
         return math.nan, math.nan, math.nan
@@ -109,7 +123,13 @@ def bootstrap_interval(values, *, resamples: int = 10_000, seed: int = 0) -> tup
 
 def steps_to_reach(curve, threshold: float) -> float:
     """The agent steps at which a ``[[agent_steps, return], ...]`` curve first reaches
-    ``threshold`` (NaN if it never does)."""
+    ``threshold`` (NaN if it never does).
+
+    Examples:
+        >>> from vep_torchrl.report import steps_to_reach
+        >>> steps_to_reach([[100, 1.0], [200, 4.0], [300, 9.0]], 4.0)
+        200.0
+    """
     for steps, value in curve:
         if value >= threshold:
             return float(steps)
@@ -164,7 +184,13 @@ def _transfer_figures(cells: dict, runs: dict, methods: list[str], games: list[s
 
 def rank_correlation(x, y) -> float:
     """Spearman's rank correlation of two sequences (ties share their mean rank); NaN for
-    fewer than 3 pairs or a constant sequence."""
+    fewer than 3 pairs or a constant sequence.
+
+    Examples:
+        >>> from vep_torchrl.report import rank_correlation
+        >>> rank_correlation([0.1, 0.3, 0.2], [10.0, 30.0, 20.0]), rank_correlation([1, 2, 3], [3, 2, 1])
+        (1.0, -1.0)
+    """
     a, b = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
     if a.size != b.size:
         raise ValueError(f"rank_correlation needs two sequences of one length, got {a.size} and {b.size}.")
