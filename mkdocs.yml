@@ -76,6 +76,7 @@ nav:
       - Devices, mixed precision and trackers: devices.md
       - Running at scale: running_at_scale.md
       - Safety: safety.md
+      - Extending (plugins): extending.md
   - Benchmarks:
       - City navigation: navigation.md
       - Ant maze: ant_maze.md

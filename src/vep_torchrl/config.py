@@ -177,7 +177,10 @@ class YamlConfig:
                 target = target.setdefault(part, {})
                 if not isinstance(target, dict):
                     raise ValueError(f"override {item!r}: {part!r} is not a section.")
-            target[leaf] = _parse(raw, source=f"override {key}={_short(raw)}")
+            value = _parse(raw, source=f"override {key}={_short(raw)}")
+            if key == "plugins" and isinstance(value, list) and isinstance(target.get("plugins"), list):
+                value = list(dict.fromkeys([*target["plugins"], *value]))  # --plugin adds to the config's own
+            target[leaf] = value
         return cls.from_dict(data)
 
     @classmethod
@@ -188,6 +191,10 @@ class YamlConfig:
         unknown = sorted(set(data) - known, key=str)
         if unknown:
             raise ValueError(f"unknown config key(s) {unknown}; known keys: {sorted(known)}.{_near(unknown, known)}")
+        if "plugins" in data and "plugins" in known:  # before the checks: a plugin's method or suite is then known
+            from .plugins import load_plugins
+
+            load_plugins(data["plugins"])
         cls.check_types(data)
         config = cls(**data)
         config.validate()

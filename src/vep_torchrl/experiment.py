@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -53,6 +54,7 @@ from .jobs import (
     check_ray_settings,
     raise_for_failures,
 )
+from .plugins import check_plugins_unchanged, plugin_records
 from .runs import give_back, open_run_dir
 from .suite import Suite, get_suite, suite_names
 
@@ -75,6 +77,8 @@ class ExperimentConfig(YamlConfig):
     ``rl_on_train_games`` PPO also runs on the source games (in-distribution).
     """
 
+    #: modules (or .py files) imported first, here and in every job, which register methods, encoders, suites (docs/extending.md)
+    plugins: list[str] = field(default_factory=list)
     #: the experiment folder: new, empty or this experiment's (it always continues)
     run_dir: str = "runs/experiment"
     #: a suite with a collector: atari, nav, ant or a registered one
@@ -124,7 +128,8 @@ class ExperimentConfig(YamlConfig):
         known = sorted(METHODS) + list(BASELINE_ENCODERS)
         unknown = [m for m in self.methods if m not in known]
         if unknown:
-            raise ValueError(f"unknown method(s) {unknown}; known: {known}.")
+            raise ValueError(f"unknown method(s) {unknown}; known: {known} (add one with register_method in a module and load "
+                             "it with plugins: [MODULE] or --plugin MODULE; docs/extending.md).")
         if self.scale not in ("smoke", "paper"):
             raise ValueError(f"scale must be 'smoke' or 'paper', got {self.scale!r}.")
         for name in ("run_dir", "dataset", "method", "seed"):
@@ -248,7 +253,8 @@ def _with_behaviour(policy: Any, root: Path) -> Any:
 def _behaviour_config(config: ExperimentConfig, root: Path, game: str):
     from .rl.train import TrainConfig
 
-    spec = {**config.behaviour, "env": f"atari:{game}", "run_dir": str(root / "behaviour" / game), "seed": 0}
+    spec = {**config.behaviour, "env": f"atari:{game}", "run_dir": str(root / "behaviour" / game), "seed": 0,
+            "plugins": config.plugins}
     return _step_config(TrainConfig, spec, f"behaviour (agent for {game})")
 
 
@@ -256,7 +262,8 @@ def _pretrain_config(config: ExperimentConfig, root: Path, method: str, seed: in
     from .pretrain import PretrainConfig
 
     name = _pretrain_name(method, seed)
-    spec = {**config.pretrain, "dataset": str(root / "data"), "method": method, "run_dir": str(root / "pretrain" / name)}
+    spec = {**config.pretrain, "dataset": str(root / "data"), "method": method, "run_dir": str(root / "pretrain" / name),
+            "plugins": config.plugins}
     if seed is not None:  # otherwise PretrainConfig's default, as before per-seed pretraining existed
         spec["seed"] = seed
     return _step_config(PretrainConfig, spec, f"pretrain ({method})" if seed is None else f"pretrain ({method}, seed {seed})")
@@ -269,7 +276,7 @@ def _train_config(config: ExperimentConfig, root: Path, architecture: dict[str, 
     pretrained = root / "pretrain" / _pretrain_name(method, config.pretrain_seed(seed)) / "encoder"
     encoder = method if method in BASELINE_ENCODERS else str(pretrained)
     spec = {"encoder_arch": architecture, **config.train, "env": f"{config.benchmark}:{game}", "encoder": encoder,
-            "seed": seed, "run_dir": str(config.train_dir(method, game, seed))}
+            "seed": seed, "run_dir": str(config.train_dir(method, game, seed)), "plugins": config.plugins}
     return _step_config(TrainConfig, spec, f"train ({method} on {game}, seed {seed})")
 
 
@@ -396,11 +403,15 @@ def run_experiment(config: ExperimentConfig) -> dict[str, Any]:
         try:
             check_steps(config, root)
             _check_unchanged(root, config)
+            if (root / "experiment.json").exists():  # a begun experiment goes on with the plugins it began with
+                check_plugins_unchanged(json.loads((root / "experiment.json").read_text()).get("plugins"), config.plugins,
+                                        f"the experiment {root}")
             executor = _executor(config, root)
         except Exception:
             give_back(lock)  # refused before anything was written: no folder or lock is left
             raise
-        write_json_atomic(root / "experiment.json", {"config": config.to_dict(), "versions": package_versions()})
+        write_json_atomic(root / "experiment.json", {"config": config.to_dict(), "versions": package_versions(),
+                                                     "plugins": plugin_records(config.plugins)})
         results = executor.run(experiment_graph(config))
         raise_for_failures(results, str(root), "the experiment")
         return results["report"].value

@@ -102,6 +102,10 @@ def main(argv: list[str] | None = None) -> int:
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _terminate) if main_thread else None
     try:
+        from ..plugins import load_entry_points, load_plugins
+
+        load_entry_points()  # installed packages' plugins, for every command
+        load_plugins(args.plugins)  # configured commands read them again from their config, to record them
         return args.func(args)
     except KeyboardInterrupt as err:
         if debug:

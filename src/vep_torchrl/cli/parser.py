@@ -4,6 +4,7 @@ take ``key=value`` overrides and flags in any order, and ``--help`` lists their 
 from __future__ import annotations
 
 import argparse
+import json
 import importlib
 
 from . import commands
@@ -59,6 +60,9 @@ def build_parser() -> argparse.ArgumentParser:
                      epilog=f"Errors are one line (exit 2: bad arguments or config; 1: a failure while running); "
                             f"--debug (or {DEBUG_ENV}=1) shows the traceback.")
     parser.add_argument("--debug", action="store_true", help="show the traceback of an error")
+    parser.add_argument("--plugin", action="append", default=[], dest="plugins_first", metavar="MODULE",
+                        help="import a module (or .py file) that registers methods, samplers, losses, encoders or suites "
+                             "first (repeatable; docs/extending.md)")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     p = sub.add_parser("inspect", help="summarise and validate a dataset (exit 1 on problems)")
@@ -188,6 +192,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=commands.cmd_report)
     for p in sub.choices.values():  # --debug after the subcommand too; SUPPRESS keeps one given before it
         p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show the traceback of an error")
+        p.add_argument("--plugin", action="append", default=[], dest="plugins", metavar="MODULE",
+                       help="import a module (or .py file) that registers methods, samplers, losses, encoders or suites "
+                            "first (repeatable; docs/extending.md)")
     return parser
 
 
@@ -202,9 +209,13 @@ def parse_args(argv: list[str] | None = None, parser: argparse.ArgumentParser | 
     Raises :class:`UsageError` on anything else left over, or on what argparse refuses."""
     parser = parser or build_parser()
     args, extras = parser.parse_known_args(argv)
+    # --plugin before or after the subcommand; a configured command records them in its config
+    args.plugins = list(dict.fromkeys([*getattr(args, "plugins_first", []), *getattr(args, "plugins", [])]))
     if hasattr(args, "overrides"):
         args.overrides = [*args.overrides, *(a for a in extras if _is_override(a))]
         extras = [a for a in extras if not _is_override(a)]
+        if args.plugins:
+            args.overrides.append(f"plugins=[{', '.join(json.dumps(p) for p in args.plugins)}]")
     if extras:
         prog = f"{parser.prog} {args.command}"
         raise UsageError(f"{prog}: unrecognized arguments: {' '.join(extras)} (see `{prog} --help`)")

@@ -30,6 +30,8 @@ class PretrainConfig(YamlConfig):
 
     #: an OfflineDataset folder (with Monte Carlo values for the value-matched methods)
     dataset: str = ""
+    #: modules (or .py files) imported first, which register methods, samplers, losses, encoders, suites (docs/extending.md)
+    plugins: list[str] = field(default_factory=list)
     #: the pretraining method: vep, vep_eq1, vep_infonce, vep_temporal, tcn, vip, som, vr (vep pretrain --list)
     method: str = "vep"
     #: the run folder: new or empty, or this run with --resume

@@ -72,7 +72,8 @@ def register_method(method: Method, *, replace: bool = False) -> Method:
 
 def get_method(name: str) -> Method:
     if name not in METHODS:
-        raise KeyError(f"unknown method {name!r}; known: {', '.join(sorted(METHODS))} (add one with register_method).")
+        raise KeyError(f"unknown method {name!r}; known: {', '.join(sorted(METHODS))} (add one with register_method in a "
+                       "module and load it with --plugin MODULE or plugins: [MODULE]; docs/extending.md).")
     return METHODS[name]
 
 

@@ -34,6 +34,7 @@ from tqdm import tqdm
 
 from ..data.dataset import OfflineDataset, check_fingerprint
 from ..data.schema import EPISODE, PIXELS, package_versions, write_json_atomic
+from ..plugins import check_plugins_unchanged, plugin_records
 from ..devices import (
     autocast,
     check_amp,
@@ -260,6 +261,7 @@ class Pretrainer:
         check_fingerprint(provenance.get("dataset", {}).get("fingerprint"), self.dataset.fingerprint,
                           f"--resume: {self.run_dir} trained on {self.config.dataset} up to step {provenance.get('step')}",
                           "restore the values it trained on (or recompute them with the same settings), or start a new run_dir")
+        check_plugins_unchanged(provenance.get("plugins"), self.config.plugins, f"--resume: {latest}")
         saved = provenance.get("training", {})
         if "probe" in saved:  # checkpoints from before the probe had none: it was off
             saved["probe"] = {**PROBE_DEFAULTS, **saved["probe"]}
@@ -314,6 +316,7 @@ class Pretrainer:
                 "fingerprint": self.dataset.fingerprint,  # what --resume compares
             },
             "world_size": self.world,
+            "plugins": plugin_records(self.config.plugins),  # what --resume compares
         }
 
     # -- training ---------------------------------------------------------------------
@@ -383,7 +386,8 @@ class Pretrainer:
         if self.rank == 0:
             self.run_dir.mkdir(parents=True, exist_ok=True)
             write_json_atomic(self.run_dir / "config.json", {"kind": "pretrain", "config": cfg.to_dict(), "versions": package_versions(),
-                                                             "dataset_fingerprint": self.dataset.fingerprint})
+                                                             "dataset_fingerprint": self.dataset.fingerprint,
+                                                             "plugins": plugin_records(cfg.plugins)})
         logger = self._tracker = self._logger()
         bar = tqdm(total=cfg.steps, initial=self.step, desc=f"pretrain {self.method.name}", disable=self.rank != 0)
         start, t0 = self.step, time.perf_counter()

@@ -37,6 +37,7 @@ from ..devices import (
     restore_cuda_rng_state,
 )
 from ..models import build_encoder, load_encoder
+from ..plugins import check_plugins_unchanged, plugin_records
 from ..models.encoders import encoder_parameters
 from ..runs import (
     COMPLETE,
@@ -74,6 +75,8 @@ class TrainConfig(YamlConfig):
     (greedy policies can stall in Atari games).
     """
 
+    #: modules (or .py files) imported first, which register suites and encoders (docs/extending.md)
+    plugins: list[str] = field(default_factory=list)
     #: <suite>:<task>: atari:<Game>, nav:<City>, ant:<maze>, antgoto:<maze>, toy:<n> or a registered suite's
     env: str = "atari:Phoenix"
     #: a checkpoint folder (frozen), random (frozen), e2e (trained with the policy) or none (heads on ppo.extra_keys)
@@ -246,6 +249,7 @@ def _run_training(config: TrainConfig, resume: bool) -> dict[str, Any]:
             "config": config.to_dict(),
             "resolved": {"env_kwargs": env_kwargs, "ppo": dataclasses.asdict(ppo.config)},
             "versions": package_versions(),
+            "plugins": plugin_records(config.plugins),
         },
     )
     logger = make_logger(config.logger, run_dir, config.to_dict())
@@ -267,6 +271,7 @@ def _run_training(config: TrainConfig, resume: bool) -> dict[str, Any]:
             path = checkpoint_dir(run_dir, ppo.frames)
             # the GPU's generator too: the policy samples its actions there (exact resume on the same device)
             state = {"ppo": ppo.state_dict(), "history": history, "config": config.to_dict(), "torch_rng": torch.get_rng_state(),
+                     "plugins": plugin_records(config.plugins),
                      "cuda_rng": cuda_rng_state(ppo.device)}
             save_state(state, path / "state.pt")
             finish_checkpoint(path, ppo.frames, config.keep_checkpoints)
@@ -352,6 +357,7 @@ def _resume(config: TrainConfig, ppo: PPO) -> dict[str, Any]:
     state = load_state(found[-1] / "state.pt")
     with checkpoint_contents(found[-1] / "state.pt"):
         saved = TrainConfig.from_dict(state["config"])
+    check_plugins_unchanged(state.get("plugins"), config.plugins, f"--resume: {found[-1]}")
     for key in ("env", "encoder", "encoder_arch", "seed"):
         if getattr(saved, key) != getattr(config, key):
             raise ValueError(f"--resume: {key} was {getattr(saved, key)!r} in {found[-1]}, now {getattr(config, key)!r}.")
