@@ -4,8 +4,8 @@ take ``key=value`` overrides and flags in any order, and ``--help`` lists their 
 from __future__ import annotations
 
 import argparse
-import json
 import importlib
+import json
 
 from . import commands
 

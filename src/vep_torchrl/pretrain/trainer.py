@@ -34,7 +34,6 @@ from tqdm import tqdm
 
 from ..data.dataset import OfflineDataset, check_fingerprint
 from ..data.schema import EPISODE, PIXELS, package_versions, write_json_atomic
-from ..plugins import check_plugins_unchanged, plugin_records
 from ..devices import (
     autocast,
     check_amp,
@@ -47,6 +46,7 @@ from ..devices import (
 )
 from ..models.checkpoint import save_encoder
 from ..models.encoders import ImageEncoder, build_encoder, encoder_parameters
+from ..plugins import check_plugins_unchanged, plugin_records
 from ..runs import (
     check_memory,
     check_run_dir,

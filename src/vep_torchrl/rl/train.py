@@ -37,8 +37,8 @@ from ..devices import (
     restore_cuda_rng_state,
 )
 from ..models import build_encoder, load_encoder
-from ..plugins import check_plugins_unchanged, plugin_records
 from ..models.encoders import encoder_parameters
+from ..plugins import check_plugins_unchanged, plugin_records
 from ..runs import (
     COMPLETE,
     check_logger,
