@@ -102,3 +102,19 @@ def test_installed_packages_plugins_load_from_their_entry_points(tmp_path, monke
 
     assert "entry_vep" in METHODS
     assert plugin_records(["entry_vep"])["entry_vep"]["sha256"] == hashlib.sha256((tmp_path / "entry_vep.py").read_bytes()).hexdigest()
+
+
+def test_the_docs_plugin_example_trains_resumes_and_its_encoder_serves_frozen(toy, tmp_path):
+    from pathlib import Path
+
+    from vep_torchrl.transforms import FrozenEncoder
+
+    example = Path(__file__).resolve().parent.parent / "examples" / "extending" / "vep_wide.py"
+    run = tmp_path / "wide"
+    assert _pretrain(toy, run, "method=vep_wide", "--plugin", str(example)) == 0
+    assert _pretrain(toy, run, "method=vep_wide", "steps=6", "--plugin", str(example), "--resume") == 0
+    assert json.loads((run / "summary.json").read_text())["steps"] == 6
+    checkpoint = json.loads((run / "encoder" / "config.json").read_text())
+    assert checkpoint["method"] == "vep_wide" and checkpoint["step"] == 6 and str(example) in checkpoint["plugins"]
+    assert checkpoint["training"]["sampler"] == {} and checkpoint["sampler"]["config"]["v_thresh"] == 0.2
+    assert FrozenEncoder(run / "encoder").embed_dim == 64
