@@ -17,7 +17,7 @@ PLUGIN = textwrap.dedent('''
 
     vep = get_method("vep")
     register_method(Method("{name}", vep.sampler, vep.loss, vep.sampler_kwargs, {{**vep.loss_kwargs, "margin": 0.3}},
-                           True, "a plugin's method"), replace=True)
+                           True, "a plugin's method"))
 ''')
 
 
@@ -82,11 +82,14 @@ def test_plugins_from_a_yaml_config_and_one_line_for_one_that_fails(toy, tmp_pat
     assert "load it with --plugin MODULE or plugins: [MODULE]" in capsys.readouterr().err
 
 
-def test_an_experiment_hands_its_plugins_to_every_step(tmp_path):
+def test_an_experiment_hands_its_plugins_to_every_step(tmp_path, monkeypatch):
     from vep_torchrl.experiment import ExperimentConfig, _pretrain_config, _train_config
 
     plugin = _plugin(tmp_path, "exp_vep")
-    config = ExperimentConfig.load(None, [f"plugins=[{plugin}]", "methods=[exp_vep, random]", f"run_dir={tmp_path / 'x'}"])
+    monkeypatch.chdir(tmp_path)  # named by a relative path: imported once, recorded by its absolute path
+    config = ExperimentConfig.load(None, ["plugins=[exp_vep.py]", "methods=[exp_vep, random]", f"run_dir={tmp_path / 'x'}"])
+    assert config.plugins == [str(plugin)]
+    assert ExperimentConfig.from_dict(config.to_dict()).plugins == [str(plugin)]  # a job reads it again: not a second import
     assert _pretrain_config(config, tmp_path / "x", "exp_vep").plugins == [str(plugin)]
     assert _train_config(config, tmp_path / "x", {"class": "ConvEncoder", "embed_dim": 8}, "random", "Phoenix", 0).plugins == [str(plugin)]
 

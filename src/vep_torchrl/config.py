@@ -192,9 +192,10 @@ class YamlConfig:
         if unknown:
             raise ValueError(f"unknown config key(s) {unknown}; known keys: {sorted(known)}.{_near(unknown, known)}")
         if "plugins" in data and "plugins" in known:  # before the checks: a plugin's method or suite is then known
-            from .plugins import load_plugins
+            from .plugins import absolute, load_plugins
 
-            load_plugins(data["plugins"])
+            # a .py file by its absolute path: the run records where it was, and a job elsewhere finds it
+            data = {**data, "plugins": absolute(load_plugins(data["plugins"]))}
         cls.check_types(data)
         config = cls(**data)
         config.validate()

@@ -27,7 +27,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-__all__ = ["ENTRY_POINT_GROUP", "PluginError", "check_plugins_unchanged", "load_entry_points", "load_plugins",
+__all__ = ["ENTRY_POINT_GROUP", "PluginError", "absolute", "check_plugins_unchanged", "load_entry_points", "load_plugins",
            "plugin_records"]
 
 #: the entry-point group of installed packages' plugins
@@ -41,8 +41,9 @@ class PluginError(ValueError):
 
 
 def _import(spec: str):
-    if spec in _LOADED:
-        return _LOADED[spec]
+    key = absolute([spec])[0]  # a file once, by whatever relative path it is named
+    if key in _LOADED:
+        return _LOADED[key]
     path = Path(spec)
     try:
         if spec.endswith(".py"):
@@ -62,7 +63,7 @@ def _import(spec: str):
     except Exception as err:  # the plugin's own error, whatever it is, on one line
         raise PluginError(f"plugin {spec!r} failed to import: {type(err).__name__}: {err} (a plugin is a module name on "
                           "the Python path or the path of a .py file; see docs/extending.md)") from None
-    _LOADED[spec] = module
+    _LOADED[key] = module
     return module
 
 
@@ -74,6 +75,11 @@ def load_plugins(specs) -> list[str]:
     for spec in specs:
         _import(spec)
     return list(specs)
+
+
+def absolute(specs: list[str]) -> list[str]:
+    """``specs`` with each ``.py`` path made absolute (module names as they are)."""
+    return [str(Path(s).resolve()) if s.endswith(".py") else s for s in specs]
 
 
 def load_entry_points() -> list[str]:
@@ -91,7 +97,7 @@ def plugin_records(specs) -> dict[str, dict[str, Any]]:
     module outside an installed package) and the SHA-256 of its file (None where it has none)."""
     records = {}
     for spec in load_plugins(specs):
-        module = _LOADED[spec]
+        module = _LOADED[absolute([spec])[0]]
         file = getattr(module, "__file__", None)
         digest = hashlib.sha256(Path(file).read_bytes()).hexdigest() if file and Path(file).is_file() else None
         version = None
