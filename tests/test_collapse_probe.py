@@ -290,8 +290,9 @@ def test_default_vep_on_real_atari_frames_does_not_collapse(tmp_path):
 
     collect_atari(str(tmp_path / "atari"), ["SpaceInvaders", "DemonAttack"], 2500, num_envs=4, seed=0)
     OfflineDataset.load(tmp_path / "atari").add_values(gamma=0.95, reset_on_reward=True)
+    # the shipped optimiser (PretrainConfig's: Adam 1e-3, betas 0.9, 0.999), not one of the test's own
     config = _config(tmp_path / "atari", tmp_path / "run", "vep", steps=200, encoder={"class": "ConvEncoder", "embed_dim": 64},
-                     optimizer={"name": "adam", "lr": 1e-3, "betas": [0.5, 0.999]})
+                     optimizer=PretrainConfig().optimizer)
     with warnings.catch_warnings():
         warnings.simplefilter("error", CollapseWarning)
         summary = Pretrainer(config).run()
