@@ -11,7 +11,7 @@ from typing import Any
 
 import yaml
 
-from .config_checks import check_fields, check_like, check_type
+from .config_checks import check_fields, check_like, check_type, closest
 from .config_help import HELP_TITLE, config_help, config_help_text, merge_sections
 
 __all__ = ["YamlConfig", "YamlSyntaxError", "check_fields", "check_like", "check_type", "config_help", "config_help_text"]
@@ -115,10 +115,7 @@ def _parse(text: str, source: str | None = None) -> Any:
 
 def _near(unknown: list, known) -> str:
     """`` Did you mean 'steps' for 'step'?`` for the unknown keys with a close known one ('' if none)."""
-    import difflib
-
-    pairs = [(difflib.get_close_matches(str(k), [str(n) for n in known], n=1, cutoff=0.6), k) for k in unknown]
-    hints = [f"{close[0]!r} for {key!r}" for close, key in pairs if close]
+    hints = [f"{near!r} for {key!r}" for key in unknown if (near := closest(key, known)) is not None]
     return f" Did you mean {', '.join(hints)}?" if hints else ""
 
 

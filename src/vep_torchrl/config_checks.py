@@ -13,7 +13,7 @@ import types
 import typing
 from typing import Any
 
-__all__ = ["accepted_keywords", "check_fields", "check_keywords", "check_like", "check_type"]
+__all__ = ["accepted_keywords", "check_fields", "check_keywords", "check_like", "check_type", "closest"]
 
 
 def _describe(annotation: Any) -> str:
@@ -123,6 +123,12 @@ def check_fields(config: Any, prefix: str = "") -> None:
             check_type(f"{prefix}{f.name}", getattr(config, f.name), hints[f.name])
 
 
+def closest(name: Any, candidates: collections.abc.Iterable[Any]) -> str | None:
+    """The candidate nearest to a mistyped ``name`` (``steps`` for ``step``), or None when none is close."""
+    close = difflib.get_close_matches(str(name), [str(c) for c in candidates], n=1, cutoff=0.6)
+    return close[0] if close else None
+
+
 def accepted_keywords(target: Any, *, skip: collections.abc.Collection[str] = ()) -> list[str] | None:
     """The keyword arguments ``target`` accepts, in signature order: a class's ``__init__``
     followed along its bases for as long as each passes ``**kwargs`` on (as a sampler's
@@ -161,7 +167,7 @@ def check_keywords(section: str, given: collections.abc.Iterable[str], target: A
         return
     hints = []
     for key in unknown:
-        close = difflib.get_close_matches(str(key), accepted, n=1, cutoff=0.6)
-        hints.append(f"{section}.{key}" + (f" (did you mean {section}.{close[0]}?)" if close else ""))
+        near = closest(key, accepted)
+        hints.append(f"{section}.{key}" + (f" (did you mean {section}.{near}?)" if near else ""))
     takes = ", ".join(accepted) if accepted else "no settings"
     raise ValueError(f"unknown setting{'s' if len(unknown) > 1 else ''} {', '.join(hints)}: {what} takes {takes}.")
