@@ -71,7 +71,7 @@ if TYPE_CHECKING:  # what the lazy names are, for type checkers and editors
     from .samplers.subset import SubsetSampler
     from .samplers.wrapper import SamplerWrapper
     from .suite import Suite, register_suite
-    from .transforms import FrozenEncoder, GrayFrames, ResizeFrames, encoder_transforms
+    from .transforms import FitFrames, FrozenEncoder, GrayFrames, ResizeFrames, encoder_transforms
 
 # public name -> the module it is imported from (relative to this package)
 _EXPORTS: dict[str, str] = {
@@ -137,6 +137,7 @@ _EXPORTS: dict[str, str] = {
     "Pretrainer": "pretrain",
     "register_method": "pretrain",
     # transforms
+    "FitFrames": "transforms",
     "FrozenEncoder": "transforms",
     "GrayFrames": "transforms",
     "ResizeFrames": "transforms",
@@ -167,6 +168,7 @@ __all__ = [
     "EpisodeIndex",
     "EpisodeSampler",
     "ExperimentConfig",
+    "FitFrames",
     "FrameStackEncoder",
     "FrameStackSampler",
     "FrozenEncoder",

@@ -20,6 +20,7 @@ from torchrl.envs.transforms import CatFrames, Compose, Transform
 
 from ..data.schema import PIXELS
 from ..models.checkpoint import load_encoder
+from .fit_frames import FitFrames
 
 __all__ = ["FrozenEncoder", "check_frame_shape", "encoder_transforms"]
 
@@ -40,6 +41,27 @@ class FrozenEncoder(Transform):
     The encoder is put in eval mode with gradients off, and stays so when the env or the
     transform is switched to training mode. Works on any batch shape: a single env, the
     outer env of a ``SerialEnv`` / ``ParallelEnv``, and replay-buffer samples.
+
+    Examples:
+        >>> import tempfile
+        >>> import torch
+        >>> from torchrl.envs import TransformedEnv
+        >>> from vep_torchrl import ConvEncoder, FrozenEncoder, ToyClimbEnv, save_encoder
+        >>> _ = torch.manual_seed(0)
+        >>> path = save_encoder(ConvEncoder(1, 36, embed_dim=8), tempfile.mkdtemp() + "/encoder")
+        >>> env = TransformedEnv(ToyClimbEnv(task=0), FrozenEncoder(path))
+        >>> td = env.rollout(3)
+        >>> td["embedding"].shape, "pixels" in td.keys()  # embedded at every step, the pixels dropped
+        (torch.Size([3, 8]), False)
+        >>> env.transform.encoder.training, any(p.requires_grad for p in env.transform.encoder.parameters())
+        (False, False)
+
+        The frames must be the encoder's; a mismatch names the transforms that fix it:
+
+        >>> TransformedEnv(ToyClimbEnv(task=0, size=48), FrozenEncoder(path)).observation_spec
+        Traceback (most recent call last):
+        ...
+        ValueError: the encoder takes frames of shape (1, 36, 36) but the env's 'pixels' are (1, 48, 48): put ResizeFrames(36) ...
     """
 
     def __init__(
@@ -145,8 +167,8 @@ def check_frame_shape(encoder: nn.Module, shape: Sequence[int], key: NestedKey =
     if not channels:
         raise ValueError(f"{head}: {frames[0]} channels where the encoder takes {c}, which no resizing fixes; build the env "
                          "with the frames the encoder was pretrained on, or pretrain an encoder on these frames.")
-    raise ValueError(f"{head}: put {', '.join(add)} before the encoder in the env's transforms (docs/composing.md), or "
-                     "pretrain an encoder on these frames.")
+    raise ValueError(f"{head}: put {', '.join(add)} before the encoder in the env's transforms (docs/composing.md; "
+                     "encoder_transforms(path, preprocess=True) adds them), or pretrain an encoder on these frames.")
 
 
 def encoder_transforms(
@@ -156,11 +178,48 @@ def encoder_transforms(
     in_key: NestedKey = PIXELS,
     out_key: NestedKey = "embedding_stack",
     del_keys: bool = True,
+    preprocess: bool = False,
     device: torch.device | str | None = None,
 ) -> Compose:
-    """``FrozenEncoder`` then ``CatFrames(N=num_frames, dim=-1)`` into ``out_key``: the paper's
-    policy input (the last four embeddings, concatenated)."""
-    return Compose(
-        FrozenEncoder(encoder, [in_key], ["embedding"], del_keys=del_keys, device=device),
-        CatFrames(N=num_frames, dim=-1, in_keys=["embedding"], out_keys=[out_key]),
-    )
+    """The paper's policy input as one transform: the frozen encoder's embeddings of the last
+    ``num_frames`` frames, concatenated (Sec. IV-C: four).
+
+    Args:
+        encoder: a checkpoint folder (``vep pretrain`` / ``save_encoder``) or an encoder module.
+        num_frames: embeddings stacked by ``CatFrames(N=num_frames, dim=-1)``.
+        in_key: the env's image entry.
+        out_key: the stacked embeddings (``[..., num_frames * embed_dim]``).
+        del_keys: drop the images once embedded (:class:`FrozenEncoder`).
+        preprocess: put :class:`~vep_torchrl.transforms.FitFrames` first, built from the
+            ``input_shape`` the encoder records, so the env's frames may come in any layout,
+            colour and size (a gymnasium env's ``[210, 160, 3]``); off, they must already be
+            the encoder's ``[C, H, W]``.
+        device: where the encoder runs.
+
+    Returns:
+        ``Compose([FitFrames,] FrozenEncoder, CatFrames)``, to append to a ``TransformedEnv``.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl.envs import TransformedEnv
+        >>> from torchrl.envs.utils import check_env_specs
+        >>> from vep_torchrl import ToyClimbEnv, build_encoder, encoder_transforms
+        >>> _ = torch.manual_seed(0)
+        >>> encoder = build_encoder({"class": "ConvEncoder", "embed_dim": 8}, (1, 84, 84))
+        >>> env = TransformedEnv(ToyClimbEnv(task=0, size=64), encoder_transforms(encoder, preprocess=True))
+        >>> env.transform[0]
+        FitFrames(shape=(1, 84, 84), in_keys=['pixels'], out_keys=['pixels'], channels_last=None, mode='bilinear')
+        >>> check_env_specs(env)
+        >>> env.rollout(3)["embedding_stack"].shape
+        torch.Size([3, 32])
+    """
+    frozen = FrozenEncoder(encoder, [in_key], ["embedding"], del_keys=del_keys, device=device)
+    steps = [frozen, CatFrames(N=num_frames, dim=-1, in_keys=["embedding"], out_keys=[out_key])]
+    if preprocess:
+        shape = getattr(frozen.encoder, "input_shape", None)
+        if shape is None:
+            raise ValueError(f"preprocess=True builds the frames' preprocessing from the encoder's input_shape, and this "
+                             f"{type(frozen.encoder).__name__} records none: give an ImageEncoder (build_encoder, "
+                             f"load_encoder) or compose GrayFrames / ResizeFrames yourself (docs/composing.md).")
+        steps.insert(0, FitFrames(shape, [in_key]))
+    return Compose(*steps)
