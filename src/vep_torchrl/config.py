@@ -123,7 +123,52 @@ class YamlConfig:
     """Mixin for dataclass configs: ``load`` (YAML + overrides, merged into the defaults),
     ``from_dict`` (unknown keys rejected, values checked against the fields' types),
     ``to_dict``, ``help_text`` (every key with its default and meaning); subclasses add
-    ``validate``."""
+    ``validate``.
+
+    A subclass is a ``@dataclass`` whose fields all have defaults (``load`` starts from
+    ``cls()``); a field holding a ``dict`` is a section, which overrides and files merge into
+    key by key. YAML values are read with YAML 1.2 floats (``1e-3`` is a number).
+
+    Examples:
+        >>> import dataclasses, os, tempfile
+        >>> from vep_torchrl import YamlConfig
+        >>> @dataclasses.dataclass
+        ... class RunConfig(YamlConfig):
+        ...     steps: int = 10
+        ...     lr: float = 1e-3
+        ...     optimizer: dict = dataclasses.field(
+        ...         default_factory=lambda: {"name": "adam", "betas": [0.9, 0.999]})
+        ...     def validate(self):
+        ...         if self.steps < 1:
+        ...             raise ValueError(f"steps must be >= 1, got {self.steps}.")
+        >>> path = os.path.join(tempfile.mkdtemp(), "run.yaml")
+        >>> with open(path, "w") as f:
+        ...     _ = f.write("{steps: 20, optimizer: {name: sgd}}")
+        >>> config = RunConfig.load(path, ["lr=3e-4"])  # the file, then the overrides, over the defaults
+        >>> config.steps, config.lr, config.optimizer
+        (20, 0.0003, {'name': 'sgd', 'betas': [0.9, 0.999]})
+        >>> RunConfig.from_dict(config.to_dict()) == config
+        True
+        >>> RunConfig.from_dict({"step": 3})
+        Traceback (most recent call last):
+        ...
+        ValueError: unknown config key(s) ['step']; known keys: [...]. Did you mean 'steps' for 'step'?
+        >>> RunConfig.from_dict({"steps": "many"})
+        Traceback (most recent call last):
+        ...
+        ValueError: steps must be an integer, got 'many' (str).
+        >>> RunConfig.load(None, ["steps=0"])
+        Traceback (most recent call last):
+        ...
+        ValueError: steps must be >= 1, got 0.
+        >>> print(RunConfig.help_text())
+        config keys (key=value overrides, dotted keys reach sections; values are YAML):
+          steps            10
+          lr               0.001
+          optimizer        {...}
+          optimizer.name   adam
+          optimizer.betas  [0.9, 0.999]
+    """
 
     @classmethod
     def help_text(cls, *, title: str | None = HELP_TITLE) -> str:

@@ -75,6 +75,43 @@ class ExperimentConfig(YamlConfig):
     :meth:`OfflineDataset.add_values`, ``pretrain`` :class:`PretrainConfig` (for every
     pretraining method) and ``train`` :class:`TrainConfig` (for every PPO run). With
     ``rl_on_train_games`` PPO also runs on the source games (in-distribution).
+
+    Args:
+        plugins, run_dir, benchmark, scale, train_games, test_games, methods, seeds,
+        pretrain_per_seed, rl_on_train_games, collect, values, pretrain, train,
+        diagnostics, behaviour, executor, ray: the fields below, each documented where it
+        is declared (``vep experiment --help`` lists them with their defaults).
+
+    ``validate`` (run by ``load`` and ``from_dict``) checks the benchmark, the task names,
+    the methods and the sections the runner fills in; :func:`check_steps` builds every
+    step's own config before the first step runs, and :func:`run_experiment` runs them.
+
+    Examples:
+        >>> from vep_torchrl import ExperimentConfig
+        >>> config = ExperimentConfig.load(None, ["methods=[vep, tcn, random]", "seeds=[0, 1]",
+        ...                                       "run_dir=runs/shooters", "train.ppo.total_frames=4096"])
+        >>> config.benchmark, config.train_games, config.rl_games
+        ('atari', ['DemonAttack', 'SpaceInvaders'], ['Phoenix'])
+        >>> config.pretrain_methods, config.pretrain_runs()
+        (['vep', 'tcn'], [('vep', None), ('tcn', None)])
+        >>> config.train["ppo"], config.train_dir("vep", "Phoenix", 1).as_posix()
+        ({'total_frames': 4096}, 'runs/shooters/train/vep/Phoenix/seed_1')
+
+        City navigation, one pretraining per (method, seed):
+
+        >>> nav = ExperimentConfig.from_dict({"benchmark": "nav", "train_games": ["WallStreet"],
+        ...                                   "test_games": ["UnionSquare"], "methods": ["vep", "e2e"],
+        ...                                   "seeds": [0, 1], "pretrain_per_seed": True})
+        >>> nav.rl_games, nav.pretrain_runs()
+        (['UnionSquare'], [('vep', 0), ('vep', 1)])
+        >>> ExperimentConfig.from_dict({"methods": ["vepp"]})
+        Traceback (most recent call last):
+        ...
+        ValueError: unknown method(s) ['vepp']; known: ...
+        >>> ExperimentConfig.from_dict({"pretrain": {"seed": 3}})
+        Traceback (most recent call last):
+        ...
+        ValueError: pretrain.seed is set by the runner; remove it.
     """
 
     #: modules (or .py files) imported first, here and in every job, which register methods, encoders, suites (docs/extending.md)

@@ -57,6 +57,37 @@ class Suite:
         default_tasks: the tasks ``vep collect --benchmark <suite>`` collects by default.
         reference_score: a task's reference score, which reports divide final returns by
             (``None``: the task has none).
+
+    A suite is known to the commands once registered (:func:`register_suite`); the
+    built-in ones are in ``vep_torchrl.suites``.
+
+    Examples:
+        >>> import functools
+        >>> from vep_torchrl import Suite, ToyClimbEnv
+        >>> from vep_torchrl.rl import serial_envs
+        >>> def climb_task(name):
+        ...     if name not in ("short", "tall"):
+        ...         raise ValueError(f"climb tasks are short and tall, got {name!r}.")
+        ...     return name
+        >>> def make_climb(task, env_kwargs, encoder):
+        ...     track = 4 if task == "short" else 12
+        ...     one = functools.partial(ToyClimbEnv, 0, track=track, **env_kwargs)
+        ...     return functools.partial(serial_envs, one)
+        >>> climb = Suite(name="climb", description="the toy climb, two track lengths",
+        ...               tasks=("short", "tall"), task_name=climb_task, make_env=make_climb, env_classes=lambda: [ToyClimbEnv],
+        ...               env_skip=frozenset({"task", "track"}), env_defaults={"max_steps": 16},
+        ...               ppo_defaults={"num_envs": 2, "lr": 1e-3})
+        >>> climb.task_names(), sorted(climb.env_arguments())
+        (['short', 'tall'], ['max_steps', 'size'])
+        >>> env = climb.make_env("short", {**climb.env_defaults, "size": 36}, None)(2)
+        >>> env.batch_size, env.observation_spec["pixels"].shape
+        (torch.Size([2]), torch.Size([2, 1, 36, 36]))
+        >>> climb.collect is None, climb.collect_arguments()  # no demonstrations: train only
+        (True, [])
+        >>> climb.task_name("medium")
+        Traceback (most recent call last):
+        ...
+        ValueError: climb tasks are short and tall, got 'medium'.
     """
 
     name: str
@@ -106,7 +137,34 @@ _BUILT_IN = "vep_torchrl.suites"
 
 def register_suite(suite: Suite, *, replace: bool = False) -> Suite:
     """Make ``suite`` known to every command (``env=<name>:<task>``, ``--benchmark``,
-    ``benchmark:``); returns it. A second suite of the same name needs ``replace=True``."""
+    ``benchmark:``); returns it. A second suite of the same name needs ``replace=True``.
+
+    Args:
+        suite: the :class:`Suite`, registered under ``suite.name`` (a word without ``:``).
+        replace: replace another suite registered under that name.
+
+    Returns:
+        ``suite``.
+
+    Examples:
+        >>> import dataclasses
+        >>> from vep_torchrl import TrainConfig, register_suite
+        >>> from vep_torchrl.suite import get_suite, suite_names
+        >>> toy = get_suite("toy")
+        >>> wide = dataclasses.replace(toy, name="toywide", env_defaults={"track": 8, "size": 48})
+        >>> register_suite(wide, replace=True) is wide  # replace=True: the example can run twice
+        True
+        >>> "toywide" in suite_names(), get_suite("toywide") is wide
+        (True, True)
+        >>> TrainConfig(env="toywide:0").env_config()
+        {'track': 8, 'size': 48}
+        >>> register_suite(dataclasses.replace(wide, description="another"))
+        Traceback (most recent call last):
+        ...
+        ValueError: a suite named 'toywide' is already registered; pass replace=True to replace it.
+        >>> import vep_torchrl.suite
+        >>> _ = vep_torchrl.suite._SUITES.pop("toywide")  # unregistered again (no public way to remove one)
+    """
     if not isinstance(suite, Suite):
         raise TypeError(f"register_suite takes a Suite, got {type(suite).__name__}.")
     if suite.name in _SUITES and not replace and _SUITES[suite.name] is not suite:

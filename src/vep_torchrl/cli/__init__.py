@@ -87,7 +87,40 @@ def main(argv: list[str] | None = None) -> int:
     (:mod:`vep_torchrl.errors`, other ``OSError`` and ``RuntimeError``, and anything
     unexpected), 130 on Ctrl-C and 143 on SIGTERM (both end the run the same way, keeping
     what was committed). ``--debug`` (before or after the subcommand) or ``VEP_DEBUG=1``
-    (``true``, ``yes``) re-raises instead, showing the traceback.
+    (``true``, ``yes``) re-raises instead, showing the traceback. ``--help`` prints the
+    help and exits through argparse (``SystemExit(0)``).
+
+    Args:
+        argv: the arguments after ``vep`` (default: ``sys.argv[1:]``).
+
+    Returns:
+        The exit status: 0 on success, 1 or 2 on an error (printed on stderr, not raised).
+
+    Examples:
+        >>> import tempfile
+        >>> from vep_torchrl import make_toy_dataset
+        >>> from vep_torchrl.cli import main
+        >>> data = make_toy_dataset(1, 2, track=4, max_steps=10, size=36, path=tempfile.mkdtemp())
+        >>> main(["values", str(data.path), "--gamma", "0.9"])
+        wrote mc_value for 14 frames (4 with value > 0, max 1) to .../values
+        0
+        >>> main(["inspect", str(data.path)])
+        frames 14  episodes 2  frame shape (1, 36, 36)
+        keys: episode, mc_value, next/done, ..., pixels, state, step, task
+        task                    frames episodes   ep len   return  rewarded ep w/ rew    valued
+        toy_0                       14        2      7.0     0.50         1         1         4
+        ...
+        values: {"binarize": true, "gamma": 0.9, "normalize": false, "reset_on_reward": false}
+        ...
+        valid: no problems found
+        0
+
+        A bad argument or a missing dataset is one ``error:`` line on stderr and exit 2:
+
+        >>> main(["inspect", tempfile.mkdtemp()])
+        2
+        >>> main(["inspect", str(data.path), "--bins", "many"])
+        2
     """
     import yaml
 

@@ -56,6 +56,30 @@ def _config_command(sub, name: str, help: str, description: str, config_class: s
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``vep`` command's argument parser: a subcommand per stage (``inspect``,
+    ``values``, ``toy``, ``import``, ``collect``, ``evaluate``, ``pretrain``, ``train``,
+    ``experiment``, ``demo``, ``report``), each setting ``func`` to the ``cmd_<name>`` that
+    runs it; ``--debug`` and ``--plugin`` go before or after the subcommand.
+
+    Its errors raise :class:`UsageError` instead of printing the usage and exiting. Parse
+    with :func:`parse_args`, which also collects ``key=value`` overrides given after a flag.
+
+    Returns:
+        A new ``argparse.ArgumentParser``.
+
+    Examples:
+        >>> from vep_torchrl.cli import build_parser
+        >>> parser = build_parser()
+        >>> parser.prog
+        'vep'
+        >>> args = parser.parse_args(["values", "data/toy", "--gamma", "0.9", "--reset-on-reward"])
+        >>> args.command, args.path, args.gamma, args.reset_on_reward, args.func.__name__
+        ('values', 'data/toy', 0.9, True, 'cmd_values')
+        >>> parser.parse_args(["values"])
+        Traceback (most recent call last):
+        ...
+        vep_torchrl.cli.parser.UsageError: vep values: the following arguments are required: path ...
+    """
     parser = _Parser(prog="vep", description="Value Explicit Pretraining for TorchRL.",
                      epilog=f"Errors are one line (exit 2: bad arguments or config; 1: a failure while running); "
                             f"--debug (or {DEBUG_ENV}=1) shows the traceback.")
@@ -206,7 +230,32 @@ def parse_args(argv: list[str] | None = None, parser: argparse.ArgumentParser | 
     """The command line parsed, ``key=value`` overrides and flags in any order
     (``vep pretrain steps=5 --resume dataset=X``): argparse's ``nargs="*"`` positional takes
     only the first run of overrides, so the later ones (left over) join it, in order.
-    Raises :class:`UsageError` on anything else left over, or on what argparse refuses."""
+    Raises :class:`UsageError` on anything else left over, or on what argparse refuses.
+
+    ``--plugin`` modules, before or after the subcommand, are gathered in ``plugins``; a
+    configured subcommand (``pretrain``, ``train``, ``experiment``, ``demo``) also gets them
+    as a last ``plugins=[...]`` override, so that its config records them.
+
+    Args:
+        argv: the arguments after ``vep`` (``None``: ``sys.argv[1:]``, as argparse reads it).
+        parser: the parser to use (default: a new :func:`build_parser`).
+
+    Returns:
+        The parsed ``argparse.Namespace`` (``command``, ``func``, ``plugins``, and for a
+        configured subcommand ``overrides``).
+
+    Examples:
+        >>> from vep_torchrl.cli import parse_args
+        >>> args = parse_args(["pretrain", "steps=5", "--resume", "dataset=data/toy", "--plugin", "my_mod"])
+        >>> args.command, args.resume, args.plugins
+        ('pretrain', True, ['my_mod'])
+        >>> args.overrides
+        ['steps=5', 'dataset=data/toy', 'plugins=["my_mod"]']
+        >>> parse_args(["inspect", "data/toy", "--nope"])
+        Traceback (most recent call last):
+        ...
+        vep_torchrl.cli.parser.UsageError: vep inspect: unrecognized arguments: --nope ...
+    """
     parser = parser or build_parser()
     args, extras = parser.parse_known_args(argv)
     # --plugin before or after the subcommand; a configured command records them in its config

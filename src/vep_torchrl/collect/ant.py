@@ -140,6 +140,34 @@ def collect_ant_maze(
     ``[34]``: the ant's joints and velocities, torso and goal vectors, the geodesic distance to the goal;
     :data:`~vep_torchrl.envs.ant_maze.DATASET_STATE_LAYOUT`). ``workers > 1`` plays in that many
     processes (rendering is CPU-bound and scales with them).
+
+    Args:
+        path: the new dataset folder.
+        tasks: the mazes, one task each (e.g. ``["empty7x7"]``).
+        frames_per_task: the frames of each task (whole episodes: a task may hold more).
+        policy: the demonstrator's spec (default ``{"kind": "trot"}``).
+        env_kwargs: keyword arguments of :class:`AntMaze`.
+        workers: collection processes.
+        chunk_frames: the frames of each seeded segment, one committed chunk each.
+        seed: the collection's seed.
+        resume: continue an interrupted collection at ``path``.
+
+    Returns:
+        the closed :class:`OfflineDatasetWriter`.
+
+    Examples:
+        >>> import os
+        >>> import tempfile
+        >>> from vep_torchrl import OfflineDataset
+        >>> from vep_torchrl.collect import collect_ant_maze
+        >>> path = os.path.join(tempfile.mkdtemp(), "ant")
+        >>> writer = collect_ant_maze(path, ["empty7x7"], 3, policy={"kind": "random"},
+        ...                           env_kwargs={"max_steps": 3, "texture": 0})
+        >>> ds = OfflineDataset.load(path)
+        >>> len(ds), ds.num_episodes, ds.task_names, ds.frame_shape  # the 3 cameras' RGB
+        (3, 1, ['empty7x7'], (9, 64, 64))
+        >>> ds.data["state"].shape, ds.validate()
+        (torch.Size([3, 34]), [])
     """
     from ..envs.ant_maze import maze_name
 

@@ -33,7 +33,33 @@ def play_episodes(
     """Finished episodes of ``game`` under ``policy``, forever: ``(pixels [T, 1, 84, 84],
     unclipped rewards [T], terminated, {"state": RAM [T, 128]})``, the RAM (uint8) the
     emulator held at each frame; ``seed`` seeds the players and the policy, so the same seed
-    plays the same episodes."""
+    plays the same episodes.
+
+    Args:
+        game: a shooter game (e.g. ``"SpaceInvaders"``).
+        num_envs: the number of players stepped together.
+        policy: the behaviour policy's spec (see :func:`make_policy`).
+        seed: seeds the players and the policy (an int or a sequence of ints).
+        sticky_actions: ALE's repeat-action probability.
+        max_episode_frames: emulator frames after which an episode is truncated.
+
+    Returns:
+        an endless generator of episodes, in the order they finish; close it when done.
+
+    Examples:
+        >>> import torch
+        >>> from vep_torchrl.collect import play_episodes
+        >>> episodes = play_episodes("SpaceInvaders", 1, {"kind": "random"}, seed=0, max_episode_frames=50)
+        >>> pixels, rewards, terminated, extra = next(episodes)
+        >>> episodes.close()
+        >>> pixels.shape, pixels.dtype, rewards.shape, extra["state"].shape, extra["state"].dtype
+        (torch.Size([13, 1, 84, 84]), torch.uint8, torch.Size([13]), torch.Size([13, 128]), torch.uint8)
+        >>> terminated  # cut at 50 emulator frames: truncated
+        False
+        >>> again = next(play_episodes("SpaceInvaders", 1, {"kind": "random"}, seed=0, max_episode_frames=50))
+        >>> torch.equal(again[0], pixels)  # the same seed plays the same episode
+        True
+    """
     rng = np.random.default_rng(seed)
     players = [AtariShooterPlayer(game, int(s), sticky_actions=sticky_actions, max_episode_frames=max_episode_frames)
                for s in rng.integers(2**31, size=num_envs)]
@@ -81,6 +107,35 @@ def collect_atari(
     ``workers > 1`` plays in that many processes (``num_envs`` split between them) and
     writes their episodes in the order they finish: the same seed then gives the same
     episodes per worker, but which of them make the budget depends on timing.
+
+    Args:
+        path: the new dataset folder.
+        tasks: the shooter games, one task each (e.g. ``["SpaceInvaders", "Phoenix"]``).
+        frames_per_task: the frames of each task (whole episodes: a task may hold a few more).
+        policy: the behaviour policy's spec (default ``{"kind": "random"}``, see :func:`make_policy`).
+        num_envs: the players stepped together.
+        workers: collection processes (must divide ``num_envs``).
+        sticky_actions: ALE's repeat-action probability.
+        max_episode_frames: emulator frames after which an episode is truncated.
+        chunk_frames: the frames of each seeded segment, one committed chunk each.
+        seed: the collection's seed.
+        resume: continue an interrupted collection at ``path`` (redoing only missing chunks).
+
+    Returns:
+        the closed :class:`OfflineDatasetWriter`.
+
+    Examples:
+        >>> import os
+        >>> import tempfile
+        >>> from vep_torchrl import OfflineDataset
+        >>> from vep_torchrl.collect import collect_atari
+        >>> path = os.path.join(tempfile.mkdtemp(), "atari")
+        >>> writer = collect_atari(path, ["SpaceInvaders"], 20, num_envs=1, max_episode_frames=20, seed=0)
+        >>> ds = OfflineDataset.load(path)
+        >>> len(ds), ds.num_episodes, ds.task_names, ds.frame_shape
+        (20, 4, ['SpaceInvaders'], (1, 84, 84))
+        >>> ds.data["state"].shape, ds.validate()  # the RAM beside each frame
+        (torch.Size([20, 128]), [])
     """
     if frames_per_task < 1 or num_envs < 1:
         raise ValueError(f"frames_per_task and num_envs must be >= 1, got {frames_per_task}, {num_envs}.")

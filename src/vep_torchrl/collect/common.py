@@ -31,7 +31,28 @@ def _worker(produce, kwargs: dict[str, Any], queue, stop) -> None:
 def episodes_from_workers(produce, task: str, per_worker: list[dict[str, Any]]) -> Iterator[tuple[torch.Tensor, torch.Tensor, bool]]:
     """Episodes of ``produce(**kwargs)`` from one spawned process per entry of
     ``per_worker``, in the order they finish; the workers stop when the consumer closes
-    this generator."""
+    this generator.
+
+    Args:
+        produce: an endless episode generator function, called as ``produce(**kwargs)`` in
+            each worker; it is pickled, so it must be importable (a module-level function).
+        task: the task's name, for error messages.
+        per_worker: the keyword arguments of each worker's ``produce`` (one process each).
+
+    Returns:
+        a generator of the workers' episodes; a worker's error is raised here as a
+        ``RuntimeError`` naming the task.
+
+    Examples:
+        >>> import itertools
+        >>> from vep_torchrl.collect import episodes_from_workers
+        >>> # any importable generator function of tuples will do; a collector passes play_episodes
+        >>> per_worker = [{"object": (0, [1.0], True), "times": 2}]  # one process
+        >>> stream = episodes_from_workers(itertools.repeat, "demo", per_worker)
+        >>> list(itertools.islice(stream, 2))
+        [(0, [1.0], True), (0, [1.0], True)]
+        >>> stream.close()  # stops the worker process
+    """
     import torch.multiprocessing as mp
 
     ctx = mp.get_context("spawn")  # ale-py runs threads: never fork it
@@ -72,7 +93,35 @@ def fill_tasks(writer: OfflineDatasetWriter, frames_per_task: int, segment_frame
     per-frame keys (``{"state": [T, ...]}``: the simulator state beside the frames). A
     resumed run redoes exactly the segments that are not committed (never written, or set
     aside as damaged), so with one worker the same seed gives the same dataset, byte for
-    byte, interrupted or not."""
+    byte, interrupted or not.
+
+    Args:
+        writer: the open dataset writer (on disk, for keyed chunks), one task per ``writer.tasks``.
+        frames_per_task: the frames each task must reach (whole episodes: it may exceed it).
+        segment_frames: the frames of each segment (chunk).
+        episodes: ``episodes(task, segment)``, a generator of episodes for that segment.
+
+    Examples:
+        >>> import os
+        >>> import tempfile
+        >>> import torch
+        >>> from vep_torchrl import OfflineDatasetWriter
+        >>> from vep_torchrl.collect import fill_tasks
+        >>> def episodes(task, segment):  # a fresh, seeded stream per segment
+        ...     gen = torch.Generator().manual_seed(100 * task + segment)
+        ...     while True:
+        ...         length = int(torch.randint(2, 5, (1,), generator=gen))
+        ...         rewards = torch.zeros(length)
+        ...         rewards[-1] = 1.0
+        ...         yield torch.full((length, 1, 8, 8), task, dtype=torch.uint8), rewards, True
+        >>> writer = OfflineDatasetWriter(os.path.join(tempfile.mkdtemp(), "ds"), ["a", "b"])
+        >>> fill_tasks(writer, 10, 6, episodes)
+        >>> writer.committed_keys()  # frames of each segment of each task
+        {'t0000_s000000': 6, 't0000_s000001': 7, 't0001_s000000': 6, 't0001_s000001': 5}
+        >>> ds = writer.close()
+        >>> torch.bincount(ds.data["task"]).tolist(), ds.validate()
+        ([13, 11], [])
+    """
     if writer.finished:  # resumed after the dataset was closed: nothing left to collect
         return
     done = writer.committed_keys()
@@ -108,7 +157,51 @@ def fill_tasks(writer: OfflineDatasetWriter, frames_per_task: int, segment_frame
 def collect_tasks(path: str, names: list[str], frames_per_task: int, produce, *, env: str, benchmark: str, policy: dict[str, Any],
                    env_kwargs: dict[str, Any], workers: int, chunk_frames: int, seed: int, resume: bool) -> OfflineDatasetWriter:
     """One dataset task per name, filled with ``produce(name, policy, env_kwargs, seed)``'s
-    episodes (in ``workers`` processes, each from its own seed), and closed."""
+    episodes (in ``workers`` processes, each from its own seed), and closed.
+
+    Args:
+        path: the new dataset folder.
+        names: the task names.
+        frames_per_task: the frames of each task (whole episodes: it may exceed it).
+        produce: ``produce(task=..., policy=..., env_kwargs=..., seed=...)``, an endless
+            generator of ``(pixels, rewards, terminated[, extra])`` episodes; ``seed`` is
+            ``[seed, task, segment]`` (and the worker's number with ``workers > 1``, which
+            needs an importable ``produce``).
+        env: the environment's name, recorded in each :class:`TaskInfo`.
+        benchmark: the benchmark's name, recorded in the metadata.
+        policy: the behaviour policy's spec, passed to ``produce`` and recorded.
+        env_kwargs: the environment's settings, passed to ``produce`` and recorded.
+        workers: collection processes per task.
+        chunk_frames: the frames of each seeded segment, one committed chunk each.
+        seed: the collection's seed.
+        resume: continue an interrupted collection at ``path``.
+
+    Returns:
+        the closed :class:`OfflineDatasetWriter`.
+
+    Examples:
+        >>> import os
+        >>> import tempfile
+        >>> import torch
+        >>> from vep_torchrl import OfflineDataset
+        >>> from vep_torchrl.collect import collect_tasks
+        >>> def produce(task, policy, env_kwargs, seed):
+        ...     length = env_kwargs["length"]
+        ...     while True:
+        ...         rewards = torch.zeros(length)
+        ...         rewards[-1] = 1.0
+        ...         yield torch.zeros(length, 1, 8, 8, dtype=torch.uint8), rewards, True
+        >>> path = os.path.join(tempfile.mkdtemp(), "ds")
+        >>> writer = collect_tasks(path, ["a", "b"], 10, produce, env="Demo", benchmark="demo",
+        ...                        policy={"kind": "demo"}, env_kwargs={"length": 4}, workers=1,
+        ...                        chunk_frames=8, seed=0, resume=False)
+        >>> ds = OfflineDataset.load(path)
+        >>> # 3 episodes of 4 frames per task: 2 fill the first segment, 1 the second
+        >>> len(ds), ds.num_episodes, ds.metadata.extra["benchmark"], ds.validate()
+        (24, 6, 'demo', [])
+        >>> ds.metadata.tasks[0].env
+        "Demo('a', **{'length': 4})"
+    """
     tasks = [TaskInfo(name=n, env=f"{env}({n!r}, **{env_kwargs!r})", behaviour_policy=repr(policy), seed=seed) for n in names]
     writer = OfflineDatasetWriter(
         path, tasks, chunk_frames=BY_SEGMENT, resume=resume,

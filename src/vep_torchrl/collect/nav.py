@@ -22,7 +22,32 @@ NAV_POLICIES = ("route", "random")
 def nav_episodes(nav, policy: dict[str, Any], rng: np.random.Generator) -> Iterator[tuple[list[np.ndarray], list[float], bool, list[np.ndarray]]]:
     """Episodes of a :class:`StreetNav` under a navigation policy spec, forever:
     ``(views, rewards, reached the goal, poses)``, the pose (:meth:`StreetNav.state`) taken
-    with each view."""
+    with each view.
+
+    Args:
+        nav: the navigation MDP (e.g. from :func:`~vep_torchrl.envs.street_nav.build_street_nav`).
+        policy: ``{"kind": "route", ...}`` (see :func:`collect_street_nav`) or ``{"kind": "random"}``.
+        rng: the numpy generator of the starts, routes and actions.
+
+    Returns:
+        an endless generator of episodes: lists of uint8 ``[3, 84, 84]`` views, of float
+        rewards and of float32 ``[8]`` poses, and whether the goal was reached.
+
+    Examples:
+        >>> import numpy as np
+        >>> from vep_torchrl.collect import nav_episodes
+        >>> from vep_torchrl.envs.street_nav import build_street_nav
+        >>> nav = build_street_nav("CMU", max_steps=10)
+        >>> views, rewards, reached, poses = next(nav_episodes(nav, {"kind": "random"},
+        ...                                                    np.random.default_rng(0)))
+        >>> len(views), views[0].shape, views[0].dtype, poses[0].shape, reached  # truncated
+        (10, (3, 84, 84), dtype('uint8'), (8,), False)
+        >>> route = {"kind": "route", "length": [1, 200]}
+        >>> views, rewards, reached, poses = next(nav_episodes(build_street_nav("CMU"), route,
+        ...                                                    np.random.default_rng(0)))
+        >>> len(views), sum(rewards), reached  # a demonstration collects every milestone
+        (193, 15.0, True)
+    """
     from ..envs.street_nav.demonstrator import RouteDemonstrator
 
     spec = dict(policy)
@@ -85,6 +110,33 @@ def collect_street_nav(
     milestone; :data:`~vep_torchrl.envs.street_nav.task.STATE_LAYOUT`). ``workers > 1``
     plays in that many processes, each from its own seed, writing episodes in the order they
     finish.
+
+    Args:
+        path: the new dataset folder.
+        tasks: the cities, one task each (e.g. ``["CMU", "WallStreet"]``, any case).
+        frames_per_task: the frames of each task (whole episodes: a task may hold more).
+        policy: the navigation policy's spec (default ``{"kind": "route"}``).
+        env_kwargs: keyword arguments of :func:`build_street_nav`.
+        workers: collection processes.
+        chunk_frames: the frames of each seeded segment, one committed chunk each.
+        seed: the collection's seed.
+        resume: continue an interrupted collection at ``path``.
+
+    Returns:
+        the closed :class:`OfflineDatasetWriter`.
+
+    Examples:
+        >>> import os
+        >>> import tempfile
+        >>> from vep_torchrl import OfflineDataset
+        >>> from vep_torchrl.collect import collect_street_nav
+        >>> path = os.path.join(tempfile.mkdtemp(), "nav")
+        >>> _ = collect_street_nav(path, ["cmu"], 20, policy={"kind": "route", "length": [1, 200]})
+        >>> ds = OfflineDataset.load(path)
+        >>> len(ds), ds.num_episodes, ds.task_names, ds.frame_shape  # one whole route
+        (193, 1, ['CMU'], (3, 84, 84))
+        >>> float(ds.data["next", "reward"].sum()), ds.data["state"].shape, ds.validate()
+        (15.0, torch.Size([193, 8]), [])
     """
     from ..envs.street_nav import build_street_nav, canonical_city
 

@@ -46,7 +46,36 @@ class BehaviourPolicy:
     frames and their emulators.
 
     The emulators come with each call rather than at construction so that a spec is checked
-    (``make_policy(spec, 1, rng)``) without any game running."""
+    (``make_policy(spec, 1, rng)``) without any game running.
+
+    Args:
+        num_envs: the number of envs it acts for.
+        rng: the numpy generator of its random draws (seeded, so that a collection replays).
+
+    Examples:
+        >>> import numpy as np
+        >>> import torch
+        >>> from vep_torchrl import BehaviourPolicy
+        >>> from vep_torchrl.collect import make_policy
+        >>> from vep_torchrl.envs import AtariShooterPlayer
+        >>> class AlwaysFire(BehaviourPolicy):  # the protocol: an action per env
+        ...     def act(self, pixels, players=None, playing=None):
+        ...         return np.full(self.num_envs, 1)  # SHOOTER_ACTIONS[1] == "FIRE"
+        >>> AlwaysFire(2, np.random.default_rng(0)).act(torch.zeros(2, 1, 84, 84, dtype=torch.uint8)).tolist()
+        [1, 1]
+        >>> # a planner looks ahead in the emulators it is given, and leaves them as it found them
+        >>> player = AtariShooterPlayer("SpaceInvaders", seed=0)
+        >>> frame = player.reset()
+        >>> planner = make_policy({"kind": "planner", "horizon": 2}, 1, np.random.default_rng(0),
+        ...                       "SpaceInvaders")
+        >>> isinstance(planner, BehaviourPolicy)
+        True
+        >>> planner.begin(np.ones(1, dtype=bool))
+        >>> ram = player.ram()
+        >>> actions = planner.act(torch.from_numpy(frame)[None, None], [player])
+        >>> actions.shape, np.array_equal(ram, player.ram())
+        ((1,), True)
+    """
 
     def __init__(self, num_envs: int, rng: np.random.Generator):
         self.num_envs, self.rng = num_envs, rng
@@ -218,7 +247,35 @@ class _Agent(BehaviourPolicy):
 
 def make_policy(spec: dict[str, Any], num_envs: int, rng: np.random.Generator, game: str | None = None) -> BehaviourPolicy:
     """A behaviour policy from its spec (see the module docstring) for ``game`` (which an
-    agent spec's ``{task}`` names; ``None`` only checks a spec without ``{task}``)."""
+    agent spec's ``{task}`` names; ``None`` only checks a spec without ``{task}``).
+
+    Args:
+        spec: the policy's spec, ``{"kind": ..., options}`` (``random``, ``sticky``,
+            ``epsilon_greedy``, ``softmax``, ``planner``, ``mixture``).
+        num_envs: the number of envs it acts for.
+        rng: the numpy generator of its draws.
+        game: the game being played (``None``: only checks a spec without ``{task}``).
+
+    Returns:
+        a :class:`BehaviourPolicy`; a bad spec raises ``ValueError`` naming the valid ones.
+
+    Examples:
+        >>> import numpy as np
+        >>> from vep_torchrl.collect import make_policy
+        >>> sticky = make_policy({"kind": "sticky", "repeat": 0.8}, 4, np.random.default_rng(0))
+        >>> sticky.begin(np.ones(4, dtype=bool))  # every env starts an episode
+        >>> sticky.act(None).tolist()  # random and sticky play need no frames
+        [1, 0, 0, 5]
+        >>> mixture = make_policy({"kind": "mixture", "components": [{"kind": "random"}, {"kind": "sticky"}],
+        ...                        "weights": [1, 3]}, 4, np.random.default_rng(1))
+        >>> mixture.begin(np.ones(4, dtype=bool))
+        >>> mixture.which.tolist()  # the component playing each env's episode
+        [0, 1, 1, 1]
+        >>> make_policy({"kind": "greedy"}, 1, np.random.default_rng(0))
+        Traceback (most recent call last):
+        ...
+        ValueError: bad behaviour policy {'kind': 'greedy'}: use {kind: random}, ...
+    """
     spec = dict(spec)
     kind = spec.pop("kind", None)
     if kind == "random" and not spec:

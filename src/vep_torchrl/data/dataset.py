@@ -214,6 +214,50 @@ class OfflineDataset:
     :class:`OfflineDatasetWriter`, load one with :meth:`load` (memory-mapped: the pixels are
     not read into RAM), combine several with :meth:`concat`, add Monte Carlo values with
     :meth:`add_values` and sample it through :meth:`as_replay_buffer`.
+
+    Args:
+        data: the frames, a flat ``[N]`` TensorDict of the dataset contract (``"pixels"``,
+            ``("next", "reward" | "done" | "terminated" | "truncated")``, ``"episode"``,
+            ``"task"``, ``"step"``, optionally ``"mc_value"`` and extras).
+        metadata: its :class:`DatasetMetadata`.
+        path: the folder it was loaded from (``None``: in memory).
+        value_config: the settings its ``"mc_value"`` was computed with
+            (:meth:`MonteCarloValue.config`), ``None`` without values.
+
+    Examples:
+        >>> import os
+        >>> import tempfile
+        >>> import torch
+        >>> from vep_torchrl import OfflineDataset
+        >>> episodes = [
+        ...     {"pixels": torch.zeros(3, 1, 8, 8, dtype=torch.uint8),
+        ...      "reward": torch.tensor([0.0, 0.0, 1.0])},
+        ...     {"pixels": torch.full((2, 1, 8, 8), 255, dtype=torch.uint8),
+        ...      "reward": torch.tensor([0.0, 1.0]), "task": "b"},
+        ... ]
+        >>> ds = OfflineDataset.from_episodes(episodes, tasks=["a", "b"])
+        >>> len(ds), ds.num_episodes, ds.task_names, ds.frame_shape
+        (5, 2, ['a', 'b'], (1, 8, 8))
+        >>> ds.data["episode"].tolist(), ds.data["step"].tolist(), ds.data["task"].tolist()
+        ([0, 0, 0, 1, 1], [0, 1, 2, 0, 1], [0, 0, 0, 1, 1])
+        >>> ds = ds.add_values(gamma=0.5)  # returns the dataset itself
+        >>> ds.data["mc_value"].tolist()  # Eq. 3: 0.5 ** (steps to the reward)
+        [0.25, 0.5, 1.0, 0.5, 1.0]
+        >>> ds.validate()
+        []
+        >>> buffer = ds.as_replay_buffer(batch_size=4, generator=torch.Generator().manual_seed(0))
+        >>> buffer.sample()["pixels"].shape
+        torch.Size([4, 1, 8, 8])
+        >>> folder = os.path.join(tempfile.mkdtemp(), "ds")
+        >>> _ = ds.save(folder)
+        >>> loaded = OfflineDataset.load(folder)  # memory-mapped
+        >>> torch.equal(loaded.data["mc_value"], ds.data["mc_value"]), loaded.value_config["gamma"]
+        (True, 0.5)
+        >>> loaded.verify()  # every file matches its manifest
+        []
+        >>> both = OfflineDataset.concat([ds, loaded])  # tasks of the same name merge
+        >>> len(both), both.num_episodes, both.task_names, both.has_values
+        (10, 4, ['a', 'b'], False)
     """
 
     def __init__(

@@ -32,6 +32,24 @@ class EpisodeIndex:
     each in storage order): task ``t`` owns the range ``task_range(t)`` of that numbering and
     episode ``e`` the range starting at ``grouped_start[e]``, so "a frame of another episode
     of the same task" is a draw from two ranges.
+
+    Examples:
+        >>> import numpy as np
+        >>> from vep_torchrl import EpisodeIndex, make_toy_dataset
+        >>> # three episodes: rows 0-2 (task 1), 3-4 (task 0) and 5-8 (task 1)
+        >>> index = EpisodeIndex(np.array([0, 3, 5]), np.array([3, 2, 4]), np.array([1, 0, 1]))
+        >>> len(index), index.num_frames, index.num_tasks, index.episodes_per_task.tolist()
+        (3, 9, 2, [1, 2])
+        >>> index.grouped_start.tolist()  # task 0's episode first in the task order
+        [2, 0, 5]
+        >>> index.grouped_to_row(np.arange(9)).tolist()
+        [3, 4, 0, 1, 2, 5, 6, 7, 8]
+        >>> index.locate(np.array([0, 4, 8])).tolist()  # the episode of each row
+        [0, 1, 2]
+        >>> ds = make_toy_dataset(num_tasks=2, episodes_per_task=3, track=4, max_steps=20, size=16)
+        >>> episodes = EpisodeIndex.from_tensordict(ds.data)
+        >>> episodes.length.tolist(), episodes.task.tolist()
+        ([12, 14, 4, 20, 8, 8], [0, 0, 0, 1, 1, 1])
     """
 
     def __init__(self, start: np.ndarray, length: np.ndarray, task: np.ndarray | None = None):

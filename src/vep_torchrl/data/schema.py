@@ -103,7 +103,25 @@ def check_task_names(names: list[str], source: str = "tasks") -> None:
 
 @dataclass
 class TaskInfo:
-    """Where one task's frames come from."""
+    """Where one task's frames come from: one entry of a dataset's ``metadata.json``.
+
+    Args:
+        name: the task's name (printable, unique in its dataset), e.g. a game or a city.
+        env: the environment that produced the frames, as text (``None``: unknown).
+        behaviour_policy: who played the episodes, as text (``None``: unknown).
+        seed: the collection's seed (``None``: unknown).
+        notes: further information (JSON-serialisable).
+
+    :meth:`coerce` accepts a name, a mapping of these fields or a ``TaskInfo``: what the
+    ``tasks`` arguments of :class:`OfflineDatasetWriter` and :class:`OfflineDataset` take.
+
+    Examples:
+        >>> from vep_torchrl import TaskInfo
+        >>> TaskInfo.coerce("Breakout")
+        TaskInfo(name='Breakout', env=None, behaviour_policy=None, seed=None, notes={})
+        >>> TaskInfo.coerce({"name": "Pong", "seed": 3, "notes": {"split": "mixed"}})
+        TaskInfo(name='Pong', env=None, behaviour_policy=None, seed=3, notes={'split': 'mixed'})
+    """
 
     name: str
     env: str | None = None
@@ -144,7 +162,30 @@ class TaskInfo:
 
 @dataclass
 class DatasetMetadata:
-    """The ``metadata.json`` beside a dataset's tensors."""
+    """The ``metadata.json`` beside a dataset's tensors (docs/design.md, The dataset contract).
+
+    Args:
+        tasks: the tasks, indexed by the frames' task ids.
+        frame_shape: the shape of one frame, ``(C, H, W)``.
+        num_frames: the number of frames.
+        num_episodes: the number of episodes.
+        versions: versions of the packages that wrote the dataset (default: the installed ones).
+        created: creation time, ISO 8601 in UTC (default: now).
+        format_version: the dataset format's version.
+        extra: further information (the collector's or importer's settings).
+
+    Examples:
+        >>> import tempfile
+        >>> from vep_torchrl import DatasetMetadata, TaskInfo
+        >>> metadata = DatasetMetadata(tasks=[TaskInfo("a"), TaskInfo("b")], frame_shape=(1, 8, 8),
+        ...                            num_frames=10, num_episodes=2)
+        >>> metadata.task_names, metadata.to_dict()["frame_shape"]
+        (['a', 'b'], [1, 8, 8])
+        >>> folder = tempfile.mkdtemp()
+        >>> metadata.save(folder)  # writes folder/metadata.json
+        >>> DatasetMetadata.load(folder) == metadata
+        True
+    """
 
     tasks: list[TaskInfo]
     frame_shape: tuple[int, ...]

@@ -56,7 +56,34 @@ def make_toy_dataset(
     seed: int = 0,
     path: str | os.PathLike | None = None,
 ) -> OfflineDataset:
-    """Generate the toy dataset (deterministic for a given ``seed``)."""
+    """Generate the toy dataset (deterministic for a given ``seed``): random walks of a
+    marker up a track, one task per drawing style (see the module docstring).
+
+    Args:
+        num_tasks: the number of tasks (``toy_0``, ``toy_1``, ...).
+        episodes_per_task: the episodes of each task.
+        track: the height of the goal; reaching it gives reward 1 and ends the episode.
+        max_steps: the frames after which an episode is truncated without a reward.
+        size: frames are uint8 ``[1, size, size]``.
+        seed: seeds the walks.
+        path: a folder to write the dataset to (``None``: in memory).
+
+    Returns:
+        an :class:`OfflineDataset` of whole episodes, with the marker's height as ``"state"``
+        (float32 ``[N, 1]``) and no values yet (see :meth:`OfflineDataset.add_values`).
+
+    Examples:
+        >>> from vep_torchrl import make_toy_dataset
+        >>> ds = make_toy_dataset(num_tasks=2, episodes_per_task=3, track=4, max_steps=20, size=16, seed=0)
+        >>> len(ds), ds.num_episodes, ds.task_names, ds.frame_shape
+        (66, 6, ['toy_0', 'toy_1'], (1, 16, 16))
+        >>> int(ds.data["next", "terminated"].sum())  # episodes that reached the goal
+        5
+        >>> ds.data["state"][:6, 0].tolist()  # the marker's height along the first episode
+        [0.0, 1.0, 0.0, 1.0, 2.0, 3.0]
+        >>> ds.validate()
+        []
+    """
     if num_tasks < 1 or episodes_per_task < 1:
         raise ValueError("num_tasks and episodes_per_task must be >= 1.")
     gen = torch.Generator().manual_seed(seed)

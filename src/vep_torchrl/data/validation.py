@@ -32,7 +32,26 @@ __all__ = ["DatasetProblem", "episode_returns", "summarize_dataset", "validate_d
 
 @dataclass(frozen=True)
 class DatasetProblem:
-    """One thing wrong with a dataset: the key it concerns and what is wrong."""
+    """One thing wrong with a dataset: the key it concerns and what is wrong.
+
+    :meth:`OfflineDataset.validate` returns a list of them (empty for a valid dataset).
+
+    Args:
+        key: the entry concerned (nested keys joined by ``/``, e.g. ``"next/done"``), or
+            ``"metadata"``, ``"data"``.
+        cause: what is wrong, as a sentence.
+
+    Examples:
+        >>> from vep_torchrl import OfflineDataset, make_toy_dataset
+        >>> ds = make_toy_dataset(num_tasks=1, episodes_per_task=2, track=4, max_steps=20, size=16)
+        >>> ds.validate()
+        []
+        >>> bad = ds.data.clone()
+        >>> bad["step"] = bad["step"] + 1  # steps must start at 0
+        >>> problem = OfflineDataset(bad, ds.metadata).validate()[0]
+        >>> problem.key, str(problem)
+        ('step', 'step: the first frame has step 1, not 0')
+    """
 
     key: str
     cause: str

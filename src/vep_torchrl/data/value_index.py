@@ -96,6 +96,30 @@ class ValueIndex:
     draw that needs an exact second try takes one more uniform from ``generator``, so a
     seeded generator reproduces every draw. :meth:`bounds`, :meth:`count` and
     :meth:`sample` are the same queries on torch tensors, with checks.
+
+    Examples:
+        >>> import numpy as np
+        >>> import torch
+        >>> from vep_torchrl import ValueIndex
+        >>> values = torch.tensor([0.0, 0.5, 0.25, 1.0, 0.0, 0.75, 0.875, 1.0])
+        >>> task = torch.tensor([0, 0, 0, 0, 1, 1, 1, 1])
+        >>> index = ValueIndex(values, task)
+        >>> len(index), index.sizes.tolist()  # the frames of value 0 are left out
+        (6, [3, 3])
+        >>> index.index.tolist(), index.values.tolist()  # sorted by (task, value)
+        ([2, 1, 3, 5, 6, 7], [0.25, 0.5, 1.0, 0.75, 0.875, 1.0])
+        >>> index.count(torch.tensor([0, 1]), 0.4, 1.0).tolist()  # frames with 0.4 <= v <= 1
+        [2, 3]
+        >>> # anchors / positives: |v - g| <= v_thresh, here v in [0.75, 1.0]
+        >>> draw = index.draw_within(np.array([0, 1]), 0.875, 0.125,
+        ...                          generator=torch.Generator().manual_seed(0))
+        >>> draw.index.tolist(), draw.value.tolist(), draw.found.tolist()
+        ([3, 7], [1.0, 1.0], [True, True])
+        >>> # negatives: |v - g| > v_thresh; every frame of task 1 is within the window
+        >>> draw = index.draw_beyond(np.array([0, 1]), 0.875, 0.125,
+        ...                          generator=torch.Generator().manual_seed(0))
+        >>> draw.index.tolist(), draw.found.tolist()
+        ([1, -1], [True, False])
     """
 
     def __init__(

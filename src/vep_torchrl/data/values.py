@@ -93,6 +93,20 @@ def monte_carlo_values(
     Returns:
         float32 values with the shape of ``reward``; 0 after an episode's last reward.
         Values too small for float32 (``gamma^k`` below ~1e-45) are stored as 0 too.
+
+    Examples:
+        >>> import torch
+        >>> from vep_torchrl import monte_carlo_values
+        >>> # two episodes: rewards after frames 1 and 3, then one without a reward
+        >>> reward = torch.tensor([0.0, 1.0, 0.0, 1.0, 0.0, 0.0])
+        >>> done = torch.tensor([False, False, False, True, False, True])
+        >>> monte_carlo_values(reward, done, gamma=0.5).tolist()
+        [0.625, 1.25, 0.5, 1.0, 0.0, 0.0]
+        >>> values = monte_carlo_values(reward, done, gamma=0.9)
+        >>> round(float(values[0]), 3), round(0.9 ** 1 * 1.0 + 0.9 ** 3 * 1.0, 3)  # G_0 by Eq. 3, by hand
+        (1.629, 1.629)
+        >>> monte_carlo_values(reward, done, gamma=0.5, reset_on_reward=True).tolist()
+        [0.5, 1.0, 0.5, 1.0, 0.0, 0.0]
     """
     r = _flat("reward", reward)
     d = _flat("done", done)
@@ -158,6 +172,24 @@ def normalize_per_task(values: torch.Tensor, task: torch.Tensor | None = None) -
 
     ``g`` is drawn from ``(0, 1]`` (Algorithm 1, line 6), so values above 1 (episodes with
     several rewards, raw rewards) must be brought into that range; zeros stay zero.
+
+    Args:
+        values: non-negative values (any shape), e.g. from :func:`monte_carlo_values`.
+        task: task id of each value, same number of entries (default: one task).
+
+    Returns:
+        float32 values with the shape of ``values``, each divided by its task's maximum
+        (a task whose values are all 0 keeps its zeros).
+
+    Examples:
+        >>> import torch
+        >>> from vep_torchrl import normalize_per_task
+        >>> values = torch.tensor([0.5, 2.0, 1.0, 0.0, 0.25])
+        >>> task = torch.tensor([0, 0, 0, 1, 1])
+        >>> normalize_per_task(values, task).tolist()
+        [0.25, 1.0, 0.5, 0.0, 1.0]
+        >>> normalize_per_task(values).tolist()  # one task: divided by 2.0
+        [0.25, 1.0, 0.5, 0.0, 0.125]
     """
     v = values.reshape(-1).float()
     if bool((v < 0).any()):
@@ -218,6 +250,33 @@ class MonteCarloValue(Transform):
         normalize: divide by each task's maximum value so values lie in ``(0, 1]``.
         allow_open_end: treat a final episode without ``done`` as truncated.
         task_names: names used in error messages, indexed by task id.
+        in_keys: ``(reward_key, done_key)`` it reads.
+        out_keys: ``(value_key,)`` it writes.
+        task_key: the task id entry (for ``normalize`` and the per-task checks).
+        episode_key, step_key: entries checked for whole, time-ordered episodes in a flat
+            dataset (when present).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from vep_torchrl import MonteCarloValue
+        >>> td = TensorDict({
+        ...     "next": {"reward": torch.tensor([[0.0], [0.0], [1.0], [0.0], [3.0]]),
+        ...              "done": torch.tensor([[False], [False], [True], [False], [True]])},
+        ...     "task": torch.tensor([0, 0, 0, 1, 1]),
+        ... }, batch_size=[5])
+        >>> transform = MonteCarloValue(gamma=0.5)
+        >>> transform(td)["mc_value"].tolist()  # G_t = 0.5 ** (steps to the reward) * 1 (Eq. 3)
+        [0.25, 0.5, 1.0, 0.5, 1.0]
+        >>> transform.config()
+        {'gamma': 0.5, 'reset_on_reward': False, 'binarize': True, 'normalize': False}
+        >>> MonteCarloValue(gamma=0.5, binarize=False).compute(td).tolist()  # raw rewards
+        [0.25, 0.5, 1.0, 1.5, 3.0]
+        >>> # divided by each task's maximum, into (0, 1]
+        >>> MonteCarloValue(gamma=0.5, binarize=False, normalize=True).compute(td).tolist()
+        [0.25, 0.5, 1.0, 0.5, 1.0]
+        >>> transform.compute(td.reshape(1, 5)).shape  # a [B, T] batch of windows
+        torch.Size([1, 5])
     """
 
     ENV_ERR = (

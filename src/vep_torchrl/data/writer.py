@@ -65,6 +65,35 @@ class OfflineDatasetWriter:
     ``close()`` returns an instance of :attr:`dataset_type`, the
     :class:`~vep_torchrl.data.OfflineDataset` (which sets it: the dataset module builds
     datasets with writers, so the writer does not import it back).
+
+    Examples:
+        >>> import os
+        >>> import tempfile
+        >>> import torch
+        >>> from vep_torchrl import OfflineDatasetWriter
+        >>> pixels = torch.zeros(3, 1, 8, 8, dtype=torch.uint8)
+        >>> folder = os.path.join(tempfile.mkdtemp(), "ds")
+        >>> writer = OfflineDatasetWriter(folder, ["a", "b"], chunk_frames=100)
+        >>> writer.add_episode(pixels, torch.tensor([0.0, 0.0, 1.0]))  # returns the episode's id
+        0
+        >>> writer.flush(key="first")  # committed atomically, as chunks/chunk_first
+        >>> writer.committed_keys()
+        {'first': 3}
+        >>> writer.add_episode(pixels, torch.tensor([0.0, 1.0, 0.0]), task="b", terminated=False)
+        1
+        >>> writer.flush(key="second")
+        >>> ds = writer.close()  # consolidates the chunks, in name order, into data/ and loads it
+        >>> len(ds), ds.task_names, sorted(os.listdir(folder))
+        (6, ['a', 'b'], ['data', 'metadata.json'])
+        >>> ds.data["next", "truncated"].reshape(-1).tolist()
+        [False, False, False, False, False, True]
+        >>> with OfflineDatasetWriter(None, ["only"]) as writer:  # in memory
+        ...     writer.add_frames(torch.zeros(4, 1, 8, 8, dtype=torch.uint8),
+        ...                       torch.tensor([0.0, 1.0, 0.0, 1.0]),
+        ...                       terminated=torch.tensor([False, True, False, True]))
+        ...     ds = writer.close()
+        >>> len(ds), ds.num_episodes, ds.path is None
+        (4, 2, True)
     """
 
     #: the class ``close()`` returns (set by ``vep_torchrl.data.dataset``)

@@ -84,6 +84,32 @@ class AntGoToEnv(AntBatchEnv):
     Actions: float ``[N, 8]`` in [-1, 1]. ``target_distance``: the ``(low, high)`` metres of a
     new target from the torso; ``kwargs`` reach :class:`AntMaze` (``style`` and the like; it is
     built without rendering, with random starts).
+
+    Args:
+        maze: the maze the ant stands in (one of ``MAZES``).
+        num_envs: the ants in the batch (``batch_size=[num_envs]``).
+        physics_dt: the physics timestep, seconds (5 ms).
+        max_steps: agent steps before truncation.
+        target_distance: ``(low, high)`` metres of a new target from the torso.
+        reach_radius: torso-to-target distance that counts as reaching it, metres.
+        reach_bonus: the reward added on reaching a target.
+        clearance: the least distance of a target from the walls, metres.
+        seed: :class:`AntMaze`'s seed (its texture).
+        device: the device of the output TensorDicts.
+        kwargs: :class:`AntMaze`'s.
+
+    Examples:
+        >>> import torch
+        >>> from vep_torchrl.envs import AntGoToEnv
+        >>> env = AntGoToEnv("empty7x7", num_envs=1, max_steps=3)
+        >>> _ = env.set_seed(0)
+        >>> _ = torch.manual_seed(0)  # rollout without a policy draws random actions
+        >>> td = env.rollout(3)
+        >>> td["next", "observation"].shape, env.action_spec.shape
+        (torch.Size([1, 3, 28]), torch.Size([1, 8]))
+        >>> td["next", "truncated"].squeeze(-1).tolist(), td["next", "targets_reached"][0, -1].item()
+        ([[False, False, True]], 0.0)
+        >>> env.close()
     """
 
     def __init__(self, maze: str = "empty7x7", num_envs: int = 1, *, physics_dt: float = 0.005, max_steps: int = 500,

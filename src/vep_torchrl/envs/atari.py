@@ -34,7 +34,27 @@ SHOOTER_ACTIONS = ("NOOP", "FIRE", "RIGHT", "LEFT", "RIGHTFIRE", "LEFTFIRE")
 @dataclass(frozen=True)
 class ShooterGame:
     """One game of the suite: its ROM, where the six shared actions sit in its minimal action
-    set, the authors' split and the score used to normalise returns (docs/reference.md, Atari and Reference scores)."""
+    set, the authors' split and the score used to normalise returns (docs/reference.md, Atari
+    and Reference scores).
+
+    Args:
+        name: the game's name, as in ``ALE/<name>-v5`` (its ROM, :attr:`rom`, is the
+            snake-case name).
+        actions: for each of the six shared actions (:data:`SHOOTER_ACTIONS`), its index in
+            the game's minimal action set.
+        split: ``"train"`` (pretraining sources), ``"test"`` (transfer targets) or ``"extra"``.
+        reference_score: the score that normalises returns (``None``: no reference).
+
+    Examples:
+        >>> from vep_torchrl.envs import SHOOTER_GAMES, ShooterGame
+        >>> game = SHOOTER_GAMES["SpaceInvaders"]
+        >>> game.rom, game.split, game.reference_score
+        ('space_invaders', 'train', 500.0)
+        >>> SHOOTER_GAMES["Assault"].actions  # Assault shoots with UP: its "FIRE" is index 2
+        (0, 2, 3, 4, 5, 6)
+        >>> ShooterGame("NameThisGame", (0, 1, 2, 3, 4, 5), "train").rom
+        'name_this_game'
+    """
 
     name: str
     actions: tuple[int, ...]
@@ -65,7 +85,26 @@ SHOOTER_GAMES: dict[str, ShooterGame] = {
 
 def shooter_game(name: str) -> ShooterGame:
     """The suite's entry for ``name`` (``"SpaceInvaders"``; ``"ALE/SpaceInvaders-v5"`` and
-    ``"space_invaders"`` are accepted too)."""
+    ``"space_invaders"`` are accepted too).
+
+    Args:
+        name: a game of :data:`SHOOTER_GAMES`, as a suite name, a gymnasium id or a ROM name.
+
+    Returns:
+        The game's :class:`ShooterGame`; a name outside the suite is a ``ValueError`` that
+        lists the games.
+
+    Examples:
+        >>> from vep_torchrl.envs import SHOOTER_GAMES, shooter_game
+        >>> shooter_game("ALE/SpaceInvaders-v5").name
+        'SpaceInvaders'
+        >>> shooter_game("space_invaders") is SHOOTER_GAMES["SpaceInvaders"]
+        True
+        >>> shooter_game("Pong")
+        Traceback (most recent call last):
+        ...
+        ValueError: 'Pong' is not in the Atari shooter suite; the games are AirRaid, ...
+    """
     key = re.sub(r"^ALE/|-v\d+$|NoFrameskip", "", name).replace("_", "").lower()
     for game in SHOOTER_GAMES.values():
         if game.name.lower() == key:
@@ -96,6 +135,22 @@ class AtariShooterEnv(EnvBase):
         num_threads: ale-py worker threads (0: one per env, at most this process's torch
             threads, ``torch.get_num_threads()``: the CPUs a job was given, see
             :mod:`vep_torchrl.jobs`, not the machine's, which parallel jobs share).
+        device: where the env's tensors live (default: CPU).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl.envs.utils import check_env_specs
+        >>> from vep_torchrl.envs import AtariShooterEnv
+        >>> env = AtariShooterEnv("SpaceInvaders", num_envs=2, reward_clipping=True)
+        >>> _ = env.set_seed(0)  # env i starts from seed + i at the next reset
+        >>> check_env_specs(env)
+        >>> _ = torch.manual_seed(0)  # the random actions of the rollout
+        >>> rollout = env.rollout(3)
+        >>> rollout.batch_size, rollout["pixels"].shape, rollout["pixels"].dtype
+        (torch.Size([2, 3]), torch.Size([2, 3, 1, 84, 84]), torch.uint8)
+        >>> rollout["next", "reward"].shape, rollout["next", "episode_return"].shape
+        (torch.Size([2, 3, 1]), torch.Size([2, 3, 1]))
+        >>> env.close()
     """
 
     def __init__(

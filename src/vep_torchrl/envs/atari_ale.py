@@ -111,7 +111,31 @@ class AreaResize:
 class PlayerSnapshot:
     """Everything a step depends on: the emulator, the sticky actions' generator and
     previous action, the episode's emulator frames and the two capture buffers (an episode
-    ending early in a step pools what they hold)."""
+    ending early in a step pools what they hold).
+
+    Made by :meth:`AtariShooterPlayer.clone`, handed back to :meth:`AtariShooterPlayer.restore`.
+
+    Args:
+        ale: the emulator's state (``ale_py.ALEState``, from ``cloneState``).
+        rng: the state of the player's numpy bit generator.
+        last: the previous emulator frame's action (``ale_py.Action``), which a sticky
+            action repeats.
+        elapsed: the episode's emulator frames so far (after the no-op start).
+        buffers: uint8 ``[2, 210, 160]``, the two grayscale capture buffers.
+
+    Examples:
+        >>> from vep_torchrl.envs import AtariShooterPlayer, PlayerSnapshot
+        >>> player = AtariShooterPlayer("DemonAttack", seed=0)
+        >>> _ = player.reset()
+        >>> snapshot = player.clone()
+        >>> isinstance(snapshot, PlayerSnapshot), snapshot.elapsed, snapshot.buffers.shape
+        (True, 0, (2, 210, 160))
+        >>> first = [player.step(1)[0] for _ in range(3)]
+        >>> player.restore(snapshot)
+        >>> again = [player.step(1)[0] for _ in range(3)]
+        >>> all((a == b).all() for a, b in zip(first, again))
+        True
+    """
 
     ale: object  # ale_py.ALEState
     rng: dict
@@ -129,6 +153,26 @@ class AtariShooterPlayer:
         seed: seeds the no-op starts and the sticky actions (and the emulator).
         sticky_actions: ALE's repeat-action probability (drawn here: see the module docstring).
         frame_skip, noop_max, image_size, max_episode_frames: as in :class:`AtariShooterEnv`.
+
+    Examples:
+        >>> import torch
+        >>> from vep_torchrl.envs import AtariShooterEnv, AtariShooterPlayer
+        >>> player = AtariShooterPlayer("Phoenix", seed=0, noop_max=0)
+        >>> frame = player.reset()
+        >>> frame.shape, frame.dtype, player.ram().shape
+        ((84, 84), dtype('uint8'), (128,))
+        >>> frame, reward, terminated, truncated = player.step(1)  # FIRE
+        >>> reward, terminated, truncated
+        (0.0, False, False)
+
+        The same frames as the vector env's, byte for byte:
+
+        >>> env = AtariShooterEnv("Phoenix", 1, noop_max=0)
+        >>> first = env.reset()
+        >>> twin = AtariShooterPlayer("Phoenix", seed=0, noop_max=0)
+        >>> torch.equal(first["pixels"][0, 0], torch.from_numpy(twin.reset()))
+        True
+        >>> env.close()
     """
 
     def __init__(self, game: str, seed: int, *, sticky_actions: float = 0.0, frame_skip: int = 4, noop_max: int = 30,

@@ -59,7 +59,26 @@ def register_family(env_class: type | str, family: str, names: Iterable[str], ar
 
 
 def register_envs() -> list[str]:
-    """Register every family of :data:`GYM_FAMILIES` (lazily: nothing is imported); returns the ids."""
+    """Register every family of :data:`GYM_FAMILIES` (lazily: nothing is imported); returns the ids.
+
+    ``import vep_torchrl`` has already called it; calling it again registers nothing new
+    (ids already registered are kept) and returns the same ids.
+
+    Returns:
+        The gymnasium ids ``vep/<Family>-<name>-v0``, family by family, in
+        :data:`GYM_FAMILIES`' order.
+
+    Examples:
+        >>> import gymnasium as gym
+        >>> from vep_torchrl.envs import register_envs
+        >>> ids = register_envs()
+        >>> len(ids), ids[0], ids[-1]
+        (13, 'vep/AntMaze-empty7x7-v0', 'vep/StreetNav-SouthShore-v0')
+        >>> register_envs() == ids, "vep/StreetNav-CMU-v0" in gym.registry
+        (True, True)
+        >>> gym.spec("vep/StreetNav-CMU-v0").kwargs
+        {'city': 'CMU'}
+    """
     return [env_id for family, spec in GYM_FAMILIES.items()
             for env_id in register_family(spec.entry_point, family, spec.names, spec.argument)]
 

@@ -20,7 +20,39 @@ __all__ = ["ToyClimbEnv"]
 
 
 class ToyClimbEnv(EnvBase):
-    """One toy task (``task`` picks the background, brightness and marker of the dataset's task)."""
+    """One toy task (``task`` picks the background, brightness and marker of the dataset's task).
+
+    An unbatched env (``batch_size=[]``). Observations: ``"pixels"`` (uint8
+    ``[1, size, size]``, the frames of ``make_toy_dataset``) and ``"height"`` (int64 ``[1]``,
+    the marker's rung). Actions: 0 (down) and 1 (up). Reward 1 when the marker reaches the
+    goal line (terminated), 0 otherwise.
+
+    Args:
+        task: the dataset task whose look the env takes.
+        track: rungs from the bottom to the goal line.
+        max_steps: steps that truncate an episode.
+        size: the frames' side in pixels (at least 16).
+        device: where the env's tensors live (default: CPU).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl.envs.utils import check_env_specs
+        >>> from vep_torchrl.envs import ToyClimbEnv
+        >>> env = ToyClimbEnv(task=0, track=2, max_steps=5)
+        >>> check_env_specs(env)
+        >>> _ = torch.manual_seed(0)  # the random actions of the rollout
+        >>> rollout = env.rollout(3)
+        >>> rollout.batch_size, rollout["pixels"].shape, rollout["pixels"].dtype
+        (torch.Size([3]), torch.Size([3, 1, 36, 36]), torch.uint8)
+
+        Always climbing reaches the goal line in ``track`` steps:
+
+        >>> climb = env.rollout(5, lambda td: td.set("action", torch.tensor(1)))
+        >>> climb["next", "height"].squeeze(-1).tolist(), climb["next", "reward"].squeeze(-1).tolist()
+        ([1, 2], [0.0, 1.0])
+        >>> climb["next", "terminated"].squeeze(-1).tolist()
+        [False, True]
+    """
 
     def __init__(self, task: int = 0, *, track: int = 8, max_steps: int = 40, size: int = 36, device=None):
         super().__init__(device=device, batch_size=torch.Size([]))

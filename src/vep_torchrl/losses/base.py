@@ -27,6 +27,30 @@ class EmbeddingLoss(LossModule):
     The batch comes from a sampler: ``[B, K]`` frames (``K = 3`` for triplets, 4 for VIP)
     or ``[B, S, 3]``. ``forward`` returns a TensorDict whose ``loss_*`` entries sum to the
     objective, plus detached diagnostics.
+
+    A subclass writes ``forward``; :meth:`embed` reads the ``"pixels"`` entry (renamed with
+    ``set_keys(pixels=...)``), checks the tuple size and encodes every frame in one call.
+
+    Args:
+        encoder: the module that maps ``[..., C, H, W]`` frames to ``[..., D]`` embeddings,
+            usually an :class:`~vep_torchrl.models.ImageEncoder`.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from vep_torchrl import EmbeddingLoss
+        >>> class AlignLoss(EmbeddingLoss):
+        ...     def forward(self, tensordict):
+        ...         z = self.embed(tensordict, 3)  # [B, 3, D]
+        ...         return TensorDict({"loss_align": (z[:, 0] - z[:, 1]).pow(2).sum(-1).mean()}, [])
+        >>> loss = AlignLoss(torch.nn.Identity())  # the "pixels" here are the embeddings
+        >>> batch = TensorDict({"pixels": torch.tensor([[[0.0, 0.0], [3.0, 4.0], [1.0, 1.0]]])}, [1, 3])
+        >>> loss(batch)["loss_align"]  # ||(0, 0) - (3, 4)||^2
+        tensor(25.)
+        >>> loss(batch[:, :2])
+        Traceback (most recent call last):
+        ...
+        ValueError: AlignLoss needs batches of 3-tuples ([B, 3] from its sampler), got batch size (1, 2).
     """
 
     @dataclass

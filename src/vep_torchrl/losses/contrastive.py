@@ -31,9 +31,37 @@ class ContrastiveLoss(EmbeddingLoss):
     otherwise, whichever tuple they were drawn in.
 
     Args:
+        encoder: the :class:`~vep_torchrl.models.ImageEncoder` (any module mapping frames
+            to embeddings); embeddings are L2-normalised before distances.
         pos_margin, neg_margin: the hinges' margins.
         match: ``"sample"`` (the authors' labels, default) or ``"value"``.
         v_thresh: with ``match="value"``, the largest value distance of a positive pair, in (0, 1).
+
+    Examples:
+        One triplet of unit embeddings (an identity "encoder" takes them as its frames):
+        ``d(a, p) = sqrt(2)`` is the positive pair's hinge and the negative pairs give
+        ``1 - d(a, n)`` and ``1 - d(p, n)``, both above 0.
+
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from vep_torchrl import ContrastiveLoss
+        >>> loss = ContrastiveLoss(torch.nn.Identity())
+        >>> batch = TensorDict({"pixels": torch.tensor([[[1.0, 0.0], [0.0, 1.0], [0.8, 0.6]]])}, [1, 3])
+        >>> out = loss(batch)
+        >>> round(out["loss_positive_pairs"].item(), 3), round(2**0.5, 3)
+        (1.414, 1.414)
+        >>> round(out["loss_negative_pairs"].item(), 3), round((1 - 0.4**0.5 + 1 - 0.8**0.5) / 2, 3)
+        (0.237, 0.237)
+
+        By value, the anchor (0.5) and the third frame (0.52) are the positive pair instead;
+        of the negative pairs only ``(p, n)`` is closer than the margin:
+
+        >>> batch["mc_value"] = torch.tensor([[0.5, 0.9, 0.52]])
+        >>> out = ContrastiveLoss(torch.nn.Identity(), match="value", v_thresh=0.1)(batch)
+        >>> round(out["loss_positive_pairs"].item(), 3), round(0.4**0.5, 3)
+        (0.632, 0.632)
+        >>> round(out["loss_negative_pairs"].item(), 3), round(1 - 0.8**0.5, 3)
+        (0.106, 0.106)
     """
 
     @dataclass

@@ -18,6 +18,37 @@ class InfoNCELoss(EmbeddingLoss):
     ``in_batch=True`` (default), every other triplet's positive and negative: many
     negatives per anchor, the point of InfoNCE over Eq. 1. Returns ``loss_infonce`` and the
     share of anchors whose positive is their most similar candidate.
+
+    Args:
+        encoder: the :class:`~vep_torchrl.models.ImageEncoder` (any module mapping frames
+            to embeddings); embeddings are L2-normalised before the cosine.
+        temperature: divides the cosine similarities (> 0).
+        in_batch: add the other triplets' positives and negatives to each anchor's
+            candidates; ``False``: its own positive and negative only.
+
+    Examples:
+        One triplet of unit embeddings (an identity "encoder" takes them as its frames):
+        ``cos(a, p) = 0.6`` and ``cos(a, n) = 0``, so at temperature 0.5 the loss is
+        ``log(1 + exp(-1.2))``.
+
+        >>> import math
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from vep_torchrl import InfoNCELoss
+        >>> loss = InfoNCELoss(torch.nn.Identity(), temperature=0.5)
+        >>> batch = TensorDict({"pixels": torch.tensor([[[1.0, 0.0], [0.6, 0.8], [0.0, 1.0]]])}, [1, 3])
+        >>> out = loss(batch)
+        >>> round(out["loss_infonce"].item(), 4), round(math.log(1 + math.exp(-1.2)), 4)
+        (0.2633, 0.2633)
+        >>> out["accuracy"].item()
+        1.0
+
+        In-batch negatives: with the triplet twice, each anchor also meets the other copy's
+        positive and negative, which doubles the denominator.
+
+        >>> out = loss(torch.cat([batch, batch]))
+        >>> round(out["loss_infonce"].item(), 4), round(math.log(2) + math.log(1 + math.exp(-1.2)), 4)
+        (0.9564, 0.9564)
     """
 
     def __init__(self, encoder, *, temperature: float = 0.1, in_batch: bool = True):

@@ -208,6 +208,8 @@ class TripletLoss(EmbeddingLoss):
     the means and the share.
 
     Args:
+        encoder: the :class:`~vep_torchrl.models.ImageEncoder` (any module mapping frames
+            to embeddings).
         margin: the hinge's margin (>= 0).
         distance: see above.
         mining: ``"none"`` (the sampler's triplets, default), ``"batch_all"``,
@@ -222,6 +224,49 @@ class TripletLoss(EmbeddingLoss):
         neg_radius: mining by time: negatives in the anchor's episode lie farther than this
             many steps (``None``: ``d_thresh``).
         normalize: L2-normalise the embeddings before distances.
+
+    Examples:
+        Two triplets of 2-d embeddings (an identity "encoder" takes them as its frames):
+        the first is easy (``d_ap = 1``, ``d_an = 4``: hinge 0), the second violates the
+        margin (``d_ap = 4``, ``d_an = 1``: hinge ``4 - 1 + 1 = 4``), so the mean is 2.
+
+        >>> import torch
+        >>> import torch.nn.functional as F
+        >>> from tensordict import TensorDict
+        >>> from vep_torchrl import TripletLoss
+        >>> loss = TripletLoss(torch.nn.Identity(), margin=1.0)
+        >>> batch = TensorDict({"pixels": torch.tensor([[[0.0, 0.0], [1.0, 0.0], [0.0, 2.0]],
+        ...                                             [[0.0, 0.0], [0.0, 2.0], [1.0, 0.0]]])}, [2, 3])
+        >>> out = loss(batch)
+        >>> out["loss_triplet"].item(), out["active_share"].item()
+        (2.0, 0.5)
+
+        With ``distance="euclidean"`` it is torch's own triplet margin loss:
+
+        >>> z = torch.randn(8, 3, 16, generator=torch.Generator().manual_seed(0))
+        >>> out = TripletLoss(torch.nn.Identity(), distance="euclidean")(TensorDict({"pixels": z}, [8, 3]))
+        >>> expected = F.triplet_margin_loss(z[:, 0], z[:, 1], z[:, 2], margin=1.0)
+        >>> bool(torch.isclose(out["loss_triplet"], expected, atol=1e-4))
+        True
+
+        On a sampler's batch of frames, mining every valid triplet by value
+        (``|v_a - v_p| <= v_thresh < |v_a - v_n|``):
+
+        >>> from vep_torchrl import ConvEncoder, ValueTripletSampler, make_toy_dataset
+        >>> data = make_toy_dataset(num_tasks=2, episodes_per_task=5)
+        >>> data = data.add_values(gamma=0.95, reset_on_reward=True)
+        >>> rb = data.as_replay_buffer(ValueTripletSampler(v_thresh=0.1), batch_size=16,
+        ...                            generator=torch.Generator().manual_seed(0))
+        >>> batch = rb.sample()
+        >>> _ = torch.manual_seed(0)
+        >>> loss = TripletLoss(ConvEncoder(embed_dim=8), mining="batch_all", v_thresh=0.1, normalize=True)
+        >>> out = loss(batch)
+        >>> v = batch["mc_value"].reshape(-1)
+        >>> near = (v[:, None] - v[None, :]).abs() <= 0.1
+        >>> valid = ((near.sum(1) - 1) * (~near).sum(1)).sum()  # positives (not itself) x negatives
+        >>> out["valid_triplets"].item() == valid.item(), out["loss_triplet"].item() > 0
+        (True, True)
+        >>> out["loss_triplet"].backward()
     """
 
     @dataclass

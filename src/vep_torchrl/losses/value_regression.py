@@ -20,6 +20,27 @@ class ValueRegressionLoss(EmbeddingLoss):
 
     The linear ``head`` is part of the loss module, so only the encoder is exported after
     pretraining (the head is dropped, as in the paper). Takes any batch shape of frames.
+
+    Args:
+        encoder: the :class:`~vep_torchrl.models.ImageEncoder` to pretrain; its
+            ``embed_dim`` sizes the head.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from vep_torchrl import ConvEncoder, ValueRegressionLoss
+        >>> _ = torch.manual_seed(0)
+        >>> loss = ValueRegressionLoss(ConvEncoder(image_size=36, embed_dim=8))
+        >>> loss.head
+        Linear(in_features=8, out_features=1, bias=True)
+        >>> g = torch.Generator().manual_seed(0)
+        >>> pixels = torch.randint(0, 256, (4, 3, 1, 36, 36), dtype=torch.uint8, generator=g)
+        >>> batch = TensorDict({"pixels": pixels, "mc_value": torch.rand(4, 3, generator=g)}, [4, 3])
+        >>> out = loss(batch)
+        >>> prediction = loss.head(loss.encoder(batch["pixels"])).squeeze(-1)
+        >>> mse = (prediction - batch["mc_value"]).pow(2).mean()
+        >>> prediction.shape, bool(torch.isclose(out["loss_value"], mse))
+        (torch.Size([4, 3]), True)
     """
 
     @dataclass

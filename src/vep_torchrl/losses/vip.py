@@ -22,6 +22,43 @@ class VIPLoss(EmbeddingLoss):
     ``loss_regularization = l1 * mean ||e||_1 + l2 * mean ||e||_2`` of the embeddings.
     Defaults are VIP's: gamma 0.98, eps 1e-8, 3 negatives, l1 = l2 = 1e-3.
     Shuffles use the global torch generator (seed it, e.g. ``torch.manual_seed``).
+
+    Args:
+        encoder: the :class:`~vep_torchrl.models.ImageEncoder` (any module mapping frames
+            to embeddings).
+        gamma: VIP's discount, in (0, 1).
+        num_negatives: shuffled copies of the batch in the log term (>= 0).
+        l1, l2: weights of the embeddings' L1 and L2 norms in ``loss_regularization``.
+        eps: added inside the log.
+
+    Examples:
+        One tuple of 2-d embeddings (an identity "encoder" takes them as its frames), the
+        goal at the origin: ``V(start) = -5``, ``V(t) = -2``, ``V(t + 1) = -1``. At gamma 0.5
+        and without a ``"step"`` entry (reward -1) the advantage is ``-1 + 0.5 * -1 + 2 = 0.5``
+        and ``loss_vip = 0.5 * 5 + log(exp(-0.5)) = 2``:
+
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from vep_torchrl import VIPLoss
+        >>> loss = VIPLoss(torch.nn.Identity(), gamma=0.5, num_negatives=0)
+        >>> frames = torch.tensor([[[3.0, 4.0], [0.0, 0.0], [0.0, 2.0], [0.0, 1.0]]])  # start, goal, t, t + 1
+        >>> batch = TensorDict({"pixels": frames}, [1, 4])
+        >>> out = loss(batch)
+        >>> round(out["loss_vip"].item(), 4), out["value_start"].item()
+        (2.0, -5.0)
+        >>> # l1 * mean L1 norm (7 + 0 + 2 + 1) / 4 + l2 * mean L2 norm (5 + 0 + 2 + 1) / 4
+        >>> round(out["loss_regularization"].item(), 4), round(1e-3 * 10 / 4 + 1e-3 * 8 / 4, 4)
+        (0.0045, 0.0045)
+
+        On :class:`~vep_torchrl.VIPSampler` tuples of toy frames:
+
+        >>> from vep_torchrl import ConvEncoder, VIPSampler, make_toy_dataset
+        >>> data = make_toy_dataset(num_tasks=1, episodes_per_task=3)
+        >>> rb = data.as_replay_buffer(VIPSampler(), batch_size=8, generator=torch.Generator().manual_seed(0))
+        >>> _ = torch.manual_seed(0)  # the encoder's weights and the shuffles
+        >>> out = VIPLoss(ConvEncoder(embed_dim=8))(rb.sample())
+        >>> out["loss_vip"].shape, bool(out["loss_vip"].isfinite())
+        (torch.Size([]), True)
     """
 
     def __init__(self, encoder, *, gamma: float = 0.98, num_negatives: int = 3, l1: float = 1e-3, l2: float = 1e-3, eps: float = 1e-8):

@@ -34,6 +34,24 @@ def save_encoder(encoder: ImageEncoder, path: str | os.PathLike, **extra: Any) -
     ``extra`` entries (method, training config, dataset fingerprint, step, ...) are
     recorded in ``config.json`` beside the class, its arguments, the input shape and the
     package versions.
+
+    Args:
+        encoder: an encoder of a registered class (see
+            :func:`~vep_torchrl.models.register_encoder`).
+        path: the checkpoint folder; its parents are created, an existing one is replaced.
+        **extra: JSON-serialisable entries added to ``config.json``.
+
+    Returns:
+        ``path``, as a :class:`~pathlib.Path`.
+
+    Examples:
+        >>> import os, tempfile
+        >>> from vep_torchrl import ConvEncoder, save_encoder
+        >>> from vep_torchrl.models import read_checkpoint_config
+        >>> folder = os.path.join(tempfile.mkdtemp(), "encoder")
+        >>> path = save_encoder(ConvEncoder(embed_dim=8), folder, step=100)
+        >>> sorted(os.listdir(path)), read_checkpoint_config(path)["step"]
+        (['config.json', 'encoder.safetensors'], 100)
     """
     if type(encoder).__name__ not in ENCODERS:
         raise TypeError(
@@ -73,7 +91,29 @@ def save_encoder(encoder: ImageEncoder, path: str | os.PathLike, **extra: Any) -
 
 
 def read_checkpoint_config(path: str | os.PathLike) -> dict[str, Any]:
-    """The ``config.json`` of a checkpoint folder, with clear errors for broken ones."""
+    """The ``config.json`` of a checkpoint folder, with clear errors for broken ones.
+
+    Args:
+        path: a folder written by :func:`save_encoder`.
+
+    Returns:
+        the settings as a dict: ``"class"``, ``"kwargs"``, ``"input_shape"``,
+        ``"embed_dim"``, ``"versions"``, ``"format_version"`` and the ``extra`` entries.
+
+    Examples:
+        >>> import os, tempfile
+        >>> from vep_torchrl import ConvEncoder, save_encoder
+        >>> from vep_torchrl.models import read_checkpoint_config
+        >>> folder = os.path.join(tempfile.mkdtemp(), "encoder")
+        >>> path = save_encoder(ConvEncoder(embed_dim=8), folder, method="vep")
+        >>> config = read_checkpoint_config(path)
+        >>> config["class"], config["kwargs"], config["input_shape"], config["method"]
+        ('ConvEncoder', {'in_channels': 1, 'image_size': 84, 'embed_dim': 8}, [1, 84, 84], 'vep')
+        >>> read_checkpoint_config(tempfile.mkdtemp())
+        Traceback (most recent call last):
+        ...
+        FileNotFoundError: ... is not an encoder checkpoint: it needs config.json and encoder.safetensors ...
+    """
     path = Path(path)
     file = path / CONFIG_FILE
     if not file.is_file() or not (path / WEIGHTS_FILE).is_file():
@@ -101,7 +141,33 @@ def load_encoder(
 ) -> ImageEncoder:
     """Rebuild the encoder saved in ``path`` (weights loaded strictly, eval mode not set) on
     ``map_location``. The weights are stored on the CPU whatever device trained them, so an
-    encoder trained on a GPU loads on a machine without one, and back."""
+    encoder trained on a GPU loads on a machine without one, and back.
+
+    Args:
+        path: a folder written by :func:`save_encoder`.
+        expected_class: refuse a checkpoint of another class (a name or the class).
+        map_location: the device the encoder is moved to.
+
+    Returns:
+        the :class:`~vep_torchrl.models.ImageEncoder`, with the saved weights.
+
+    Examples:
+        >>> import os, tempfile
+        >>> import torch
+        >>> from vep_torchrl import ConvEncoder, load_encoder, save_encoder
+        >>> _ = torch.manual_seed(0)
+        >>> encoder = ConvEncoder(embed_dim=8)
+        >>> path = save_encoder(encoder, os.path.join(tempfile.mkdtemp(), "encoder"))
+        >>> loaded = load_encoder(path, expected_class=ConvEncoder)
+        >>> g = torch.Generator().manual_seed(0)
+        >>> frames = torch.randint(0, 256, (2, 1, 84, 84), dtype=torch.uint8, generator=g)
+        >>> torch.equal(loaded(frames), encoder(frames))
+        True
+        >>> load_encoder(path, expected_class="TEncoder")
+        Traceback (most recent call last):
+        ...
+        ValueError: ... holds a ConvEncoder, not a TEncoder.
+    """
     config = read_checkpoint_config(path)
     name = config["class"]
     if expected_class is not None:

@@ -22,6 +22,33 @@ class ImageEncoder(nn.Module):
     Subclasses build ``self.net`` (a module mapping ``[N, C, H, W]`` float images in
     ``[0, 1]`` to ``[N, embed_dim]``) and list their constructor arguments in
     :meth:`config`, which checkpoints record.
+
+    Args:
+        in_channels: channels ``C`` of the input frames.
+        image_size: height and width of the (square) input frames.
+        embed_dim: size of the embeddings.
+
+    Examples:
+        A subclass builds ``self.net``; here each channel's mean brightness, which shows the
+        scaling: a frame of 255s comes out as 1.
+
+        >>> import torch
+        >>> from vep_torchrl.models import ImageEncoder
+        >>> class MeanBrightness(ImageEncoder):
+        ...     def __init__(self, in_channels=1, image_size=8):
+        ...         super().__init__(in_channels, image_size, embed_dim=in_channels)
+        ...         self.net = torch.nn.Sequential(torch.nn.AdaptiveAvgPool2d(1), torch.nn.Flatten())
+        >>> enc = MeanBrightness(in_channels=2)
+        >>> enc(torch.full((5, 3, 2, 8, 8), 255, dtype=torch.uint8)).shape  # leading dimensions are kept
+        torch.Size([5, 3, 2])
+        >>> enc(torch.full((1, 2, 8, 8), 255, dtype=torch.uint8))
+        tensor([[1., 1.]])
+        >>> enc.input_shape, enc.config()
+        ((2, 8, 8), {'in_channels': 2, 'image_size': 8, 'embed_dim': 2})
+        >>> enc(torch.zeros(1, 2, 8, 8))
+        Traceback (most recent call last):
+        ...
+        TypeError: MeanBrightness takes uint8 images (it scales them itself), got torch.float32; ...
     """
 
     net: nn.Module
@@ -75,6 +102,20 @@ class ConvEncoder(ImageEncoder):
 
     Conv 8x8/4 (32), conv 4x4/2 (64), conv 3x3/1 (64), each with ReLU, then a linear layer
     to ``embed_dim`` (64 by default, docs/design.md, Models and checkpoints). Any channel count.
+
+    Args:
+        in_channels: channels of the input frames (1 for grey frames).
+        image_size: height and width of the square input frames (36 or more).
+        embed_dim: size of the embeddings.
+
+    Examples:
+        >>> import torch
+        >>> from vep_torchrl import ConvEncoder
+        >>> enc = ConvEncoder(in_channels=1, image_size=84, embed_dim=64)
+        >>> enc(torch.zeros(2, 3, 1, 84, 84, dtype=torch.uint8)).shape
+        torch.Size([2, 3, 64])
+        >>> enc.net[1].in_features == 64 * 7 * 7  # the last conv's 7x7 map of 84x84 frames
+        True
     """
 
     def __init__(self, in_channels: int = 1, image_size: int = 84, embed_dim: int = 64):
@@ -96,6 +137,20 @@ class DMCVBEncoder(ImageEncoder):
 
     Four 4x4 stride-2 convolutions (32, 64, 128, 256 channels) with ReLU, then a linear
     layer to ``embed_dim`` (the paper's ant-maze policy takes a 64-d embedding).
+
+    Args:
+        in_channels: channels of the input frames (9: three RGB cameras).
+        image_size: height and width of the square input frames (46 or more).
+        embed_dim: size of the embeddings.
+
+    Examples:
+        >>> import torch
+        >>> from vep_torchrl import DMCVBEncoder
+        >>> enc = DMCVBEncoder(in_channels=9, image_size=64, embed_dim=64)
+        >>> enc(torch.zeros(2, 9, 64, 64, dtype=torch.uint8)).shape
+        torch.Size([2, 64])
+        >>> enc.net[1].in_features == 256 * 2 * 2  # the last conv's 2x2 map of 64x64 frames
+        True
     """
 
     def __init__(self, in_channels: int = 9, image_size: int = 64, embed_dim: int = 64):
@@ -115,6 +170,22 @@ class TEncoder(ImageEncoder):
     ZeroPad(2,2,2,2), conv 8x8/4 (32), ReLU, ZeroPad(1,2,1,2), conv 4x4/2 (64), ReLU,
     conv 11x11 (1024), ReLU, conv 1x1 (``embed_dim``, 512 there), flattened. For 84x84
     frames the last feature map is 1x1.
+
+    Args:
+        in_channels: channels of the input frames.
+        image_size: must be 84 (the layout ends in a 1x1 map for 84x84 frames only).
+        embed_dim: size of the embeddings (512 in the authors' code).
+
+    Examples:
+        >>> import torch
+        >>> from vep_torchrl import TEncoder
+        >>> enc = TEncoder(in_channels=1, embed_dim=512)
+        >>> enc(torch.zeros(2, 1, 84, 84, dtype=torch.uint8)).shape
+        torch.Size([2, 512])
+        >>> TEncoder(image_size=64)
+        Traceback (most recent call last):
+        ...
+        ValueError: TEncoder's layout ends in a 1x1 map for 84x84 frames only, got image_size=64. ...
     """
 
     def __init__(self, in_channels: int = 1, image_size: int = 84, embed_dim: int = 512):
@@ -144,7 +215,38 @@ ENCODERS: dict[str, type[ImageEncoder]] = {}
 
 
 def register_encoder(cls: type[ImageEncoder]) -> type[ImageEncoder]:
-    """Make an :class:`ImageEncoder` subclass loadable from checkpoints (usable as a decorator)."""
+    """Make an :class:`ImageEncoder` subclass loadable from checkpoints (usable as a decorator).
+
+    The class is recorded in :data:`ENCODERS` under its ``__name__``; registering a name
+    again replaces the earlier class.
+
+    Args:
+        cls: the :class:`ImageEncoder` subclass.
+
+    Returns:
+        ``cls`` itself.
+
+    Examples:
+        >>> import tempfile
+        >>> import torch
+        >>> from vep_torchrl.models import ENCODERS, ImageEncoder, build_encoder, register_encoder
+        >>> from vep_torchrl.models import load_encoder, save_encoder
+        >>> @register_encoder
+        ... class DocLinearEncoder(ImageEncoder):
+        ...     def __init__(self, in_channels=1, image_size=8, embed_dim=4):
+        ...         super().__init__(in_channels, image_size, embed_dim)
+        ...         linear = torch.nn.Linear(in_channels * image_size**2, embed_dim)
+        ...         self.net = torch.nn.Sequential(torch.nn.Flatten(), linear)
+        >>> ENCODERS["DocLinearEncoder"] is DocLinearEncoder
+        True
+        >>> enc = build_encoder({"class": "DocLinearEncoder", "embed_dim": 3}, (1, 8, 8))  # as configs do
+        >>> path = save_encoder(enc, tempfile.mkdtemp() + "/encoder")
+        >>> g = torch.Generator().manual_seed(0)
+        >>> frames = torch.randint(0, 256, (2, 1, 8, 8), dtype=torch.uint8, generator=g)
+        >>> torch.equal(load_encoder(path)(frames), enc(frames))
+        True
+        >>> del ENCODERS["DocLinearEncoder"]  # unregister (the example leaves the registry as it was)
+    """
     if not (isinstance(cls, type) and issubclass(cls, ImageEncoder)):
         raise TypeError(f"register_encoder takes an ImageEncoder subclass, got {cls!r}.")
     ENCODERS[cls.__name__] = cls
@@ -165,7 +267,27 @@ def encoder_parameters(spec: dict[str, Any], frame_shape: Sequence[int], *, sour
 
 def build_encoder(spec: dict[str, Any], frame_shape: Sequence[int], *, source: str = "the data") -> ImageEncoder:
     """A fresh encoder from ``{"class": name, **arguments}`` for frames of ``frame_shape``
-    (``[C, H, W]``, square); ``in_channels`` and ``image_size`` default to the frames'."""
+    (``[C, H, W]``, square); ``in_channels`` and ``image_size`` default to the frames'.
+
+    Args:
+        spec: the registered class name under ``"class"`` (default ``"ConvEncoder"``) and
+            its keyword arguments.
+        frame_shape: ``[C, H, W]`` of the frames the encoder will take.
+        source: what the frames come from, for error messages.
+
+    Returns:
+        the :class:`ImageEncoder`, freshly initialised.
+
+    Examples:
+        >>> from vep_torchrl import build_encoder
+        >>> enc = build_encoder({"class": "ConvEncoder", "embed_dim": 32}, (3, 64, 64))
+        >>> type(enc).__name__, enc.config()
+        ('ConvEncoder', {'in_channels': 3, 'image_size': 64, 'embed_dim': 32})
+        >>> build_encoder({"class": "ConvEncoder", "in_channels": 1}, (3, 64, 64))
+        Traceback (most recent call last):
+        ...
+        ValueError: encoder ConvEncoder is configured for 1x64x64 frames but the data has (3, 64, 64): ...
+    """
     spec = dict(spec)
     name = spec.pop("class", "ConvEncoder")
     if name not in ENCODERS:

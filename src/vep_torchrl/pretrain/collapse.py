@@ -23,7 +23,29 @@ __all__ = ["CollapseMonitor", "CollapseWarning", "embedding_spread"]
 
 
 class CollapseWarning(UserWarning):
-    """Pretraining embeds every frame to nearly the same point."""
+    """Pretraining embeds every frame to nearly the same point.
+
+    :class:`~vep_torchrl.pretrain.Pretrainer` warns it once, when its
+    :class:`CollapseMonitor` fires (with ``on_collapse="stop"`` the run also ends there);
+    the standard :mod:`warnings` filters select it by class.
+
+    Examples:
+        >>> import warnings
+        >>> from vep_torchrl import CollapseWarning
+        >>> issubclass(CollapseWarning, UserWarning)
+        True
+        >>> with warnings.catch_warnings(record=True) as caught:
+        ...     warnings.simplefilter("always")
+        ...     warnings.warn("pretraining collapsed at step 50", CollapseWarning)
+        >>> caught[0].category.__name__, str(caught[0].message)
+        ('CollapseWarning', 'pretraining collapsed at step 50')
+        >>> with warnings.catch_warnings():
+        ...     warnings.simplefilter("error", CollapseWarning)  # a collapse raises instead
+        ...     warnings.warn("pretraining collapsed at step 50", CollapseWarning)
+        Traceback (most recent call last):
+        ...
+        vep_torchrl.pretrain.collapse.CollapseWarning: pretraining collapsed at step 50
+    """
 
 
 def embedding_spread(z: torch.Tensor) -> dict[str, float]:
@@ -51,6 +73,25 @@ class CollapseMonitor:
 
     ``update`` returns the logged figures: the raw ones of :func:`embedding_spread` and
     ``spread_ratio`` / ``direction_ratio``, the pairwise distances over the reference's.
+    ``set_reference`` measures the first batch (before any update); ``collapsed`` and
+    ``collapsed_at`` say whether and at which step the rule fired.
+
+    Examples:
+        >>> import torch
+        >>> from vep_torchrl import CollapseMonitor
+        >>> z = torch.randn(64, 8, generator=torch.Generator().manual_seed(0))
+        >>> monitor = CollapseMonitor(min_spread=0.2, patience=2)
+        >>> monitor.set_reference(z)
+        >>> figures = monitor.update(10, z)
+        >>> figures["spread_ratio"], figures["direction_ratio"], monitor.collapsed
+        (1.0, 1.0, False)
+        >>> near_one_point = z.mean(0) + 0.01 * z  # the batch shrunk 100 times around its mean
+        >>> figures = monitor.update(20, near_one_point)
+        >>> round(figures["spread_ratio"], 3), monitor.collapsed
+        (0.01, False)
+        >>> figures = monitor.update(30, near_one_point)  # the second low measurement in a row
+        >>> monitor.collapsed, monitor.collapsed_at
+        (True, 30)
     """
 
     def __init__(self, min_spread: float = 0.2, patience: int = 5):

@@ -26,6 +26,36 @@ class PretrainConfig(YamlConfig):
     ``sampler`` and ``loss`` override the method's defaults (``vep_torchrl.pretrain.METHODS``);
     ``encoder`` names a registered encoder class and its arguments (``in_channels`` and
     ``image_size`` come from the dataset).
+
+    Args:
+        dataset, plugins, method, run_dir, steps, batch_size, seed, encoder, sampler, loss,
+        optimizer, checkpoint_every, keep_checkpoints, log_every, logger, device, amp,
+        prefetch, frame_stack, threads, on_collapse, collapse_spread, collapse_patience,
+        probe, augment: the fields below, each documented where it is declared (``vep
+        pretrain --help`` lists them with their defaults).
+
+    ``validate`` (run by ``load`` and ``from_dict``) checks every value, and the
+    ``sampler``, ``loss`` and ``encoder`` keys against the method's sampler and loss and
+    the encoder class; :class:`Pretrainer` runs the config.
+
+    Examples:
+        >>> from vep_torchrl import PretrainConfig
+        >>> config = PretrainConfig.load(None, ["dataset=data/toy", "method=vep_infonce", "steps=200",
+        ...                                     "sampler.v_thresh=0.05", "optimizer.lr=3e-4"])
+        >>> config.method, config.steps, config.sampler, config.triplet_v_thresh
+        ('vep_infonce', 200, {'v_thresh': 0.05}, 0.05)
+        >>> config.optimizer  # the override kept the default optimiser's other settings
+        {'name': 'adam', 'lr': 0.0003, 'betas': [0.9, 0.999], 'weight_decay': 0.0}
+        >>> config.probe_settings["every"]  # the online probe is off by default
+        0
+        >>> PretrainConfig.from_dict({"sampler": {"v_thresh": 1.5}})
+        Traceback (most recent call last):
+        ...
+        ValueError: sampler.v_thresh must be in (0, 1) for method 'vep' (values lie in (0, 1]; ...
+        >>> PretrainConfig.from_dict({"loss": {"margn": 1.0}})
+        Traceback (most recent call last):
+        ...
+        ValueError: unknown setting loss.margn (did you mean loss.margin?): TripletLoss ...
     """
 
     #: an OfflineDataset folder (with Monte Carlo values for the value-matched methods)

@@ -42,6 +42,19 @@ class Method:
         sampler_kwargs, loss_kwargs: the defaults.
         needs_values: whether the dataset must hold Monte Carlo values.
         description: one line for ``vep pretrain --list``.
+
+    ``make_sampler(**overrides)`` and ``make_loss(encoder, **overrides)`` build the two
+    over the defaults (a config's ``sampler:`` and ``loss:`` sections are the overrides).
+
+    Examples:
+        >>> from vep_torchrl import ConvEncoder, Method, TripletLoss, ValueTripletSampler
+        >>> method = Method("vep_margin", ValueTripletSampler, TripletLoss, {"v_thresh": 0.05},
+        ...                 {"margin": 0.5}, needs_values=True, description="Eq. 1, margin 0.5")
+        >>> method.make_sampler().v_thresh, method.make_sampler(v_thresh=0.1).v_thresh
+        (0.05, 0.1)
+        >>> loss = method.make_loss(ConvEncoder(1, 36, 8))
+        >>> type(loss).__name__, loss.margin
+        ('TripletLoss', 0.5)
     """
 
     name: str
@@ -63,7 +76,34 @@ METHODS: dict[str, Method] = {}
 
 
 def register_method(method: Method, *, replace: bool = False) -> Method:
-    """Add ``method`` to the registry (``replace=True`` to redefine an existing name)."""
+    """Add ``method`` to the registry (``replace=True`` to redefine an existing name).
+
+    A registered method is known to every command by its name (``method=NAME``, an
+    experiment's ``methods:``); a plugin module registers it when imported
+    (docs/extending.md).
+
+    Args:
+        method: the :class:`Method` to add, under ``method.name``.
+        replace: redefine a method of that name instead of refusing it.
+
+    Returns:
+        ``method``.
+
+    Examples:
+        >>> from vep_torchrl.pretrain import METHODS, Method, get_method, register_method
+        >>> vep = get_method("vep")
+        >>> wide = Method("vep_wide", vep.sampler, vep.loss, {"v_thresh": 0.2},
+        ...               {**vep.loss_kwargs, "v_thresh": 0.2}, needs_values=True)
+        >>> register_method(wide, replace=True) is wide  # replace=True: the example can run twice
+        True
+        >>> get_method("vep_wide") is wide
+        True
+        >>> register_method(wide)
+        Traceback (most recent call last):
+        ...
+        ValueError: a method named 'vep_wide' exists already; pass replace=True to redefine it.
+        >>> del METHODS["vep_wide"]  # unregistered again
+    """
     if method.name in METHODS and not replace:
         raise ValueError(f"a method named {method.name!r} exists already; pass replace=True to redefine it.")
     METHODS[method.name] = method
@@ -71,6 +111,27 @@ def register_method(method: Method, *, replace: bool = False) -> Method:
 
 
 def get_method(name: str) -> Method:
+    """The registered :class:`Method` ``name``; raises ``KeyError`` listing the known ones.
+
+    Args:
+        name: a method's name (``vep``, ``vep_eq1``, ``vep_infonce``, ``vep_temporal``,
+            ``tcn``, ``vip``, ``som``, ``vr`` or one added with :func:`register_method`).
+
+    Returns:
+        The method.
+
+    Examples:
+        >>> from vep_torchrl.pretrain import get_method
+        >>> vep = get_method("vep")
+        >>> vep.sampler.__name__, vep.loss.__name__, vep.needs_values, vep.sampler_kwargs
+        ('ValueTripletSampler', 'TripletLoss', True, {'v_thresh': 0.1})
+        >>> get_method("tcn").needs_values
+        False
+        >>> get_method("vepp")
+        Traceback (most recent call last):
+        ...
+        KeyError: "unknown method 'vepp'; known: ..."
+    """
     if name not in METHODS:
         raise KeyError(f"unknown method {name!r}; known: {', '.join(sorted(METHODS))} (add one with register_method in a "
                        "module and load it with --plugin MODULE or plugins: [MODULE]; docs/extending.md).")

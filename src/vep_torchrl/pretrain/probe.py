@@ -93,6 +93,30 @@ class OnlineProbe:
         triplets: value-matched triplets drawn once among the held-out episodes for the
             triplet accuracy (0: not measured).
         v_thresh: their value window (the pretraining method's, where it has one).
+
+    Calling the probe with an encoder embeds the held-out frames and returns the measures
+    of the module docstring (``probe_r2``, ``probe_nn_ratio``, ``probe_triplet_acc``, ...)
+    as floats; ``train_rows`` are the rows the training sampler may draw
+    (:class:`~vep_torchrl.pretrain.Pretrainer` wraps its sampler in a
+    :class:`~vep_torchrl.samplers.SubsetSampler` of them).
+
+    Examples:
+        >>> import torch
+        >>> from vep_torchrl import ConvEncoder, OnlineProbe, make_toy_dataset
+        >>> data = make_toy_dataset(num_tasks=2, episodes_per_task=6, track=5, max_steps=20, size=36)
+        >>> data = data.add_values(gamma=0.95)
+        >>> probe = OnlineProbe(data, held_out=0.5, frames_per_task=10, triplets=16)
+        >>> probe.held_out_episodes, probe.rows.numel(), len(probe.triplets)
+        (6, 20, 16)
+        >>> bool(torch.isin(probe.rows, probe.train_rows).any())  # held-out frames are never trained on
+        False
+        >>> _ = torch.manual_seed(0)
+        >>> figures = probe(ConvEncoder(1, 36, 8))
+        >>> sorted(figures)  # the toy dataset records its state: the trees' ceiling is measured too
+        ['probe_nn_ratio', 'probe_r2', 'probe_r2_of_ceiling', 'probe_state_ceiling',
+         'probe_triplet_acc', 'probe_triplet_acc_cos']
+        >>> 0.0 <= figures["probe_triplet_acc"] <= 1.0
+        True
     """
 
     def __init__(self, dataset: OfflineDataset, *, held_out: float = 0.1, frames_per_task: int = 1000,

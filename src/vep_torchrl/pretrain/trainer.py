@@ -30,6 +30,7 @@ from typing import Any
 
 import torch
 import torch.distributed as dist
+from tensordict import TensorDictBase
 from tqdm import tqdm
 
 from ..data.dataset import OfflineDataset, check_fingerprint
@@ -94,6 +95,31 @@ class Pretrainer:
         resume: continue from the newest complete checkpoint in ``config.run_dir`` (the
             run then ends with the same weights as an uninterrupted one, on CPU with the
             same seed and ``prefetch=0``).
+
+    Building it loads and checks the dataset, builds the encoder, the method's loss and
+    sampler, the optimiser and the replay buffer, and locks ``config.run_dir``;
+    :meth:`run` trains and returns the summary, and the encoder it saves in
+    ``RUN/encoder`` loads with :func:`~vep_torchrl.models.load_encoder`.
+
+    Examples:
+        >>> import os, tempfile
+        >>> import torch
+        >>> from vep_torchrl import PretrainConfig, Pretrainer, load_encoder, make_toy_dataset
+        >>> root = tempfile.mkdtemp()
+        >>> data = make_toy_dataset(num_tasks=2, episodes_per_task=4, track=5, max_steps=20, size=36,
+        ...                         path=os.path.join(root, "toy"))
+        >>> data = data.add_values(gamma=0.95)
+        >>> config = PretrainConfig(dataset=str(data.path), run_dir=os.path.join(root, "vep"), method="vep",
+        ...                         steps=3, batch_size=8, encoder={"class": "ConvEncoder", "embed_dim": 16},
+        ...                         log_every=1, logger="none", device="cpu")
+        >>> summary = Pretrainer(config).run()
+        >>> summary["steps"], summary["stopped"], summary["collapse"]["collapsed"]
+        (3, None, False)
+        >>> "loss_triplet" in summary["final"], "spread_ratio" in summary["final"]
+        (True, True)
+        >>> encoder = load_encoder(summary["encoder"])
+        >>> encoder(torch.zeros(2, 1, 36, 36, dtype=torch.uint8)).shape
+        torch.Size([2, 16])
     """
 
     def __init__(self, config: PretrainConfig, *, resume: bool = False):
@@ -326,7 +352,11 @@ class Pretrainer:
     def train_step(self, batch) -> dict[str, float]:
         with autocast(self.device, self.amp):
             out = self.model(batch)
-        losses = [v.float() for k, v in out.items() if k.startswith("loss_")]
+        losses = [v.float() for k, v in out.items() if k.startswith("loss_")] if isinstance(out, TensorDictBase) else []
+        if not losses:
+            got = f"entries {list(out.keys())}" if isinstance(out, TensorDictBase) else f"a {type(out).__name__}"
+            raise TypeError(f"{type(self.loss_module).__name__}.forward must return a TensorDict whose loss_* entries sum "
+                            f"to the objective (EmbeddingLoss's contract, docs/extending.md); got {got}.")
         total = torch.stack(losses).sum()
         if not torch.isfinite(total):
             raise FloatingPointError(f"the loss is {float(total)} at step {self.step}; lower the learning rate.")

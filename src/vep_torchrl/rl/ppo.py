@@ -59,7 +59,32 @@ EnvFactory = Callable[[int], EnvBase]  # num_envs -> a batch of that many envs
 
 class FrameStackEncoder(nn.Module):
     """Embed each of ``num_frames`` stacked frames (``[..., F*C, H, W]``) and concatenate the
-    embeddings (``[..., F*D]``, oldest first: the layout ``CatFrames`` gives embeddings)."""
+    embeddings (``[..., F*D]``, oldest first: the layout ``CatFrames`` gives embeddings).
+
+    The end-to-end baseline's encoder: :class:`PPO` with ``trainable_encoder=True`` wraps
+    its encoder in one, so that the heads read the same embedding stack as through a
+    frozen encoder, with gradients.
+
+    Args:
+        encoder: an image encoder, ``[..., C, H, W] -> [..., D]``.
+        num_frames: the frames ``F`` of each stack.
+
+    Examples:
+        >>> import torch
+        >>> from vep_torchrl import ConvEncoder, FrameStackEncoder
+        >>> _ = torch.manual_seed(0)
+        >>> encoder = ConvEncoder(1, 36, 8)
+        >>> stack = FrameStackEncoder(encoder, num_frames=4)
+        >>> frames = torch.randint(0, 256, (5, 4, 36, 36), dtype=torch.uint8)  # 5 stacks of 4 gray frames
+        >>> z = stack(frames)
+        >>> z.shape
+        torch.Size([5, 32])
+        >>> torch.allclose(z[:, 8:16], encoder(frames[:, 1:2]))  # the second frame's embedding
+        True
+        >>> sequences = torch.randint(0, 256, (2, 6, 4, 36, 36), dtype=torch.uint8)  # [envs, time, F*C, H, W]
+        >>> torch.allclose(stack.embed_sequences(sequences), stack(sequences), atol=1e-6)
+        True
+    """
 
     def __init__(self, encoder: nn.Module, num_frames: int):
         super().__init__()
@@ -114,7 +139,28 @@ class FrameStackEncoder(nn.Module):
 
 def serial_envs(make_one: Callable[[], EnvBase], num_envs: int) -> EnvBase:
     """A batch of ``num_envs`` single envs in this process (for envs that do not batch
-    themselves); use as ``functools.partial(serial_envs, make_one)``."""
+    themselves); use as ``functools.partial(serial_envs, make_one)``.
+
+    Args:
+        make_one: builds one env (batch size ``[]``).
+        num_envs: how many.
+
+    Returns:
+        A TorchRL ``SerialEnv`` of batch size ``[num_envs]``: the ``make_env`` that
+        :class:`PPO` and :func:`make_pipeline` take.
+
+    Examples:
+        >>> import functools
+        >>> from vep_torchrl import ToyClimbEnv
+        >>> from vep_torchrl.rl import serial_envs
+        >>> make_env = functools.partial(serial_envs, functools.partial(ToyClimbEnv, 0, size=36))
+        >>> env = make_env(2)
+        >>> env.batch_size, env.observation_spec["pixels"].shape, env.observation_spec["pixels"].dtype
+        (torch.Size([2]), torch.Size([2, 1, 36, 36]), torch.uint8)
+        >>> env.rollout(3)["next", "reward"].shape
+        torch.Size([2, 3, 1])
+        >>> env.close()
+    """
     return SerialEnv(num_envs, make_one)
 
 
@@ -128,7 +174,40 @@ def make_pipeline(
     unclipped returns, else a ``RewardSum`` of the training reward). ``frame_stack > 1``
     stacks that many observations on channels into each encoder input. A frozen encoder
     runs on ``device`` (None: where it is); ``norm``, a frozen encoder's ``(loc, scale)``,
-    standardises its embedding stack (TorchRL's ``ObservationNorm``: ``(z - loc) / scale``)."""
+    standardises its embedding stack (TorchRL's ``ObservationNorm``: ``(z - loc) / scale``).
+
+    Args:
+        make_env: ``num_envs -> EnvBase`` of batch size ``[num_envs]`` observing ``"pixels"``.
+        num_envs: the envs of the batch.
+        encoder: the image encoder, or ``None``.
+        trainable: stack frames for an encoder trained with the heads (``"pixels_stack"``)
+            instead of embedding them with a frozen one (``"embedding_stack"``).
+        num_frames: the embeddings (or frames) stacked.
+        frame_stack: observations stacked on channels into each encoder input.
+        device: where a frozen encoder runs.
+        norm: ``(loc, scale)`` of a frozen encoder's embedding stack, or ``None``.
+
+    Returns:
+        The ``TransformedEnv``.
+
+    Examples:
+        >>> import functools
+        >>> import torch
+        >>> from vep_torchrl import ConvEncoder, ToyClimbEnv
+        >>> from vep_torchrl.rl import make_pipeline, serial_envs
+        >>> make_env = functools.partial(serial_envs, functools.partial(ToyClimbEnv, 0, size=36))
+        >>> _ = torch.manual_seed(0)
+        >>> encoder = ConvEncoder(1, 36, 8)
+        >>> frozen = make_pipeline(make_env, 2, encoder, trainable=False, num_frames=4)
+        >>> rollout = frozen.rollout(3)
+        >>> rollout["next", "embedding_stack"].shape, rollout["next", "episode_return"].shape
+        (torch.Size([2, 3, 32]), torch.Size([2, 3, 1]))
+        >>> "pixels" in rollout.keys()  # rollouts carry embeddings, not frames
+        False
+        >>> e2e = make_pipeline(make_env, 2, encoder, trainable=True, num_frames=4)
+        >>> e2e.observation_spec["pixels_stack"].shape, e2e.observation_spec["pixels_stack"].dtype
+        (torch.Size([2, 4, 36, 36]), torch.uint8)
+    """
     env = make_env(num_envs)
     if encoder is None:
         transform = Compose()
@@ -199,6 +278,31 @@ class PPO:
             the CPU); ``vep_torchrl.devices.resolve_device`` reads a ``device`` key.
         amp: the autocast dtype of the updates (``None``: full precision;
             ``vep_torchrl.devices.resolve_amp`` reads an ``amp`` key).
+
+    :meth:`train` collects rollouts and updates (GAE, then ``ClipPPOLoss``),
+    :meth:`evaluate` plays whole episodes; ``state_dict`` holds the heads, the optimiser,
+    the encoder and the counters.
+
+    Examples:
+        >>> import functools
+        >>> import torch
+        >>> from vep_torchrl import PPO, ConvEncoder, PPOConfig, ToyClimbEnv
+        >>> from vep_torchrl.rl import serial_envs
+        >>> make_env = functools.partial(serial_envs, functools.partial(ToyClimbEnv, 0, size=36, track=4,
+        ...                                                             max_steps=8))
+        >>> _ = torch.manual_seed(0)
+        >>> encoder = ConvEncoder(1, 36, 8)  # frozen at its random initialisation
+        >>> config = PPOConfig(num_envs=2, frames_per_batch=32, total_frames=32, epochs=1, minibatch=16,
+        ...                    lr=1e-3)
+        >>> ppo = PPO(make_env, encoder, config, name="toy:0")
+        >>> ppo.policy_head.net  # a linear policy on the stack of 4 embeddings of 8
+        Linear(in_features=32, out_features=2, bias=True)
+        >>> ppo.train(32)
+        >>> ppo.frames, ppo.updates  # one batch, two minibatches of 16
+        (32, 2)
+        >>> result = ppo.evaluate(2, max_steps=8)
+        >>> result["episodes"], result["unfinished"], len(result["returns"])
+        (2, 0, 2)
     """
 
     def __init__(self, make_env: EnvFactory, encoder: nn.Module | None, config: PPOConfig, *, trainable_encoder: bool = False,
@@ -498,7 +602,40 @@ def train_ppo(
     on_batch: Callable[[dict], None] | None = None,
 ) -> PPO:
     """Train PPO for ``config.total_frames`` frames and return the learner (its
-    ``episode_returns`` hold ``(frames, return)`` for every finished episode)."""
+    ``episode_returns`` hold ``(frames, return)`` for every finished episode).
+
+    Args:
+        make_env: ``num_envs -> EnvBase`` of batch size ``[num_envs]``.
+        encoder: the image encoder (frozen unless ``trainable_encoder``), or ``None`` for
+            heads on ``config.extra_keys``.
+        config: :class:`PPOConfig`.
+        trainable_encoder: train the encoder with the heads (end to end).
+        on_batch: called after each update with ``{"frames", "mean_return"`` (last 20
+            episodes) and the mean losses ``}``.
+
+    Returns:
+        The trained :class:`PPO`.
+
+    Examples:
+        >>> import functools
+        >>> import torch
+        >>> from vep_torchrl import ConvEncoder, PPOConfig, ToyClimbEnv
+        >>> from vep_torchrl.rl import serial_envs, train_ppo
+        >>> make_env = functools.partial(serial_envs, functools.partial(ToyClimbEnv, 0, size=36, track=4,
+        ...                                                             max_steps=8))
+        >>> _ = torch.manual_seed(0)
+        >>> config = PPOConfig(num_envs=2, frames_per_batch=32, total_frames=64, epochs=1, minibatch=16,
+        ...                    lr=1e-3)
+        >>> logs = []
+        >>> ppo = train_ppo(make_env, ConvEncoder(1, 36, 8), config, on_batch=logs.append)
+        >>> ppo.frames, len(logs), logs[-1]["frames"]
+        (64, 2, 64)
+        >>> sorted(logs[-1])
+        ['clip_fraction', 'entropy', 'frames', 'kl_approx', 'loss_critic', 'loss_entropy', 'loss_objective',
+         'mean_return']
+        >>> len(ppo.episode_returns) >= 8  # episodes of at most 8 steps, 32 steps per env
+        True
+    """
     ppo = PPO(make_env, encoder, config, trainable_encoder=trainable_encoder)
     ppo.train(config.total_frames, on_batch=on_batch)
     return ppo

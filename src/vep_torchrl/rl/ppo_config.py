@@ -15,7 +15,48 @@ class PPOConfig:
     """PPO hyperparameters: the authors' RLlib values (docs/reference.md, Downstream PPO: clip 0.1,
     entropy 0.01, value clip 10, lr 1e-4, 10 epochs, gamma 0.95), with the batch (20000 ->
     4096 frames), minibatch (2000 -> 512) and run length (25M -> 1M frames) scaled to a CPU.
-    Frames are agent steps (each one ``frame_skip`` emulator frames)."""
+    Frames are agent steps (each one ``frame_skip`` emulator frames).
+
+    Args:
+        num_envs: envs stepped side by side.
+        frames_per_batch: agent steps per rollout batch (all envs together; a multiple of
+            ``num_envs``), each batch one PPO update.
+        total_frames: agent steps of the whole run.
+        epochs: passes over each batch.
+        minibatch: steps per minibatch.
+        sequence_length: 0: minibatches of shuffled single steps; ``L > 0``: of shuffled
+            ``L``-step sequences of one env (an end-to-end encoder then embeds each frame
+            once).
+        embedding_norm: agent steps of random actions whose statistics standardise a frozen
+            encoder's embedding stack (0: none).
+        lr: Adam's learning rate.
+        gamma, lmbda: GAE's discount and lambda.
+        clip_epsilon: the clipped surrogate's epsilon.
+        entropy_coeff, critic_coeff: the entropy bonus and value loss weights.
+        clip_value: the value clipping range (``None``: no clipping).
+        max_grad_norm: the gradient norm clip.
+        hidden: 0: one linear layer per head; ``> 0``: a 2-layer MLP of that width.
+        num_frames: embeddings (or frames) stacked into the policy input.
+        frame_stack: observations stacked on channels before the encoder.
+        collector_workers: 0: collect in this process; ``k > 0``: ``k`` worker processes.
+        extra_keys: observations the heads read next to the embedding stack.
+        seed: seeds the weights and the envs.
+
+    Examples:
+        >>> from vep_torchrl import PPOConfig
+        >>> config = PPOConfig(num_envs=2, frames_per_batch=32, total_frames=64, minibatch=16)
+        >>> config.validate()
+        >>> config.frames_per_batch // config.num_envs, config.lr, config.gamma, config.clip_epsilon
+        (16, 0.0001, 0.95, 0.1)
+        >>> PPOConfig(frames_per_batch=100).validate()
+        Traceback (most recent call last):
+        ...
+        ValueError: ppo.frames_per_batch (100) must be a multiple of ppo.num_envs (8).
+        >>> PPOConfig(gamma=1.5).validate()
+        Traceback (most recent call last):
+        ...
+        ValueError: ppo.gamma must be in [0, 1], got 1.5.
+    """
 
     num_envs: int = 8
     frames_per_batch: int = 4096

@@ -73,6 +73,34 @@ class TrainConfig(YamlConfig):
     ``ppo.extra_keys``). ``eval_every`` and ``checkpoint_every`` count frames (0: at the end
     only). Evaluation samples actions, as in training, unless ``eval_deterministic``
     (greedy policies can stall in Atari games).
+
+    Args:
+        plugins, env, encoder, encoder_arch, run_dir, seed, ppo, env_kwargs, eval_every,
+        eval_episodes, eval_deterministic, eval_max_steps, checkpoint_every,
+        keep_checkpoints, logger, threads, device, amp: the fields below, each documented
+        where it is declared (``vep train --help`` lists them with their defaults).
+
+    ``ppo_config()`` and ``env_config()`` resolve the run's :class:`PPOConfig` and env
+    arguments over the suite's defaults; :func:`run_training` runs the config.
+
+    Examples:
+        >>> from vep_torchrl import TrainConfig
+        >>> config = TrainConfig.load(None, ["env=toy:1", "encoder=e2e", "ppo.total_frames=2048"])
+        >>> config.env_family(), config.suite().name
+        (('toy', '1'), 'toy')
+        >>> ppo = config.ppo_config()  # the toy suite's defaults, then the overrides
+        >>> ppo.total_frames, ppo.num_envs, ppo.frames_per_batch, ppo.lr
+        (2048, 4, 512, 0.001)
+        >>> config.env_config()
+        {'track': 8, 'max_steps': 12}
+        >>> TrainConfig.from_dict({"env": "toy:x"})
+        Traceback (most recent call last):
+        ...
+        ValueError: toy tasks are numbers (toy:0, toy:1, ...), got 'x'.
+        >>> TrainConfig.from_dict({"env": "toy:0", "ppo": {"total_frame": 2048}})
+        Traceback (most recent call last):
+        ...
+        ValueError: unknown ppo setting(s) ['total_frame']; known: [...].
     """
 
     #: modules (or .py files) imported first, which register suites and encoders (docs/extending.md)
@@ -218,7 +246,32 @@ def run_training(config: TrainConfig, *, resume: bool = False) -> dict[str, Any]
 
     The run directory must be new or empty (or, with ``resume``, hold this run); it is
     locked while the run goes; one that fails before its first checkpoint leaves nothing
-    behind (:func:`~vep_torchrl.runs.forget_unstarted`)."""
+    behind (:func:`~vep_torchrl.runs.forget_unstarted`).
+
+    Args:
+        config: the run's :class:`TrainConfig`.
+        resume: continue the run in ``config.run_dir`` from its newest checkpoint.
+
+    Returns:
+        The metrics: ``env``, ``encoder``, ``frames``, ``seconds``, the learning ``curve``
+        (one entry per update), every evaluation and the last one (``evaluation``), and
+        every ``(frames, return)`` of ``episode_returns``.
+
+    Examples:
+        >>> import os, tempfile
+        >>> from vep_torchrl import TrainConfig
+        >>> from vep_torchrl.rl import run_training
+        >>> run = os.path.join(tempfile.mkdtemp(), "toy_random")
+        >>> config = TrainConfig(env="toy:0", encoder="random",
+        ...                      encoder_arch={"class": "ConvEncoder", "embed_dim": 8}, run_dir=run, ppo={"num_envs": 2, "frames_per_batch": 32, "total_frames": 64,
+        ...                                        "epochs": 1, "minibatch": 16},
+        ...                      eval_episodes=2, logger="none", device="cpu")
+        >>> metrics = run_training(config)
+        >>> metrics["frames"], len(metrics["curve"]), metrics["evaluation"]["episodes"]
+        (64, 2, 2)
+        >>> sorted(os.listdir(run))
+        ['.lock', 'checkpoints', 'config.json', 'curve.png', 'metrics.json']
+    """
     with open_run_dir(config.run_dir, "train", resume=resume) as lock:
         try:
             return _run_training(config, resume)
@@ -320,7 +373,37 @@ def _run_training(config: TrainConfig, resume: bool) -> dict[str, Any]:
 def load_trained(run_dir: str | Path, *, frames: int | None = None, device: str | None = None) -> tuple[PPO, TrainConfig]:
     """The learner of a ``vep train`` run at its checkpoint of ``frames`` frames (None: the
     newest), and the run's config; on ``device`` (a ``device`` key's value; None: the run's
-    own), whatever device it trained on."""
+    own), whatever device it trained on.
+
+    Args:
+        run_dir: the run folder (:func:`run_training`'s ``config.run_dir``).
+        frames: the checkpoint to load, by its frame count (``None``: the newest).
+        device: where the learner computes (``None``: the run's own ``device``).
+
+    Returns:
+        ``(ppo, config)``: the :class:`PPO` learner with the checkpoint's weights and
+        counters, and the run's :class:`TrainConfig`.
+
+    Examples:
+        >>> import os, tempfile
+        >>> from vep_torchrl import TrainConfig
+        >>> from vep_torchrl.rl import load_trained, run_training
+        >>> run = os.path.join(tempfile.mkdtemp(), "toy_random")
+        >>> _ = run_training(TrainConfig(env="toy:0", encoder="random", run_dir=run, eval_episodes=0,
+        ...                              encoder_arch={"class": "ConvEncoder", "embed_dim": 8},
+        ...                              ppo={"num_envs": 2, "frames_per_batch": 32, "total_frames": 32,
+        ...                                   "epochs": 1, "minibatch": 32},
+        ...                              logger="none", device="cpu"))
+        >>> ppo, config = load_trained(run)
+        >>> ppo.frames, ppo.updates, config.env
+        (32, 1, 'toy:0')
+        >>> ppo.evaluate(2, max_steps=12)["episodes"]
+        2
+        >>> load_trained(run, frames=16)
+        Traceback (most recent call last):
+        ...
+        FileNotFoundError: ... has no checkpoint at 16 frames; it keeps [32].
+    """
     run_dir = Path(run_dir)
     if not (run_dir / "config.json").exists():
         raise FileNotFoundError(f"{run_dir} is not a vep train run: it has no config.json.")

@@ -54,6 +54,35 @@ class IndexedSampler(Sampler):
             the one the sampler left (it was reseeded or drawn from elsewhere), so reseeding
             still reproduces. Used only with a generator of the sampler's own (the buffer's
             ``generator=``); with the global one every call draws one batch.
+
+    Examples:
+        A subclass writes ``_build`` (here: the rows of the rewarded frames) and ``_draw``
+        (uniform among them, from the buffer's generator). The index is rebuilt after a
+        write:
+
+        >>> import torch
+        >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+        >>> from vep_torchrl import IndexedSampler, make_toy_dataset
+        >>> class RewardedFrames(IndexedSampler):
+        ...     def _build(self, data, storage):
+        ...         return (data["next", "reward"].reshape(-1) > 0).nonzero().squeeze(-1)
+        ...     def _draw(self, rows, batch_size, generator):
+        ...         return rows[torch.randint(len(rows), (batch_size,), generator=generator)], {}
+        >>> data = make_toy_dataset(num_tasks=2, episodes_per_task=5)
+        >>> sampler = RewardedFrames()
+        >>> rb = TensorDictReplayBuffer(storage=LazyTensorStorage(1000), sampler=sampler, batch_size=8,
+        ...                             generator=torch.Generator().manual_seed(0))
+        >>> _ = rb.extend(data.data[:300])
+        >>> batch = rb.sample()
+        >>> batch.shape, bool((batch["next", "reward"] == 1).all())
+        (torch.Size([8]), True)
+        >>> rewarded = int((data.data["next", "reward"] > 0).sum())
+        >>> _ = rb.extend(data.data[300:])
+        >>> batch = rb.sample()
+        >>> len(sampler.index_for(rb.storage)) == rewarded, bool((batch["next", "reward"] == 1).all())
+        (True, True)
+        >>> sampler.stats
+        {'batches': 2, 'samples': 16, 'redraws': 0}
     """
 
     requires_shared_state = False
@@ -71,10 +100,33 @@ class IndexedSampler(Sampler):
 
     # -- for subclasses ---------------------------------------------------------------
     def _build(self, data: TensorDictBase, storage: Storage) -> Any:
-        raise NotImplementedError
+        raise NotImplementedError(f"{type(self).__name__} must implement _build(data, storage) -> index, the summary "
+                                  f"its draws read (IndexedSampler's contract, docs/extending.md).")
 
     def _draw(self, index: Any, batch_size: int, generator: torch.Generator | None) -> tuple[torch.Tensor, dict]:
-        raise NotImplementedError
+        raise NotImplementedError(f"{type(self).__name__} must implement _draw(index, batch_size, generator) -> "
+                                  f"(rows, info) (IndexedSampler's contract, docs/extending.md).")
+
+    def _checked_draw(self, index: Any, batch_size: int, generator: torch.Generator | None) -> tuple[torch.Tensor, dict]:
+        """``_draw``'s batch, refused with the broken part of the contract named (user samplers)."""
+        out = self._draw(index, batch_size, generator)
+        where = f"{type(self).__name__}._draw (IndexedSampler's contract, docs/extending.md)"
+        if not (isinstance(out, tuple) and len(out) == 2 and isinstance(out[0], torch.Tensor) and isinstance(out[1], dict)):
+            got = f"a tuple of {len(out)}" if isinstance(out, tuple) else type(out).__name__
+            raise TypeError(f"{where} must return (rows, info): an integer tensor of storage rows [batch_size, ...] and a "
+                            f"dict of tensors [batch_size, ...]; got {got}.")
+        rows, info = out
+        if rows.dtype.is_floating_point or rows.dtype in (torch.bool, torch.complex64, torch.complex128):
+            raise TypeError(f"{where} returned rows of dtype {rows.dtype}: storage rows are integers (torch.long).")
+        if rows.dim() == 0 or rows.shape[0] != batch_size:
+            raise ValueError(f"{where} returned rows of shape {tuple(rows.shape)} for batch_size {batch_size}: the first "
+                             f"dimension is the batch ([batch_size] frames, [batch_size, 3] triplets, ...).")
+        for key, value in info.items():
+            if not isinstance(value, torch.Tensor) or value.dim() == 0 or value.shape[0] != batch_size:
+                shape = tuple(value.shape) if isinstance(value, torch.Tensor) else type(value).__name__
+                raise ValueError(f"{where} returned info[{key!r}] of shape {shape}: each info entry is a tensor whose "
+                                 f"first dimension is the batch ({batch_size}).")
+        return rows, info
 
     def config(self) -> dict[str, Any]:
         """The constructor arguments, JSON-serialisable (recorded by ``dumps`` and runs)."""
@@ -88,7 +140,7 @@ class IndexedSampler(Sampler):
         if self.draw_ahead == 1 or self._rng is None:
             # without a generator of its own the global one is shared with everything else,
             # so drawn-ahead batches would be discarded at every call
-            out, info = self._draw(index, batch_size, self._rng)
+            out, info = self._checked_draw(index, batch_size, self._rng)
         else:
             with self._pool_lock:  # prefetching threads must not serve one batch twice
                 out, info = self._from_pool(index, batch_size)
@@ -107,7 +159,7 @@ class IndexedSampler(Sampler):
             or _state_bytes(generator.get_state()) != pool["rng_bytes"]  # bytes: cheaper than torch.equal
         )
         if stale:
-            out, info = self._draw(index, batch_size * self.draw_ahead, self._rng)
+            out, info = self._checked_draw(index, batch_size * self.draw_ahead, self._rng)
             state = generator.get_state()
             pool = self._pool = {
                 "index_of": index,

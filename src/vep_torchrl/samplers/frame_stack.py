@@ -43,6 +43,25 @@ class FrameStackSampler(SamplerWrapper):
 
     Reads the storage's ``"episode"`` ids (episodes stored contiguously, as
     :class:`OfflineDatasetWriter` writes them) once per storage length.
+
+    Args:
+        sampler: the sampler whose draws are widened (any shape of index).
+        frames: frames per stack (>= 1), oldest first.
+
+    Examples:
+        >>> import torch
+        >>> from vep_torchrl import FrameStackSampler, TimeContrastiveSampler, make_toy_dataset
+        >>> data = make_toy_dataset(num_tasks=2, episodes_per_task=5)
+        >>> sampler = FrameStackSampler(TimeContrastiveSampler(d_thresh=2), frames=3)
+        >>> rb = data.as_replay_buffer(sampler, batch_size=4, generator=torch.Generator().manual_seed(0))
+        >>> batch = rb.sample()
+        >>> batch.shape, batch["pixels"].shape  # [B, 3 roles, 3 frames]
+        (torch.Size([4, 3, 3]), torch.Size([4, 3, 3, 1, 84, 84]))
+        >>> step = batch["step"]  # consecutive steps of one episode, or the first frame repeated
+        >>> bool((batch["episode"] == batch["episode"][..., -1:]).all())
+        True
+        >>> bool(((step[..., 1:] - step[..., :-1] == 1) | (step[..., 1:] == 0)).all())
+        True
     """
 
     _own = ("sampler", "frames", "_starts")
@@ -71,7 +90,26 @@ class FrameStackSampler(SamplerWrapper):
 class StackFrames(Transform):
     """Merge the ``frames`` axis of a :class:`FrameStackSampler` batch: ``in_keys`` images
     ``[..., k, C, H, W]`` become ``[..., k * C, H, W]`` (oldest first, the channel order
-    ``CatFrames(dim=-3)`` gives), every other entry is the newest frame's."""
+    ``CatFrames(dim=-3)`` gives), every other entry is the newest frame's.
+
+    Args:
+        frames: the stack size, that of the :class:`FrameStackSampler`.
+        in_keys: the image entries to merge.
+
+    Examples:
+        >>> import torch
+        >>> from vep_torchrl import FrameStackSampler, StackFrames, TimeContrastiveSampler, make_toy_dataset
+        >>> data = make_toy_dataset(num_tasks=2, episodes_per_task=5)
+        >>> sampler = FrameStackSampler(TimeContrastiveSampler(d_thresh=2), frames=3)
+        >>> rb = data.as_replay_buffer(sampler, batch_size=4, generator=torch.Generator().manual_seed(0),
+        ...                            transform=StackFrames(3))
+        >>> batch = rb.sample()
+        >>> batch.shape, batch["pixels"].shape  # 3 frames of 1 channel: 3 channels
+        (torch.Size([4, 3]), torch.Size([4, 3, 3, 84, 84]))
+        >>> stacks = data.data[sampler.sample(rb.storage, 4)[0]]  # [4, 3, 3] frames, the newest last
+        >>> torch.equal(StackFrames(3)(stacks)["pixels"], stacks["pixels"].flatten(-4, -3))
+        True
+    """
 
     def __init__(self, frames: int, in_keys=(PIXELS,)):
         super().__init__(in_keys=list(in_keys), out_keys=list(in_keys))

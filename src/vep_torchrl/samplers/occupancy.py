@@ -30,6 +30,28 @@ def truncated_geometric(u: np.ndarray, horizon: np.ndarray, gamma: float) -> np.
     ``P(k <= m) = (1 - gamma**m) / (1 - gamma**horizon)``; ``gamma = 1`` is uniform.
     TorchRL's ``SubgoalTriplet`` clamps a geometric draw at the horizon instead, which piles
     the excess mass on the last frame; SOM renormalises, so it is drawn here.
+
+    Args:
+        u: uniforms in ``[0, 1)``.
+        horizon: the largest offset of each draw (>= 1), broadcast with ``u``.
+        gamma: the geometric ratio, in (0, 1].
+
+    Returns:
+        int64 offsets, the shape of ``u``.
+
+    Examples:
+        >>> import numpy as np
+        >>> from vep_torchrl.samplers import truncated_geometric
+        >>> truncated_geometric(np.array([0.0, 0.5, 0.99]), np.array([4, 4, 4]), 1.0)  # uniform in 1..4
+        array([1, 3, 4])
+
+        On an even grid of uniforms, the share of each offset is its probability,
+        ``P(1) = 0.5 / (1 - 0.5**5)`` for ``gamma = 0.5`` and ``horizon = 5``:
+
+        >>> u = (np.arange(100_000) + 0.5) / 100_000
+        >>> k = truncated_geometric(u, np.full(u.shape, 5), 0.5)
+        >>> int(k.min()), int(k.max()), round(float((k == 1).mean()), 3), round(0.5 / (1 - 0.5**5), 3)
+        (1, 5, 0.516, 0.516)
     """
     horizon = np.asarray(horizon)
     if gamma == 1.0:
@@ -62,6 +84,23 @@ class OccupancySampler(EpisodeSampler):
         negative: where negatives come from, see above.
         episode_key, done_key, task_key: where episode bounds and tasks are read.
         draw_ahead: batches drawn per call, see :class:`IndexedSampler`.
+
+    Examples:
+        >>> import torch
+        >>> from vep_torchrl import OccupancySampler, make_toy_dataset
+        >>> data = make_toy_dataset(num_tasks=2, episodes_per_task=5)
+        >>> rb = data.as_replay_buffer(OccupancySampler(gamma=0.9), batch_size=32,
+        ...                            generator=torch.Generator().manual_seed(0))
+        >>> batch = rb.sample()
+        >>> batch.shape
+        torch.Size([32, 3])
+        >>> episode, step = batch["episode"], batch["step"]
+        >>> # the positive follows the anchor in its episode, the negative is of another episode
+        >>> bool((episode[:, 1] == episode[:, 0]).all()), bool((episode[:, 2] != episode[:, 0]).all())
+        (True, True)
+        >>> offset = batch["positive_offset"][:, 0]
+        >>> torch.equal(offset, step[:, 1] - step[:, 0]), bool((offset >= 1).all())
+        (True, True)
     """
 
     def __init__(

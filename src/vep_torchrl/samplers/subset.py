@@ -30,6 +30,21 @@ class SubsetSampler(SamplerWrapper):
         sampler: the sampler that draws.
         rows: increasing storage rows to draw from.
         exclude: entries the wrapped sampler does not need.
+
+    Examples:
+        Hold out the last two episodes:
+
+        >>> import torch
+        >>> from vep_torchrl import SubsetSampler, TimeContrastiveSampler, make_toy_dataset
+        >>> data = make_toy_dataset(num_tasks=2, episodes_per_task=5)
+        >>> rows = (data.data["episode"] < 8).nonzero().squeeze(1)
+        >>> sampler = SubsetSampler(TimeContrastiveSampler(d_thresh=2), rows)
+        >>> rb = data.as_replay_buffer(sampler, batch_size=32, generator=torch.Generator().manual_seed(0))
+        >>> batch = rb.sample()
+        >>> batch.shape, bool((batch["episode"] < 8).all()), bool(torch.isin(batch["index"], rows).all())
+        (torch.Size([32, 3]), True, True)
+        >>> bool((batch["episode"] == batch["episode"][:, :1]).all())  # triplets stay in one episode
+        True
     """
 
     _own = ("sampler", "rows", "exclude", "_subset")

@@ -54,7 +54,32 @@ class TemporalValueSampler(EpisodeSampler):
             (the authors' ``--temperature -1``).
         max_len: the positive is 1 to ``max_len`` steps after the anchor (1, 2 or 4 there).
         tasks_per_sample: ``S`` (2 in the authors' runs).
+        value_key: the Monte Carlo value entry (``"mc_value"``).
+        task_key, episode_key, done_key: where tasks and episode bounds are read.
+        values: a :class:`~vep_torchrl.MonteCarloValue` used to compute values from the
+            storage's rewards when it holds no ``value_key``.
+        max_redraws: rounds of redraws before an error.
         draw_ahead: batches drawn per call, see :class:`IndexedSampler`.
+
+    Examples:
+        >>> import torch
+        >>> from vep_torchrl import TemporalValueSampler, make_toy_dataset
+        >>> data = make_toy_dataset(num_tasks=2, episodes_per_task=5)
+        >>> data = data.add_values(gamma=0.95, reset_on_reward=True)
+        >>> sampler = TemporalValueSampler(v_thresh=0.1, max_len=2, tasks_per_sample=2)
+        >>> rb = data.as_replay_buffer(sampler, batch_size=8, generator=torch.Generator().manual_seed(0))
+        >>> batch = rb.sample()
+        >>> batch.shape  # [B, S, (anchor, positive, negative)]
+        torch.Size([8, 2, 3])
+        >>> value, step = batch["mc_value"], batch["step"]
+        >>> bool((batch["episode"] == batch["episode"][..., :1]).all())  # each row in one episode
+        True
+        >>> ahead = step[..., 1] - step[..., 0]  # the positive: 1 to max_len steps on, value within v_thresh
+        >>> bool(((ahead >= 1) & (ahead <= 2)).all()), bool((value[..., 1] <= value[..., 0] + 0.1).all())
+        (True, True)
+        >>> task = batch["task"]  # the negative beyond the positive; the rows' tasks differ
+        >>> bool((step[..., 2] > step[..., 1]).all()), bool((task[:, 0] != task[:, 1]).all())
+        (True, True)
     """
 
     def __init__(

@@ -47,6 +47,22 @@ class TimeContrastiveSampler(EpisodeSampler):
             authors' TCN baseline); needs ``neg_radius=None``.
         episode_key, done_key, task_key: where episode bounds and tasks are read.
         draw_ahead: batches drawn per call, see :class:`IndexedSampler`.
+
+    Examples:
+        >>> import torch
+        >>> from vep_torchrl import TimeContrastiveSampler, make_toy_dataset
+        >>> data = make_toy_dataset(num_tasks=2, episodes_per_task=5)
+        >>> rb = data.as_replay_buffer(TimeContrastiveSampler(d_thresh=2), batch_size=32,
+        ...                            generator=torch.Generator().manual_seed(0))
+        >>> batch = rb.sample()
+        >>> batch.shape, bool((batch["episode"] == batch["episode"][:, :1]).all())
+        (torch.Size([32, 3]), True)
+        >>> step = batch["step"]
+        >>> to_positive, to_negative = (step[:, 1] - step[:, 0]).abs(), (step[:, 2] - step[:, 0]).abs()
+        >>> bool(((to_positive >= 1) & (to_positive <= 2)).all()), bool((to_negative > to_positive).all())
+        (True, True)
+        >>> torch.equal(batch["positive_offset"][:, 0], step[:, 1] - step[:, 0])
+        True
     """
 
     def __init__(self, d_thresh: int = 1, *, neg_radius: int | None = None, same_side: bool = False, **keys):

@@ -90,7 +90,7 @@ class ValueTripletSampler(IndexedSampler):
     Examples:
         >>> from vep_torchrl import ValueTripletSampler, make_toy_dataset
         >>> data = make_toy_dataset(num_tasks=2, episodes_per_task=5)
-        >>> data.add_values(gamma=0.95, reset_on_reward=True)
+        >>> data = data.add_values(gamma=0.95, reset_on_reward=True)
         >>> rb = data.as_replay_buffer(ValueTripletSampler(v_thresh=0.1), batch_size=32)
         >>> rb.sample().shape
         torch.Size([32, 3])

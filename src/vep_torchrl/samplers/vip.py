@@ -29,6 +29,21 @@ class VIPSampler(EpisodeSampler):
     Args:
         episode_key, done_key, task_key: where episode bounds and tasks are read.
         draw_ahead: batches drawn per call, see :class:`IndexedSampler`.
+
+    Examples:
+        >>> import torch
+        >>> from vep_torchrl import VIPSampler, make_toy_dataset
+        >>> data = make_toy_dataset(num_tasks=2, episodes_per_task=5)
+        >>> rb = data.as_replay_buffer(VIPSampler(), batch_size=32,
+        ...                            generator=torch.Generator().manual_seed(0))
+        >>> batch = rb.sample()
+        >>> batch.shape, bool((batch["episode"] == batch["episode"][:, :1]).all())
+        (torch.Size([32, 4]), True)
+        >>> start, goal, t, t1 = batch["step"].unbind(-1)
+        >>> bool(((start < goal) & (start <= t) & (t < goal) & (t1 == t + 1)).all())
+        True
+        >>> torch.equal(batch["horizon"][:, 0], goal - t)
+        True
     """
 
     def _build(self, data, storage):

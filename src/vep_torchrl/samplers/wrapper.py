@@ -18,6 +18,30 @@ class SamplerWrapper(Sampler):
     reach the wrapped sampler, so wrapping changes neither its draws nor its checkpoints.
     Subclasses implement ``sample`` and :meth:`_invalidate` (drop what they derived from
     the storage).
+
+    Args:
+        sampler: the sampler that draws.
+
+    Examples:
+        A wrapper that swaps the anchor and positive of a triplet sampler's draws:
+
+        >>> import torch
+        >>> from vep_torchrl import SamplerWrapper, ValueTripletSampler, make_toy_dataset
+        >>> class SwapRoles(SamplerWrapper):
+        ...     def sample(self, storage, batch_size):
+        ...         index, info = self.sampler.sample(storage, batch_size)
+        ...         return index[:, [1, 0, 2]], info
+        >>> data = make_toy_dataset(num_tasks=2, episodes_per_task=5)
+        >>> data = data.add_values(gamma=0.95, reset_on_reward=True)
+        >>> sampler = SwapRoles(ValueTripletSampler(v_thresh=0.1))
+        >>> rb = data.as_replay_buffer(sampler, batch_size=32, generator=torch.Generator().manual_seed(0))
+        >>> batch = rb.sample()
+        >>> plain = data.as_replay_buffer(ValueTripletSampler(v_thresh=0.1), batch_size=32,
+        ...                               generator=torch.Generator().manual_seed(0)).sample()
+        >>> torch.equal(batch["index"], plain["index"][:, [1, 0, 2]])  # the same draws, roles swapped
+        True
+        >>> sampler.v_thresh, sampler.stats  # the wrapped sampler's attributes
+        (0.1, {'batches': 1, 'samples': 32, 'redraws': 0})
     """
 
     _own = ("sampler",)  # attributes never looked up on the wrapped sampler

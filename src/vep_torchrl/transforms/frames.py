@@ -133,6 +133,24 @@ class GrayFrames(_FrameTransform):
     The output has one channel where the input had three (``[..., 1, H, W]`` or
     ``[..., H, W, 1]``) and the input's dtype: integer frames are rounded to the nearest
     level, which reproduces ALE's own ``obs_type="grayscale"`` frames exactly.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from vep_torchrl import GrayFrames
+        >>> red_and_green = torch.zeros(2, 3, 1, 1, dtype=torch.uint8)  # two 1x1 RGB frames
+        >>> red_and_green[0, 0] = red_and_green[1, 1] = 255
+        >>> out = GrayFrames()(TensorDict({"pixels": red_and_green}, batch_size=[2]))
+        >>> out["pixels"].shape, out["pixels"].dtype
+        (torch.Size([2, 1, 1, 1]), torch.uint8)
+        >>> out["pixels"].flatten().tolist(), [round(0.299 * 255), round(0.587 * 255)]
+        ([76, 150], [76, 150])
+
+        Channels-last frames (as gymnasium renders them), into another key:
+
+        >>> rendered = TensorDict({"frame": torch.full((210, 160, 3), 100, dtype=torch.uint8)}, batch_size=[])
+        >>> GrayFrames(in_keys=["frame"], out_keys=["gray"])(rendered)["gray"].shape
+        torch.Size([210, 160, 1])
     """
 
     def __init__(
@@ -226,6 +244,35 @@ class ResizeFrames(_FrameTransform):
     Any batch shape and channel count; the output keeps the input's dtype (integer frames
     are resized in float32 and rounded). With the default mode, Atari frames gray-scaled by
     :class:`GrayFrames` come out within a few levels of ale-py's own 84x84 preprocessing.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.envs import Compose, TransformedEnv
+        >>> from vep_torchrl import GrayFrames, ResizeFrames, ToyClimbEnv
+        >>> env = TransformedEnv(ToyClimbEnv(0, size=36), ResizeFrames(16))
+        >>> env.observation_spec["pixels"].shape, env.observation_spec["pixels"].dtype
+        (torch.Size([1, 16, 16]), torch.uint8)
+        >>> env.rollout(3)["next", "pixels"].shape
+        torch.Size([3, 1, 16, 16])
+
+        An Atari-sized RGB frame to the encoders' gray 84x84, on a TensorDict:
+
+        >>> gen = torch.Generator().manual_seed(0)
+        >>> frame = torch.randint(0, 256, (3, 210, 160), dtype=torch.uint8, generator=gen)
+        >>> preprocess = Compose(GrayFrames(), ResizeFrames(84))
+        >>> preprocess(TensorDict({"pixels": frame}, batch_size=[]))["pixels"].shape
+        torch.Size([1, 84, 84])
+        >>> ramp = torch.arange(16.0).reshape(1, 4, 4)
+        >>> ResizeFrames(2, mode="area")(TensorDict({"pixels": ramp}, batch_size=[]))["pixels"]
+        tensor([[[ 2.5000,  4.5000],
+                 [10.5000, 12.5000]]])
+        >>> ResizeFrames(84, 160)
+        Traceback (most recent call last):
+        ...
+        ValueError: ResizeFrames(84, 160) is ambiguous: TorchRL's Resize reads two sizes as (w, h), ...
+        >>> ResizeFrames(height=84, width=160).height, ResizeFrames(w=160, h=84).width
+        (84, 160)
     """
 
     def __init__(

@@ -199,6 +199,35 @@ def import_dqn_replay(
         drop_padding: drop Dopamine's all-black padding frames after episode ends.
         block_frames: frames read at a time (memory bound).
         checkpoints: for ``$store$`` folders, which checkpoint numbers (default: all).
+
+    Returns:
+        the new :class:`OfflineDataset`, memory-mapped from ``path``; its
+        ``metadata.extra`` counts the rows read (``frames_read``) and the padding frames
+        dropped (``padding_frames_dropped``).
+
+    Examples:
+        >>> import gzip
+        >>> import os
+        >>> import tempfile
+        >>> import numpy as np
+        >>> from vep_torchrl import import_dqn_replay
+        >>> logs = os.path.join(tempfile.mkdtemp(), "replay_logs")
+        >>> os.makedirs(logs)
+        >>> obs = np.random.default_rng(0).integers(1, 256, (9, 8, 8), dtype=np.uint8)
+        >>> obs[3:6] = 0  # Dopamine's 3 black padding frames after the episode end at row 2
+        >>> arrays = {"observation": obs,
+        ...           "reward": np.array([0, 0, 1, 0, 0, 0, 0, 2, 0], dtype=np.float32),
+        ...           "terminal": np.array([0, 0, 1, 0, 0, 0, 0, 0, 0], dtype=np.uint8)}
+        >>> for name, array in arrays.items():
+        ...     with gzip.open(os.path.join(logs, f"$store$_{name}_ckpt.0.gz"), "wb") as f:
+        ...         np.save(f, array)
+        >>> ds = import_dqn_replay([logs], os.path.join(os.path.dirname(logs), "ds"), task="Breakout")
+        >>> len(ds), ds.num_episodes, ds.task_names, ds.frame_shape
+        (6, 2, ['Breakout'], (1, 8, 8))
+        >>> ds.data["next", "reward"].reshape(-1).tolist()  # unclipped rewards, padding dropped
+        [0.0, 0.0, 1.0, 0.0, 2.0, 0.0]
+        >>> ds.metadata.extra["frames_read"], ds.metadata.extra["padding_frames_dropped"]
+        (9, 3)
     """
     info = TaskInfo.coerce(task)
     all_files = []
@@ -250,6 +279,40 @@ def import_d4rl_atari(
 
     ``runs`` and ``epochs`` select folders (default: all present, in numeric order); e.g.
     ``epochs=[1]`` is d4rl-atari's "mixed" split, ``[10]`` "medium", ``[50]`` "expert".
+
+    Args:
+        root: the d4rl-atari folder, holding one folder per game.
+        game: the game's folder name (e.g. ``"Pong"``), also the task's name.
+        path: the new dataset folder.
+        runs: the run numbers to import (default: all).
+        epochs: the epoch numbers to import (default: all).
+        **kwargs: passed on to :func:`import_dqn_replay` (``drop_padding``, ``block_frames``).
+
+    Returns:
+        the new one-task :class:`OfflineDataset`, memory-mapped from ``path``.
+
+    Examples:
+        >>> import gzip
+        >>> import os
+        >>> import tempfile
+        >>> import numpy as np
+        >>> from vep_torchrl import import_d4rl_atari
+        >>> root = tempfile.mkdtemp()
+        >>> folder = os.path.join(root, "Pong", "1", "1")  # ROOT/[game]/[run]/[epoch]
+        >>> os.makedirs(folder)
+        >>> arrays = {"observation": np.random.default_rng(0).integers(1, 256, (6, 8, 8), dtype=np.uint8),
+        ...           "reward": np.array([0, 1, 0, 0, 0, 1], dtype=np.float32),
+        ...           "terminal": np.array([0, 1, 0, 0, 0, 0], dtype=np.uint8)}
+        >>> for name, array in arrays.items():
+        ...     with gzip.open(os.path.join(folder, f"{name}.gz"), "wb") as f:
+        ...         np.save(f, array)
+        >>> ds = import_d4rl_atari(root, "Pong", os.path.join(root, "pong_mixed"), epochs=[1])
+        >>> len(ds), ds.num_episodes, ds.task_names, ds.frame_shape
+        (6, 2, ['Pong'], (1, 8, 8))
+        >>> ds.data["next", "truncated"].reshape(-1).tolist()  # the file's end cuts the last episode
+        [False, False, False, False, False, True]
+        >>> ds.metadata.tasks[0].notes["runs"], ds.metadata.tasks[0].notes["epochs"]
+        ([1], [1])
     """
     game_dir = Path(root) / game
     if not game_dir.is_dir():

@@ -60,6 +60,31 @@ def import_torchrl_dataset(
         pixels_key: the image key (default: ``"pixels"``, else ``"observation"``).
         channels_last: whether images are ``[N, H, W, C]`` (default: inferred).
         extra_keys: further per-frame keys to keep (e.g. ``"state"``).
+        block_frames: frames copied at a time, in whole episodes (memory bound).
+
+    Returns:
+        the new :class:`OfflineDataset`, memory-mapped from ``path``.
+
+    Examples:
+        >>> import os
+        >>> import tempfile
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from vep_torchrl import import_torchrl_dataset
+        >>> source = os.path.join(tempfile.mkdtemp(), "pen-pixels-v0")
+        >>> td = TensorDict({
+        ...     "observation": torch.randint(0, 256, (6, 8, 8, 3), dtype=torch.uint8,
+        ...                                  generator=torch.Generator().manual_seed(0)),  # [N, H, W, C]
+        ...     "action": torch.zeros(6, 2),
+        ...     "next": {"reward": torch.tensor([[0.0], [1.0], [0.0], [0.0], [0.0], [1.0]]),
+        ...              "done": torch.tensor([[False], [True], [False], [False], [False], [True]])},
+        ... }, batch_size=[6])
+        >>> _ = td.memmap(source)
+        >>> ds = import_torchrl_dataset(source, os.path.join(os.path.dirname(source), "ds"), task="Pen")
+        >>> len(ds), ds.num_episodes, ds.task_names, ds.frame_shape
+        (6, 2, ['Pen'], (3, 8, 8))
+        >>> torch.equal(ds.data["pixels"], td["observation"].permute(0, 3, 1, 2)), "action" in ds.data.keys()
+        (True, False)
     """
     root = Path(root)
     if not (root / "meta.json").exists():

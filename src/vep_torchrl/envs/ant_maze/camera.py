@@ -34,7 +34,28 @@ def _gl_context(size: int):
 class CameraRig:
     """Draws a model's fixed cameras into one uint8 ``[3 * n_cameras, size, size]`` array (RGB
     per camera, CHW) with its own GL context; what ``mujoco.Renderer`` does per camera, with
-    dm_control's scene options (rangefinder rays hidden)."""
+    dm_control's scene options (rangefinder rays hidden).
+
+    :meth:`render` draws the cameras at ``data``'s state; :meth:`close` frees the GL context.
+    :class:`~vep_torchrl.envs.ant_maze.AntMaze` holds one for :data:`CAMERAS` at :data:`IMAGE_SIZE`.
+
+    Args:
+        model: the compiled model whose fixed cameras are drawn.
+        cameras: the camera ids, in the order their RGB planes are stacked.
+        size: the images' side, pixels (square images).
+
+    Examples:
+        >>> from vep_torchrl.envs.ant_maze import CAMERAS, AntMaze, CameraRig
+        >>> ant = AntMaze("empty7x7", render=False)
+        >>> rig = CameraRig(ant.model, [ant.model.camera(name).id for name in CAMERAS], 16)
+        >>> ant.reset()
+        >>> frames = rig.render(ant.data)
+        >>> frames.shape, frames.dtype
+        ((9, 16, 16), dtype('uint8'))
+        >>> [bool(view.std() > 0) for view in frames.reshape(3, 3, 16, 16)]  # each camera sees a scene
+        [True, True, True]
+        >>> rig.close()
+    """
 
     def __init__(self, model: mujoco.MjModel, cameras: list[int], size: int):
         self.model, self.cameras, self.size = model, list(cameras), int(size)

@@ -31,7 +31,28 @@ class AntBatchEnv(EnvBase):
     """The TorchRL pieces every batch of :class:`AntMaze` episodes shares: ``num_envs`` ants of
     one maze in this process (one compiled model and renderer), one seeded generator per env,
     the 8 bounded torques as actions, done/terminated/truncated flags, partial resets and
-    closing. Subclasses set ``observation_spec`` and define ``_reset`` and ``_step``."""
+    closing. Subclasses set ``observation_spec`` and define ``_reset`` and ``_step``.
+
+    Args:
+        maze: one of :data:`MAZES`.
+        num_envs: the ants in the batch (``batch_size=[num_envs]``).
+        device: the device of the output TensorDicts.
+        kwargs: :class:`AntMaze`'s (all the batch's ants are built alike).
+
+    Examples:
+        >>> import torch
+        >>> from vep_torchrl.envs.ant_maze import AntBatchEnv, AntMazeEnv
+        >>> env = AntMazeEnv("empty7x7", num_envs=2, render=False)  # a subclass
+        >>> isinstance(env, AntBatchEnv), env.batch_size, env.action_spec.shape
+        (True, torch.Size([2]), torch.Size([2, 8]))
+        >>> env.ants[1].model is env.ants[0].model  # one compiled model for the batch
+        True
+        >>> td = env.reset()
+        >>> td = env.step(td.set("action", torch.zeros(2, 8)))
+        >>> td["next", "reward"].shape, td["next", "done"].tolist()
+        (torch.Size([2, 1]), [[False], [False]])
+        >>> env.close()
+    """
 
     def __init__(self, maze: str, num_envs: int, *, device=None, **kwargs):
         if num_envs < 1:
@@ -91,6 +112,28 @@ class AntMazeEnv(AntBatchEnv):
     All copies share ``seed``, so with ``start_goal="fixed"`` they run the same task;
     :meth:`set_seed` seeds the per-env generators that ``start_goal="random"`` draws from.
     ``kwargs`` are :class:`AntMaze`'s.
+
+    Args:
+        maze: one of :data:`MAZES`.
+        num_envs: the ants in the batch.
+        render: False leaves ``"pixels"`` out (no renderer, faster).
+        device: the device of the output TensorDicts.
+        kwargs: :class:`AntMaze`'s (``seed``, ``start_goal``, ``style``, ``max_steps``, ...).
+
+    Examples:
+        >>> import torch
+        >>> from vep_torchrl.envs.ant_maze import AntMazeEnv
+        >>> env = AntMazeEnv("empty7x7", num_envs=1, max_steps=2)
+        >>> _ = env.set_seed(0)
+        >>> _ = torch.manual_seed(0)  # rollout without a policy draws random actions
+        >>> td = env.rollout(2)
+        >>> td["next", "pixels"].shape, td["next", "pixels"].dtype, td["next", "state"].shape
+        (torch.Size([1, 2, 9, 64, 64]), torch.uint8, torch.Size([1, 2, 33]))
+        >>> td["next", "truncated"].squeeze(-1).tolist()  # max_steps=2
+        [[False, True]]
+        >>> torch.allclose(td["next", "episode_return"][:, -1], td["next", "reward"].sum(1))
+        True
+        >>> env.close()
     """
 
     def __init__(self, maze: str = "empty7x7", num_envs: int = 1, *, render: bool = True, device=None, **kwargs):
@@ -137,7 +180,33 @@ class AntMazeEnv(AntBatchEnv):
 
 class AntMazeGymEnv(gym.Env):
     """One :class:`AntMaze` episode as a gymnasium env; ``"pixels"`` is HWC (``[64, 64, 9]``), as
-    gymnasium image envs have it; ``render_mode="rgb_array"`` gives the three views side by side."""
+    gymnasium image envs have it; ``render_mode="rgb_array"`` gives the three views side by side.
+
+    ``gymnasium.make("vep/AntMaze-<maze>-v0")`` builds one (:func:`register_gym_envs`); ``info``
+    holds ``"distance"`` (geodesic metres to the goal) and ``"success"``.
+
+    Args:
+        maze: one of :data:`MAZES`.
+        render_mode: None or ``"rgb_array"``.
+        kwargs: :class:`AntMaze`'s (``render=False`` leaves ``"pixels"`` out).
+
+    Examples:
+        >>> import gymnasium as gym
+        >>> import numpy as np
+        >>> from vep_torchrl.envs.ant_maze import AntMazeGymEnv
+        >>> env = gym.make("vep/AntMaze-easy7x7a-v0", render_mode="rgb_array", max_steps=2)
+        >>> isinstance(env.unwrapped, AntMazeGymEnv), env.unwrapped.ant.maze
+        (True, 'easy7x7a')
+        >>> obs, info = env.reset(seed=0)
+        >>> obs["pixels"].shape, obs["state"].shape, sorted(info)
+        ((64, 64, 9), (33,), ['distance', 'success'])
+        >>> obs, reward, terminated, truncated, info = env.step(np.zeros(8, dtype=np.float32))
+        >>> terminated, truncated, env.render().shape
+        (False, False, (64, 192, 3))
+        >>> env.step(np.zeros(8, dtype=np.float32))[2:4]  # max_steps=2: truncated
+        (False, True)
+        >>> env.close()
+    """
 
     metadata: ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": 20}
 
@@ -182,5 +251,23 @@ class AntMazeGymEnv(gym.Env):
 
 
 def register_gym_envs() -> list[str]:
-    """Register ``vep/AntMaze-<maze>-v0`` for the seven mazes; returns the ids."""
+    """Register ``vep/AntMaze-<maze>-v0`` for the seven mazes; returns the ids.
+
+    Importing :mod:`vep_torchrl` (and this package) already does; ids already registered are
+    kept, so calling it again is harmless.
+
+    Returns:
+        the seven ids, in the order of :data:`MAZES`.
+
+    Examples:
+        >>> import gymnasium as gym
+        >>> from vep_torchrl.envs.ant_maze import register_gym_envs
+        >>> ids = register_gym_envs()
+        >>> len(ids), ids[0]
+        (7, 'vep/AntMaze-empty7x7-v0')
+        >>> register_gym_envs() == ids, all(i in gym.registry for i in ids)  # twice is harmless
+        (True, True)
+        >>> gym.spec("vep/AntMaze-medium7x7a-v0").kwargs
+        {'maze': 'medium7x7a'}
+    """
     return register_family(AntMazeGymEnv, "AntMaze", MAZES, "maze")

@@ -48,7 +48,27 @@ _TOP_CAMERA_DISTANCE = 100.0
 
 def texture_indices(style: int, texture: int | tuple[int, int]) -> tuple[int, int]:
     """``(wall, floor)`` texture indices in labmaze's lists for ``style``. An int enumerates the
-    pairs row-major (``wall * n_floor + floor``), so one integer names every combination."""
+    pairs row-major (``wall * n_floor + floor``), so one integer names every combination.
+
+    Args:
+        style: the visual style, 1..5 (:data:`STYLES`).
+        texture: an int in ``[0, n_wall * n_floor)`` or a ``(wall, floor)`` pair; out of range is
+            a ``ValueError`` that gives the ranges.
+
+    Returns:
+        the ``(wall, floor)`` pair of ints.
+
+    Examples:
+        >>> from vep_torchrl.envs.ant_maze import texture_indices
+        >>> texture_indices(2, 7)  # style 2 has 7 wall and 5 floor textures: 7 = 1 * 5 + 2
+        (1, 2)
+        >>> texture_indices(2, (1, 2))
+        (1, 2)
+        >>> texture_indices(2, 35)
+        Traceback (most recent call last):
+        ...
+        ValueError: texture must be in [0, 35) for style 2 (7 wall x 5 floor textures), ...
+    """
     n_wall = len(labmaze_assets.WALL_TEXTURES[STYLES[style]])
     n_floor = len(labmaze_assets.FLOOR_TEXTURES[STYLES[style]])
     if isinstance(texture, (int, np.integer)) and not isinstance(texture, bool):
@@ -113,7 +133,29 @@ def _yaw_quat(yaw: float) -> np.ndarray:
 def place(model: mujoco.MjModel, data: mujoco.MjData, placement: Placement, target_mocap: int) -> None:
     """Put the ant at rest at ``placement`` (joints at their reference angles) and the target at
     its goal, after ``mj_resetData``. Shared by the fast path and :class:`AntMazeTask`, so both
-    start from the same bits."""
+    start from the same bits.
+
+    Args:
+        model: the compiled ant-maze model (:func:`build_task`'s MJCF).
+        data: its ``MjData``, written in place (``qpos``, ``qvel``, ``mocap_pos``).
+        placement: the ant's start and yaw and the goal.
+        target_mocap: the mocap index of the target's body.
+
+    Examples:
+        >>> import mujoco
+        >>> import numpy as np
+        >>> from vep_torchrl.envs.ant_maze import Placement, build_task, place
+        >>> root = build_task("empty7x7").root_entity.mjcf_model
+        >>> model = mujoco.MjModel.from_xml_string(root.to_xml_string(), root.get_assets())
+        >>> data = mujoco.MjData(model)
+        >>> mocap = int(model.body_mocapid[model.body("target/").id])
+        >>> place(model, data, Placement((-5.0, 5.0), np.pi / 2, (5.0, -5.0)), mocap)
+        >>> mujoco.mj_forward(model, data)
+        >>> data.body("walker/torso").xpos[:2].tolist(), data.mocap_pos[mocap].tolist()
+        ([-5.0, 5.0], [5.0, -5.0, 0.0])
+        >>> np.array_equal(data.qpos[7:], model.qpos0[7:])  # the joints at their reference angles
+        True
+    """
     data.qpos[:7] = (*placement.start, 0.0, *_yaw_quat(placement.yaw))
     data.qpos[7:] = model.qpos0[7:]
     data.qvel[:] = 0.0
@@ -125,7 +167,35 @@ class AntMazeTask(random_goal_maze.NullGoalMaze):
     contact or aliveness termination (DMC-VB's ``aliveness_threshold=-1``), the DMC-VB cameras
     (a 64x64 top-down camera over the maze and the follow camera), and a start/goal set through
     ``placement`` rather than labmaze's spawn tokens. :class:`AntMaze` compiles its MJCF; a
-    ``composer.Environment`` on it is the reference the fast path is tested against."""
+    ``composer.Environment`` on it is the reference the fast path is tested against.
+
+    :func:`build_task` builds one with fresh entities; set ``placement`` (a
+    :class:`~vep_torchrl.envs.ant_maze.Placement`) before each ``reset``.
+
+    Args:
+        walker: the dm_control ``Ant`` (the follow camera is added to it).
+        arena: the ``MazeWithTargets`` (the top-down camera and the target are added to it).
+        physics_dt: the physics timestep, seconds (1 ms).
+        control_dt: the control timestep, seconds (25 ms).
+
+    Examples:
+        >>> import numpy as np
+        >>> from dm_control import composer
+        >>> from vep_torchrl.envs.ant_maze import AntMazeTask, Placement, build_task
+        >>> task = build_task("empty7x7")
+        >>> isinstance(task, AntMazeTask), type(task.walker).__name__, type(task.arena).__name__
+        (True, 'Ant', 'MazeWithTargets')
+        >>> task.placement = Placement(start=(0.0, -2.5), yaw=0.0, goal=(0.0, 2.5))
+        >>> env = composer.Environment(task)
+        >>> env.control_timestep(), env.physics.timestep()
+        (0.025, 0.001)
+        >>> _ = env.reset()
+        >>> env.physics.bind(task.walker.root_body).xpos[:2].tolist()
+        [0.0, -2.5]
+        >>> env.step(np.zeros(8)).reward
+        0.0
+        >>> env.close()
+    """
 
     def __init__(self, walker: ant.Ant, arena: mazes.MazeWithTargets, *, physics_dt: float = 0.001,
                  control_dt: float = 0.025):
@@ -165,7 +235,34 @@ class AntMazeTask(random_goal_maze.NullGoalMaze):
 
 def build_task(maze: str = "empty7x7", *, style: int = 2, texture: int | tuple[int, int] = (0, 0),
                physics_dt: float = 0.001, control_dt: float = 0.025) -> AntMazeTask:
-    """A fresh :class:`AntMazeTask` (new dm_control entities) whose arena is already regenerated."""
+    """A fresh :class:`AntMazeTask` (new dm_control entities) whose arena is already regenerated.
+
+    Args:
+        maze: one of :data:`MAZES`.
+        style: the visual style, 1..5 (:data:`STYLES`; DMC-VB trains on 2-5, tests on 1).
+        texture: the wall/floor texture inside the style (:func:`texture_indices`).
+        physics_dt: the physics timestep, seconds (1 ms).
+        control_dt: the control timestep, seconds (25 ms).
+
+    Returns:
+        the :class:`AntMazeTask`; ``task.root_entity.mjcf_model`` is its MJCF, ready to compile.
+
+    Examples:
+        >>> import mujoco
+        >>> from vep_torchrl.envs.ant_maze import CAMERAS, build_task
+        >>> task = build_task("easy7x7a", style=3, texture=(1, 2))
+        >>> task.arena.xy_scale, task.control_timestep, task.physics_timestep
+        (2.5, 0.025, 0.001)
+        >>> root = task.root_entity.mjcf_model
+        >>> model = mujoco.MjModel.from_xml_string(root.to_xml_string(), root.get_assets())
+        >>> model.nu, model.nq, model.nmocap  # 8 actuators; free joint + 8 hinges; the target
+        (8, 15, 1)
+        >>> all(model.camera(name).id >= 0 for name in CAMERAS)
+        True
+        >>> [model.texture(i).name for i in range(model.ntex)]
+        ['labmaze_sky_02/texture', 'labmaze_style_03_wall/cyan', 'labmaze_style_03_floor/green_bright',
+         'target/target_sphere']
+    """
     labmaze_style = STYLES[_check_style(style)]
     wall, floor = texture_indices(style, texture)
     layout = labmaze.FixedMazeWithRandomGoals(entity_layer=MAZES[maze_name(maze)] + "\n",

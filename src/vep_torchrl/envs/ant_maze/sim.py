@@ -82,6 +82,29 @@ class AntMaze:
         share: another AntMaze of the same maze, style, texture, timing and rendering whose
             compiled model and renderer this one uses (a batch stepped in one thread: each GL
             context holds ~150 MB of textures, each model copy ~40 MB).
+
+    :meth:`reset` starts an episode, :meth:`step` returns ``(reward, terminated, truncated)``
+    (the reward: the decrease of the geodesic distance to the goal, :class:`GeodesicMap`),
+    :meth:`state` and :meth:`pixels` are the observations, :meth:`close` frees the renderer.
+
+    Examples:
+        >>> import numpy as np
+        >>> from vep_torchrl.envs.ant_maze import STATE_SIZE, AntMaze
+        >>> ant = AntMaze("easy7x7b", seed=1, render=False, max_steps=3)
+        >>> ant
+        AntMaze(maze='easy7x7b', style=2, texture=(3, 1), seed=1, start_goal='fixed')
+        >>> ant.reset()
+        >>> ant.placement == ant.fixed_placement, ant.state().shape == (STATE_SIZE,), ant.state().dtype
+        (True, True, dtype('float32'))
+        >>> start = ant.distance()
+        >>> rng = np.random.default_rng(0)
+        >>> steps = [ant.step(rng.uniform(-1, 1, 8)) for _ in range(3)]
+        >>> [(round(r, 3), terminated, truncated) for r, terminated, truncated in steps]
+        [(-0.005, False, False), (-0.009, False, False), (-0.01, False, True)]
+        >>> # the rewards add up to the episode's decrease of the distance
+        >>> bool(np.isclose(sum(r for r, _, _ in steps), start - ant.distance()))
+        True
+        >>> ant.close()
     """
 
     def __init__(self, maze: str = "empty7x7", *, style: int = 2, texture: int | tuple[int, int] | None = None,

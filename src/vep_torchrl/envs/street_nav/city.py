@@ -29,7 +29,23 @@ __all__ = ["CITY_STYLES", "DEFAULT_DISPLACEMENT", "Buildings", "City", "CityStyl
 
 
 def bearing(dx: np.ndarray | float, dy: np.ndarray | float) -> np.ndarray | float:
-    """Compass bearing in degrees [0, 360) of the displacement (dx east, dy north)."""
+    """Compass bearing in degrees [0, 360) of the displacement (dx east, dy north).
+
+    Args:
+        dx: metres east (a number or an array).
+        dy: metres north (the same shape as ``dx``, or broadcastable).
+
+    Returns:
+        The bearing, 0 north, 90 east, increasing clockwise (a numpy scalar or array).
+
+    Examples:
+        >>> import numpy as np
+        >>> from vep_torchrl.envs.street_nav import bearing
+        >>> float(bearing(1.0, 0.0)), float(bearing(1.0, 1.0))
+        (90.0, 45.0)
+        >>> bearing(np.array([0.0, 1.0, 0.0, -1.0]), np.array([1.0, 0.0, -1.0, 0.0]))
+        array([  0.,  90., 180., 270.])
+    """
     return np.degrees(np.arctan2(dx, dy)) % 360.0
 
 
@@ -39,6 +55,24 @@ class Buildings:
 
     ``walls`` is ``[S, 4]`` (x0, y0, x1, y1) with ``wall_building[S]`` naming its building;
     per building: ``height`` (m), ``color`` (RGB 0-1), ``window`` ((spacing, floor) in m).
+
+    Args:
+        walls: ``[S, 4]`` float wall segments, metres (east, north); a footprint's walls wind
+            counter-clockwise, so that their outward side is known.
+        wall_building: ``[S]`` int64, the building of each wall.
+        height: ``[B]`` each building's height in metres.
+        color: ``[B, 3]`` each building's facade colour (RGB in 0-1).
+        window: ``[B, 2]`` each building's window (spacing, floor height) in metres.
+
+    Examples:
+        >>> from vep_torchrl.envs.street_nav import make_city
+        >>> buildings = make_city("CMU", blocks=(2, 2)).buildings  # a small test city
+        >>> buildings.walls.shape, buildings.wall_building.shape
+        ((64, 4), (64,))
+        >>> buildings.height.shape, buildings.color.shape, buildings.window.shape
+        ((16,), (16, 3), (16, 2))
+        >>> int(buildings.wall_building.max()) + 1  # four walls per box
+        16
     """
 
     walls: np.ndarray
@@ -62,6 +96,20 @@ class City:
         goal: the index of the goal node.
         buildings: the facades of a procedural city (``None`` for real data).
         style: the look of a procedural city (``None`` for real data).
+
+    Examples:
+        >>> import numpy as np
+        >>> from vep_torchrl.envs.street_nav import City
+        >>> xy = np.array([[0.0, 0.0], [0.0, 10.0], [10.0, 10.0]])  # north, then east
+        >>> neighbors = [np.array([1]), np.array([0, 2]), np.array([1])]
+        >>> city = City("corner", ["a", "b", "c"], xy, np.zeros(3), neighbors, source=0, goal=2)
+        >>> len(city), city.neighbor_bearings(1), city.hops_from(0)
+        (3, array([180.,  90.]), array([0, 1, 2]))
+        >>> city.shortest_path(0, 2), city.nearest((9.0, 12.0))
+        ([0, 1, 2], 2)
+        >>> moved = city.with_task(2, (-10.0, -10.0))  # the goal nearest source + displacement
+        >>> moved.source, moved.goal
+        (2, 0)
     """
 
     name: str
@@ -148,6 +196,32 @@ class CityStyle:
     windows of ``window_color`` every ``window`` (spacing, floor height) metres.
     Scene: ``sky`` (zenith, horizon), ``road`` and ``sidewalk`` colours, ``fog`` distance
     in metres. Colours are RGB in 0-1.
+
+    Args:
+        blocks: (nx, ny) street blocks.
+        block: a block's side in metres.
+        rotation: compass degrees the grid is turned by (clockwise).
+        drop: the fraction of street segments removed.
+        spacing: metres between nodes along a street.
+        jitter: the standard deviation of the nodes' positions, metres.
+        lot: (min, max) building widths, metres.
+        height: (min, max) building heights, metres.
+        setback: metres from a street's centre line to the facades.
+        facades: the facade colours buildings are drawn from.
+        window_color: the windows' colour.
+        window: (spacing, floor height) of the windows, metres.
+        sky: (zenith, horizon) colours.
+        road: the road's colour.
+        sidewalk: the sidewalk's colour.
+        fog: metres over which the scene fades into the horizon colour.
+
+    Examples:
+        >>> from vep_torchrl.envs.street_nav import CITY_STYLES, CityStyle, generate_city
+        >>> style = CITY_STYLES["UnionSquare"]
+        >>> style.blocks, style.drop, style.height
+        ((6, 6), 0.08, (12.0, 22.0))
+        >>> len(generate_city(CityStyle(blocks=(2, 2)), seed=0, displacement=(40.0, 60.0)))
+        93
     """
 
     blocks: tuple[int, int] = (6, 6)
@@ -321,6 +395,24 @@ def generate_city(style: CityStyle, seed: int, *, name: str = "city", displaceme
 
     The source is picked so that ``source + displacement`` lands on a street node (within a
     few metres), near the middle of the city; the goal is that node.
+
+    Args:
+        style: the city's streets and look.
+        seed: seeds the layout (streets dropped, jitter, buildings): the same seed, the same city.
+        name: the city's name (its node ids are ``"<name>-00000"``, ...).
+        displacement: metres (east, north) from the source to the goal.
+
+    Returns:
+        A :class:`City` with ``buildings`` and ``style``, its ``source`` and ``goal`` set.
+
+    Examples:
+        >>> import numpy as np
+        >>> from vep_torchrl.envs.street_nav import CityStyle, generate_city
+        >>> city = generate_city(CityStyle(blocks=(2, 2)), seed=0, name="tiny", displacement=(40.0, 60.0))
+        >>> len(city), city.ids[0], city.source, city.goal
+        (93, 'tiny-00000', 13, 77)
+        >>> (city.xy[city.goal] - city.xy[city.source]).round(1)
+        array([38.4, 59.9])
     """
     rng = np.random.default_rng(seed)
     points, edges = _street_grid(style, rng)
@@ -361,6 +453,29 @@ def make_city(name: str, *, seed: int | None = None, displacement: Sequence[floa
 
     ``seed`` gives another street layout of the same look; ``style_overrides`` change the
     style's fields (e.g. ``blocks=(3, 3)`` for a small test city).
+
+    Args:
+        name: a city of :data:`CITY_STYLES` (case, ``_``, ``-`` and spaces ignored).
+        seed: the layout's seed (default: the city's own, fixed, so that a city is the same
+            wherever it is built).
+        displacement: metres (east, north) from the source to the goal.
+        **style_overrides: :class:`CityStyle` fields to change.
+
+    Returns:
+        The :class:`City`, named by its :data:`CITY_STYLES` key.
+
+    Examples:
+        >>> import numpy as np
+        >>> from vep_torchrl.envs.street_nav import make_city
+        >>> city = make_city("WallStreet")
+        >>> len(city), city.name, city.source, city.goal
+        (638, 'WallStreet', 81, 461)
+        >>> np.array_equal(make_city("wall_street").xy, city.xy)  # the same city every time
+        True
+        >>> (city.xy[city.goal] - city.xy[city.source]).round(1)  # the default (150, 200) m
+        array([147.8, 203.1])
+        >>> len(make_city("WallStreet", blocks=(3, 3)))
+        160
     """
     key = canonical_city(name)
     style = dataclasses.replace(CITY_STYLES[key], **style_overrides) if style_overrides else CITY_STYLES[key]
@@ -368,7 +483,23 @@ def make_city(name: str, *, seed: int | None = None, displacement: Sequence[floa
 
 
 def canonical_city(name: str) -> str:
-    """The :data:`CITY_STYLES` key for ``name``, with a clear error for unknown cities."""
+    """The :data:`CITY_STYLES` key for ``name``, with a clear error for unknown cities.
+
+    Args:
+        name: a city's name; case, ``_``, ``-`` and spaces are ignored.
+
+    Returns:
+        The key, e.g. ``"WallStreet"``; an unknown name is a ``ValueError`` that lists the cities.
+
+    Examples:
+        >>> from vep_torchrl.envs.street_nav import canonical_city
+        >>> canonical_city("wall_street"), canonical_city("Union Square"), canonical_city("cmu")
+        ('WallStreet', 'UnionSquare', 'CMU')
+        >>> canonical_city("Paris")
+        Traceback (most recent call last):
+        ...
+        ValueError: unknown city 'Paris'; the cities are WallStreet, UnionSquare, ...
+    """
     key = name.replace("_", "").replace("-", "").replace(" ", "").lower()
     for city in CITY_STYLES:
         if city.lower() == key:

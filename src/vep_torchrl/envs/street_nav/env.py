@@ -41,7 +41,30 @@ def build_street_nav(
     **task,
 ) -> StreetNav:
     """A :class:`StreetNav` for a named city (or a :class:`City`), rendered by
-    :class:`FacadeRenderer` unless ``views`` is given; ``task`` holds its MDP arguments."""
+    :class:`FacadeRenderer` unless ``views`` is given; ``task`` holds its MDP arguments.
+
+    Args:
+        city: a city name (:data:`CITY_STYLES`) or a :class:`City`.
+        city_seed: another street layout of the named city's look (see :func:`make_city`).
+        displacement: metres (east, north) from the source to the goal of a named city.
+        cache: panoramas the facade renderer keeps in memory (0: render each view).
+        views: the panorama source (default: the city's :class:`FacadeRenderer`).
+        **task: :class:`StreetNav`'s arguments (``start_radius``, ``milestones``,
+            ``max_steps``, ...).
+
+    Returns:
+        The :class:`StreetNav`, before its first :meth:`~StreetNav.reset`.
+
+    Examples:
+        >>> import numpy as np
+        >>> from vep_torchrl.envs.street_nav import build_street_nav
+        >>> nav = build_street_nav("WallStreet", max_steps=10)
+        >>> len(nav.city), nav.max_steps, type(nav.views).__name__
+        (638, 10, 'FacadeRenderer')
+        >>> nav.reset(np.random.default_rng(0))
+        >>> nav.pixels().shape, nav.pixels().dtype
+        ((3, 84, 84), dtype('uint8'))
+    """
     if not isinstance(city, City):
         city = make_city(city, seed=city_seed, displacement=displacement)
     if views is None:
@@ -64,6 +87,21 @@ class StreetNavEnv(EnvBase):
         views: the panorama source (default: the city's facade renderer).
         streetlearn: a StreetLearn LevelDB folder: navigate its real panoramas instead
             (``city`` then only names it; see :func:`read_streetlearn`).
+        device: where the env's tensors live (default: CPU).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl.envs.utils import check_env_specs
+        >>> from vep_torchrl.envs import StreetNavEnv
+        >>> env = StreetNavEnv("WallStreet", num_envs=2)
+        >>> _ = env.set_seed(0)  # the episodes' starts and headings
+        >>> check_env_specs(env)
+        >>> _ = torch.manual_seed(0)  # the random actions of the rollout
+        >>> rollout = env.rollout(3)
+        >>> rollout.batch_size, rollout["pixels"].shape, rollout["pixels"].dtype
+        (torch.Size([2, 3]), torch.Size([2, 3, 3, 84, 84]), torch.uint8)
+        >>> rollout["odometry"].shape, rollout["next", "reward"].shape
+        (torch.Size([2, 3, 2]), torch.Size([2, 3, 1]))
     """
 
     def __init__(
@@ -155,7 +193,35 @@ class StreetNavEnv(EnvBase):
 
 
 class StreetNavGymEnv(gym.Env):
-    """One navigation episode as a gymnasium env (``render_mode="rgb_array"`` returns the view)."""
+    """One navigation episode as a gymnasium env (``render_mode="rgb_array"`` returns the view).
+
+    Observations: ``"pixels"`` (uint8 ``[84, 84, 3]``, HWC) and ``"odometry"`` (float32
+    ``[2]``); actions ``Discrete(5)``; ``info`` holds the ``"node"`` (and, after a step,
+    the ``"distance"`` to the goal in metres). Registered as ``vep/StreetNav-<City>-v0``.
+
+    Args:
+        city: a city name (:data:`CITY_STYLES`) or a :class:`City`.
+        render_mode: ``"rgb_array"`` or ``None``.
+        **kwargs: :func:`build_street_nav`'s (``city_seed``, ``cache``, the MDP's
+            ``max_steps``, ...).
+
+    Examples:
+        >>> import gymnasium as gym
+        >>> import vep_torchrl  # registers the vep/* ids
+        >>> env = gym.make("vep/StreetNav-WallStreet-v0")
+        >>> obs, info = env.reset(seed=0)
+        >>> obs["pixels"].shape, obs["odometry"].shape, env.action_space
+        ((84, 84, 3), (2,), Discrete(5))
+        >>> obs, reward, terminated, truncated, info = env.step(1)  # turn +10 degrees
+        >>> reward, terminated, truncated, sorted(info)
+        (0.0, False, False, ['distance', 'node'])
+        >>> env.close()
+        >>> from vep_torchrl.envs import StreetNavGymEnv
+        >>> small = StreetNavGymEnv("CMU", render_mode="rgb_array", max_steps=5)
+        >>> _ = small.reset(seed=0)
+        >>> small.render().shape
+        (84, 84, 3)
+    """
 
     metadata: ClassVar[dict] = {"render_modes": ["rgb_array"]}
 
@@ -188,5 +254,21 @@ class StreetNavGymEnv(gym.Env):
 
 
 def register_gym_envs() -> list[str]:
-    """Register ``vep/StreetNav-<City>-v0`` for every named city; returns the ids."""
+    """Register ``vep/StreetNav-<City>-v0`` for every named city; returns the ids.
+
+    Importing :mod:`vep_torchrl.envs.street_nav` calls it (``GYM_IDS``); ids already
+    registered are kept, so calling it again is harmless.
+
+    Returns:
+        The six ids, in :data:`CITY_STYLES`' order.
+
+    Examples:
+        >>> import gymnasium as gym
+        >>> from vep_torchrl.envs.street_nav import register_gym_envs
+        >>> ids = register_gym_envs()
+        >>> ids[:2], len(ids)
+        (['vep/StreetNav-WallStreet-v0', 'vep/StreetNav-UnionSquare-v0'], 6)
+        >>> register_gym_envs() == ids, all(env_id in gym.registry for env_id in ids)
+        (True, True)
+    """
     return register_family(StreetNavGymEnv, "StreetNav", CITY_STYLES, "city")

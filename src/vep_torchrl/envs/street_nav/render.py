@@ -35,6 +35,28 @@ class PanoramaSource:
         width, height: the view's size in pixels.
         pano_width: columns of a full panorama (a multiple of 36).
         cache: how many nodes' panoramas to keep (0: render each view's columns only).
+
+    Examples:
+        >>> import numpy as np
+        >>> from vep_torchrl.envs.street_nav import City, PanoramaSource
+        >>> class NodeShade(PanoramaSource):  # red: the node, green: the panorama column
+        ...     def columns(self, node, cols):
+        ...         out = np.zeros((3, self.height, len(cols)), dtype=np.uint8)
+        ...         out[0], out[1] = node, cols % 256
+        ...         return out
+        >>> xy = np.array([[0.0, 0.0], [0.0, 10.0], [0.0, 20.0]])
+        >>> neighbors = [np.array([1]), np.array([0, 2]), np.array([1])]
+        >>> city = City("line", ["n0", "n1", "n2"], xy, np.zeros(3), neighbors, goal=2)
+        >>> views = NodeShade(city, width=6, height=4, pano_width=36, cache=2)
+        >>> view = views.view(1, 90.0)  # facing east: columns 6 to 11 of 36, centred on 9
+        >>> view.shape, view[0, 0].tolist(), view[1, 0].tolist()
+        ((3, 4, 6), [1, 1, 1, 1, 1, 1], [6, 7, 8, 9, 10, 11])
+        >>> views.view_columns(0.0).tolist(), views.panorama(1).shape
+        ([33, 34, 35, 0, 1, 2], (3, 4, 36))
+        >>> views.view(1, 5.0)
+        Traceback (most recent call last):
+        ...
+        ValueError: heading 5.0 is not on the panorama's grid of 10 degrees.
     """
 
     def __init__(self, city: City, *, width: int = 84, height: int = 84, pano_width: int = 504, cache: int = 0):
@@ -87,6 +109,19 @@ class FacadeRenderer(PanoramaSource):
         max_range: walls farther than this from a node are not drawn (the horizon is).
         sidewalk: metres of sidewalk in front of each facade.
         **kwargs: :class:`PanoramaSource`'s.
+
+    Examples:
+        >>> import numpy as np
+        >>> from vep_torchrl.envs.street_nav import FacadeRenderer, make_city
+        >>> city = make_city("WallStreet", blocks=(3, 3))  # a small test city
+        >>> views = FacadeRenderer(city, cache=4)
+        >>> view = views.view(city.source, 90.0)
+        >>> view.shape, view.dtype
+        ((3, 84, 84), dtype('uint8'))
+        >>> np.array_equal(view, views.panorama(city.source)[:, :, views.view_columns(90.0)])
+        True
+        >>> np.array_equal(FacadeRenderer(city).view(city.source, 90.0), view)  # no cache: the same pixels
+        True
     """
 
     def __init__(self, city: City, *, camera_height: float = 2.5, max_range: float = 220.0, sidewalk: float = 3.0, **kwargs):

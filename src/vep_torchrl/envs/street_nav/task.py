@@ -45,7 +45,8 @@ STATE_SIZE = sum(n for _, n in STATE_LAYOUT)
 
 
 class StreetNav:
-    """One navigation episode at a time in ``city``, seen through ``views``.
+    """One navigation episode at a time in ``city``, seen through ``views`` (the authors'
+    StreetLearn MDP, paper Sec. V; see the module docstring).
 
     Args:
         city: the city (its ``source`` and ``goal`` define the task).
@@ -57,6 +58,28 @@ class StreetNav:
         forward_cone: degrees either side of the heading in which a forward move finds a
             neighbour.
         odometry_scale: metres per odometry unit.
+
+    Examples:
+        >>> import numpy as np
+        >>> from vep_torchrl.envs.street_nav import STATE_SIZE, FacadeRenderer, StreetNav, make_city
+        >>> city = make_city("WallStreet", blocks=(3, 3))  # a small test city
+        >>> nav = StreetNav(city, FacadeRenderer(city), max_steps=10)
+        >>> nav.reset(np.random.default_rng(0))
+        >>> nav.node, nav.heading, len(nav.starts)
+        (125, 220.0, 15)
+        >>> nav.step(1), nav.heading  # turn +10 degrees: no reward, not done
+        ((0.0, False, False), 230.0)
+        >>> nav.pixels().shape, nav.state().shape == (STATE_SIZE,)
+        ((3, 84, 84), True)
+
+        A forward move from the source, facing its neighbour at bearing 301 degrees:
+
+        >>> nav.reset(np.random.default_rng(0), start=city.source, heading=300.0)
+        >>> ahead = nav.forward_neighbor()
+        >>> nav.step(0), nav.node == ahead, nav.odometry().round(3)
+        ((0.0, False, False), True, array([-0.082,  0.049], dtype=float32))
+        >>> [nav.step(1) for _ in range(9)][-1]  # the 10th step truncates
+        (0.0, False, True)
     """
 
     def __init__(
