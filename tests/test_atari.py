@@ -178,3 +178,41 @@ def test_a_players_seed_fixes_its_no_op_starts():
     assert any(not np.array_equal(first[0], f) for f in first[2:])  # 0-29 no-op frames: some start elsewhere
     with pytest.raises(ValueError, match=r"sticky_actions is a probability in \[0, 1\), got 1.0"):
         AtariShooterPlayer("Phoenix", 0, sticky_actions=1.0)
+
+
+def test_episodic_life_ends_training_episodes_at_each_lost_life_and_plays_the_game_on():
+    """DeepMind's EpisodicLifeEnv: the same game, frame for frame, as without it; a lost life
+    is a terminated step whose reset continues from its last frame, and the score of the
+    whole game is reported at game over."""
+    steps, n = 3000, 2
+    rng = np.random.default_rng(0)
+    actions = torch.from_numpy(rng.integers(0, len(SHOOTER_ACTIONS), size=(steps, n)))
+    runs = {}
+    for episodic in (False, True):
+        env = AtariShooterEnv("DemonAttack", n, episodic_life=episodic, reward_clipping=True)
+        env.set_seed(7)
+        td, log = env.reset(), []
+        for t in range(steps):
+            before = td["pixels"].clone()
+            td, nxt = env.step_and_maybe_reset(td.set("action", actions[t]))
+            step = td["next"]
+            log.append({k: step[k].squeeze(-1).clone() for k in ("pixels", "raw_reward", "episode_return", "lives",
+                                                                    "terminated", "done", "game_over")}
+                       | {"after_reset": nxt["pixels"].clone(), "before": before, "reset_return": nxt["episode_return"].clone()})
+            td = nxt
+        env.close()
+        runs[episodic] = log
+    lost_lives, games = 0, 0
+    for plain, ep in zip(runs[False], runs[True], strict=True):
+        assert torch.equal(plain["pixels"], ep["pixels"]) and torch.equal(plain["raw_reward"], ep["raw_reward"])
+        assert torch.equal(plain["episode_return"], ep["episode_return"])  # the whole game's running score
+        assert torch.equal(plain["game_over"], plain["done"]) and torch.equal(ep["game_over"], plain["done"])
+        life = ep["terminated"] & ~ep["game_over"]
+        lost_lives += int(life.sum())
+        games += int(ep["game_over"].sum())
+        assert not (plain["terminated"] & ~plain["game_over"]).any()
+        for i in life.nonzero().reshape(-1).tolist():
+            # the reset after a lost life hands back the frame the step ended on, and the score so far
+            assert torch.equal(ep["after_reset"][i], ep["pixels"][i])
+            assert float(ep["reset_return"][i]) == float(ep["episode_return"][i])
+    assert lost_lives >= 4 and games >= 1

@@ -49,6 +49,10 @@ SETTINGS: dict[str, dict] = {
 # each with the frozen embedding stack standardised (ppo.embedding_norm: the statistics of 4,096
 # random-action steps); an end-to-end run ignores it, so e2e runs only under these names
 SETTINGS.update({f"{name}_norm": {**spec, "embedding_norm": 4096} for name, spec in list(SETTINGS.items())})
+# and with a lost life ending the training episode (the Atari env's episodic_life, DeepMind's
+# EpisodicLifeEnv: what CleanRL, RLlib's Atari wrappers and TorchRL's PPO example train with)
+SETTINGS.update({f"{name}_life": {**SETTINGS[name], "env_kwargs": {"episodic_life": True}}
+                 for name in ("cleanrl_norm", "cleanrl_lr1e-3_norm")})
 #: what every run shares: one worker thread, no collector processes (two runs share the 2 cores)
 COMMON = {"threads": 1, "eval_episodes": 8, "checkpoint_every": 50_000, "logger": "csv"}
 
@@ -57,9 +61,11 @@ def run(out: Path, setting: str, encoder: str, game: str, seed: int, steps: int)
     """One PPO run (resumed or skipped where it exists); its figures."""
     folder = out / setting / encoder / game / f"seed_{seed}"
     if not (folder / "metrics.json").exists():
+        ppo = dict(SETTINGS[setting])
+        env_kwargs = ppo.pop("env_kwargs", {})
         config = TrainConfig.from_dict({
             **COMMON, "env": f"atari:{game}", "encoder": encoder, "seed": seed, "run_dir": str(folder),
-            "ppo": {**SETTINGS[setting], "total_frames": steps, "collector_workers": 0},
+            "env_kwargs": env_kwargs, "ppo": {**ppo, "total_frames": steps, "collector_workers": 0},
         })
         run_training(config, resume=(folder / "config.json").exists())
     metrics = json.loads((folder / "metrics.json").read_text())

@@ -130,7 +130,12 @@ class AtariShooterEnv(EnvBase):
         reward_clipping: ``"reward"`` becomes the sign of the game reward.
         frame_skip, noop_max, image_size, max_episode_frames: ALE preprocessing; the
             defaults are the standard ones (4, 30, 84, 108000 emulator frames).
-        episodic_life: end an episode at each lost life.
+        episodic_life: a lost life ends the *training* episode (``"terminated"``, so the
+            value is not bootstrapped across it) while the game plays on, as DeepMind's
+            ``EpisodicLifeEnv`` (what RLlib, CleanRL and TorchRL's PPO examples train with);
+            ``"game_over"`` marks the game's own end, where ``"episode_return"`` is the
+            whole game's score. ale-py's own ``episodic_life`` restarts the game at each
+            lost life instead, so it is not used.
         use_fire_reset: press FIRE after each reset (off: the shared action space has FIRE).
         num_threads: ale-py worker threads (0: one per env, at most this process's torch
             threads, ``torch.get_num_threads()``: the CPUs a job was given, see
@@ -192,12 +197,18 @@ class AtariShooterEnv(EnvBase):
             frameskip=frame_skip,
             noop_max=noop_max,
             max_num_frames_per_episode=max_episode_frames,
-            episodic_life=episodic_life,
+            episodic_life=False,  # lives are handled here (docstring): ale-py's restarts the game
             reward_clipping=False,  # clipped here, so that the raw reward stays observable
             use_fire_reset=use_fire_reset,
         )
         self._actions = np.asarray(self.game.actions, dtype=np.int32)
         self._returns = np.zeros(self.num_envs, dtype=np.float32)
+        self.episodic_life = bool(episodic_life)
+        # per env: the last observation and lives, and whether its last "done" was a lost life
+        # only (then a reset continues the game from that observation)
+        self._obs: np.ndarray | None = None
+        self._lives = np.zeros(self.num_envs, dtype=np.int64)
+        self._life_lost = np.zeros(self.num_envs, dtype=bool)
         self._seed: int | None = None
         self._started = False
         n, dev = self.num_envs, self.device
@@ -207,6 +218,7 @@ class AtariShooterEnv(EnvBase):
             raw_reward=scalar.clone(),
             episode_return=scalar.clone(),
             lives=Unbounded(shape=(n, 1), dtype=torch.int64, device=dev),
+            game_over=Categorical(2, shape=(n, 1), dtype=torch.bool, device=dev),
             shape=(n,),
             device=dev,
         )
@@ -231,14 +243,24 @@ class AtariShooterEnv(EnvBase):
             mask = np.ones(self.num_envs, dtype=bool)
         else:
             mask = mask.reshape(self.num_envs).cpu().numpy().astype(bool)
+        if self._started:
+            mask = mask & ~self._life_lost  # a lost life only: the game plays on from its last frame
+        self._life_lost[:] = False
         seed = None
         if self._seed is not None:
             seed, self._seed = np.arange(self._seed, self._seed + int(mask.sum())), None
-        obs, info = self._ale.reset(seed=seed, options={"reset_mask": mask} if self._started else None)
+        if mask.any() or not self._started:
+            obs, info = self._ale.reset(seed=seed, options={"reset_mask": mask} if self._started else None)
+            obs = np.array(obs, dtype=np.uint8, copy=True)
+            if self._obs is not None:
+                obs[~mask] = self._obs[~mask]
+            self._obs = obs
+            self._lives[mask] = np.asarray(info["lives"])[mask]
         self._started = True
         self._returns[mask] = 0.0
         done = torch.zeros(self.num_envs, 1, dtype=torch.bool)
-        out = {**self._out(obs, info, np.zeros(self.num_envs, np.float32)), "done": done, "terminated": done.clone(), "truncated": done.clone()}
+        out = {**self._out(self._obs, {"lives": self._lives}, np.zeros(self.num_envs, np.float32)), "done": done,
+               "terminated": done.clone(), "truncated": done.clone(), "game_over": done.clone()}
         return TensorDict(out, batch_size=self.batch_size).to(self.device)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -247,14 +269,20 @@ class AtariShooterEnv(EnvBase):
         raw = np.asarray(reward, dtype=np.float32)
         self._returns += raw
         train_reward = np.sign(raw) if self.reward_clipping else raw
-        term = torch.tensor(np.asarray(terminated, dtype=bool)).reshape(self.num_envs, 1)
+        self._obs = np.array(obs, dtype=np.uint8, copy=True)
+        lives = np.asarray(info["lives"], dtype=np.int64)
+        over = np.asarray(terminated, dtype=bool) | np.asarray(truncated, dtype=bool)
+        self._life_lost = (lives < self._lives) & ~over if self.episodic_life else np.zeros(self.num_envs, dtype=bool)
+        self._lives = lives
+        term = torch.tensor(np.asarray(terminated, dtype=bool) | self._life_lost).reshape(self.num_envs, 1)
         trunc = torch.tensor(np.asarray(truncated, dtype=bool)).reshape(self.num_envs, 1) & ~term
         out = {
-            **self._out(obs, info, raw),
+            **self._out(self._obs, info, raw),
             "reward": torch.tensor(train_reward, dtype=torch.float32).reshape(self.num_envs, 1),
             "done": term | trunc,
             "terminated": term,
             "truncated": trunc,
+            "game_over": torch.tensor(over).reshape(self.num_envs, 1),
         }
         return TensorDict(out, batch_size=self.batch_size).to(self.device)
 

@@ -543,7 +543,7 @@ class PPO:
         """Collect and learn from ``frames`` more frames. After each update ``on_batch``
         gets ``{"frames", "mean_return"`` (last 20 episodes) and the mean losses ``}``."""
         for data in self.batches(frames):
-            done = data["next", "done"].squeeze(-1)
+            done = _game_over(data["next"]).squeeze(-1)
             self.episode_returns += [(self.frames, r) for r in data["next", "episode_return"][done].reshape(-1).tolist()]
             losses = self.update(data)
             if on_batch is not None:
@@ -566,7 +566,7 @@ class PPO:
                 for _ in range(max_steps):
                     td, nxt = env.step_and_maybe_reset(self.actor(td.to(self.device)).to(env.device or "cpu"))
                     current = td["next", "episode_return"].reshape(episodes)
-                    done = td["next", "done"].reshape(episodes) & ~finished
+                    done = _game_over(td["next"]).reshape(episodes) & ~finished
                     returns[done] = current[done]
                     finished |= done
                     if bool(finished.all()):
@@ -582,6 +582,12 @@ class PPO:
             "unfinished": int((~finished).sum()),
             "deterministic": deterministic,
         }
+
+
+def _game_over(step: TensorDictBase) -> torch.Tensor:
+    """Where an episode's score is final: ``"game_over"`` for envs whose training episodes
+    end at each lost life (Atari's ``episodic_life``), else ``"done"``."""
+    return step["game_over"] if "game_over" in step.keys() else step["done"]
 
 
 def _shutdown(collector) -> None:
