@@ -33,11 +33,12 @@ demo-toy: $(BIN)/.installed
 		eval_episodes=5 run_dir=$(DEMO_DIR)_toy/ppo_toy
 
 # the layered imports (pyproject.toml, [tool.importlinter]), the docs site with --strict,
-# then the whole test suite
+# then the whole test suite on two workers; the tests that start a local Ray cluster run on
+# one of them, one at a time (their xdist_group), the rest use tmp_path folders of their own
 test: $(BIN)/.installed
 	$(BIN)/lint-imports --no-cache
 	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --quiet
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2 --dist loadgroup
 
 lint: $(BIN)/.installed
 	$(BIN)/ruff check .

@@ -27,6 +27,9 @@ from vep_torchrl.jobs import (
     raise_for_failures,
 )
 
+# they start a local Ray cluster: one at a time, on one pytest-xdist worker (make test)
+pytestmark = pytest.mark.xdist_group("ray")
+
 
 def _record(log: list, name: str) -> str:
     log.append(name)

@@ -14,6 +14,9 @@ import torch
 
 from vep_torchrl import make_toy_dataset
 
+# they start a local Ray cluster: one at a time, on one pytest-xdist worker (make test)
+pytestmark = pytest.mark.xdist_group("ray")
+
 STUDIES = Path(__file__).resolve().parents[1] / "examples" / "studies"
 
 
