@@ -110,3 +110,11 @@ def test_help_gives_each_flag_its_default_and_lists_every_method(capsys):
         main(["--help"])
     text = " ".join(capsys.readouterr().out.split())
     assert all(name in text for name in METHODS)
+
+
+def test_version_prints_the_installed_version(capsys):
+    import vep_torchrl
+
+    with pytest.raises(SystemExit) as exit_:
+        main(["--version"])
+    assert exit_.value.code == 0 and capsys.readouterr().out == f"vep-torchrl {vep_torchrl.__version__}\n"

@@ -55,6 +55,12 @@ def _config_command(sub, name: str, help: str, description: str, config_class: s
     return p
 
 
+def _version() -> str:
+    from .. import __version__  # the package's top level: read when the parser is built
+
+    return __version__
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``vep`` command's argument parser: a subcommand per stage (``inspect``,
     ``values``, ``toy``, ``import``, ``collect``, ``evaluate``, ``pretrain``, ``train``,
@@ -84,6 +90,8 @@ def build_parser() -> argparse.ArgumentParser:
                      epilog=f"Errors are one line (exit 2: bad arguments or config; 1: a failure while running); "
                             f"--debug (or {DEBUG_ENV}=1) shows the traceback.")
     parser.add_argument("--debug", action="store_true", help="show the traceback of an error")
+    parser.add_argument("--version", action="version", version=f"vep-torchrl {_version()}",
+                        help="print the installed version and exit")
     parser.add_argument("--plugin", action="append", default=[], dest="plugins_first", metavar="MODULE",
                         help="import a module (or .py file) that registers methods, samplers, losses, encoders or suites "
                              "first (repeatable; docs/extending.md)")
