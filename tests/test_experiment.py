@@ -121,7 +121,7 @@ def test_per_seed_pretraining_gives_each_seed_its_own_pretraining_job(tmp_path):
 
 def test_check_steps_builds_every_per_seed_pretraining(tmp_path, monkeypatch):
     steps = []
-    monkeypatch.setattr("vep_torchrl.experiment._check_devices", steps.extend)
+    monkeypatch.setattr("vep_torchrl.experiment.config._check_devices", steps.extend)
     check_steps(_per_seed(tmp_path), tmp_path)
     pretrain = [(c.method, c.seed, c.run_dir) for section, c in steps if section == "pretrain"]
     assert pretrain == [(m, s, str(tmp_path / "pretrain" / m / f"seed_{s}")) for m in ("vep", "tcn") for s in (0, 1)]
