@@ -54,7 +54,7 @@ def test_report_statistics_normalised_scores_and_sample_efficiency(tmp_path):
     # seed 1: 100, 200 (at 3000), seed 2: 150, 300 (at 3000)
     assert vep["frames_to_reach"] == {"fraction": 0.8, "threshold": 160.0, "mean": 3000.0, "reached": 2, "of": 3}
     assert report["cells"]["random/Phoenix"]["frames_to_reach"]["reached"] == 0
-    assert report["cells"]["vep/SpaceInvaders"]["split"] == "in-distribution" and math.isnan(report["cells"]["vep/SpaceInvaders"]["ci95"])
+    assert report["cells"]["vep/SpaceInvaders"]["split"] == "in-distribution" and report["cells"]["vep/SpaceInvaders"]["ci95"] is None  # one seed: null
     md = (tmp_path / "report" / "report.md").read_text()
     assert "## In-distribution games" in md and "## Out-of-distribution games" in md and "Smoke scale" in md
     assert "| vep | 200.0 ± 248.4 (0.04); 3000 frames |" in md

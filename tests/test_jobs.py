@@ -197,12 +197,8 @@ def _kill_after_first_checkpoint(run, job: str, killed: list) -> None:
 
 
 def test_ray_runs_the_grid_two_at_a_time_retries_a_killed_job_and_matches_the_local_numbers(ray_session, tmp_path, capsys):
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # as each Ray job of one CPU: the same arithmetic
-    try:
-        run_experiment(ExperimentConfig.load(None, [*GRID, f"run_dir={tmp_path / 'local'}"]))
-    finally:
-        torch.set_num_threads(threads)
+    # no thread adjustment: each job runs with the threads of its resources under either executor
+    run_experiment(ExperimentConfig.load(None, [*GRID, f"run_dir={tmp_path / 'local'}"]))
     capsys.readouterr()
     run, killed = tmp_path / "ray", []
     job = "train/vep/Phoenix/seed_0"  # the end of the chain: train/random runs beside collect, values and pretrain

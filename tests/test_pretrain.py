@@ -156,6 +156,22 @@ def test_unknown_section_settings_name_what_the_section_takes(override, message)
         PretrainConfig.load(None, [override])
 
 
+@pytest.mark.parametrize("override, message", [
+    ("probe.evry=3", "unknown probe setting(s) ['evry']; known: ['every', "),
+    ("optimizer.lrr=1e-3", "unknown optimizer setting(s) ['lrr'] for adam; known: ['amsgrad', "),
+    ("augment={kind: shift, pda: 2}", "bad augment spec {'kind': 'shift', 'pda': 2}: use {kind: none} or {kind: shift, pad: 4}"),
+    ("augment={kind: shfit}", "bad augment spec {'kind': 'shfit'}: use {kind: none} or {kind: shift, pad: 4}"),
+])
+def test_probe_optimizer_and_augment_settings_suggest_the_near_miss(override, message):
+    near = {"probe.evry=3": "'every' for 'evry'", "optimizer.lrr=1e-3": "'lr' for 'lrr'",
+            "augment={kind: shift, pda: 2}": "'pad' for 'pda'", "augment={kind: shfit}": "'shift' for 'shfit'"}[override]
+    with pytest.raises(ValueError, match="^" + re.escape(message) + f".* Did you mean {re.escape(near)}\\?$"):
+        config = PretrainConfig.load(None, [override])
+        from vep_torchrl.transforms.augment import make_augmentation
+
+        make_augmentation(config.augment, seed=0)  # the augment spec is read when the run builds it
+
+
 def test_section_settings_are_read_through_a_samplers_base_class():
     from vep_torchrl.config_checks import accepted_keywords
     from vep_torchrl.samplers import TimeContrastiveSampler

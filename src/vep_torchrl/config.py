@@ -11,8 +11,9 @@ from typing import Any
 
 import yaml
 
-from .config_checks import check_fields, check_like, check_type, closest
+from .config_checks import check_fields, check_finite, check_like, check_type, near_misses
 from .config_help import HELP_TITLE, config_help, config_help_text, merge_sections
+from .files import read_text_bounded
 
 __all__ = ["YamlConfig", "YamlSyntaxError", "check_fields", "check_like", "check_type", "config_help", "config_help_text"]
 
@@ -46,6 +47,9 @@ def _expanded_values(root: yaml.Node) -> int:
             open_nodes.discard(id(node))
             sizes[id(node)] = 1 + sum(sizes[id(c)] for c in children)
             if sizes[id(node)] > MAX_YAML_VALUES:
+                if len(sizes) >= MAX_YAML_VALUES:  # written out, not made by aliases: a big plain text
+                    raise _TooLarge(f"it holds more than {MAX_YAML_VALUES:,} values written out (a config needs a few "
+                                    "hundred): give it the settings alone; data belongs in a dataset")
                 raise _TooLarge(
                     f"its aliases (*name) expand to more than {MAX_YAML_VALUES:,} values; write the values out, or use "
                     "fewer aliases (a config needs a few hundred)"
@@ -111,12 +115,6 @@ def _parse(text: str, source: str | None = None) -> Any:
         if context and getattr(err, "problem", None):
             problem = f"{' '.join(str(context).split())}: {problem}"
         raise YamlSyntaxError(f"{where}: {problem} (not valid YAML: fix the syntax there)") from None
-
-
-def _near(unknown: list, known) -> str:
-    """`` Did you mean 'steps' for 'step'?`` for the unknown keys with a close known one ('' if none)."""
-    hints = [f"{near!r} for {key!r}" for key in unknown if (near := closest(key, known)) is not None]
-    return f" Did you mean {', '.join(hints)}?" if hints else ""
 
 
 class YamlConfig:
@@ -196,7 +194,7 @@ class YamlConfig:
                 raise ValueError(f"config file {path} is {size / 2**20:.1f} MiB, more than the {MAX_CONFIG_BYTES >> 20} MiB a config "
                                  "may take: give --config a YAML file of settings (data belongs in a dataset).")
             try:
-                text = file.read_text()
+                text = read_text_bounded(file, what="config file", max_bytes=MAX_CONFIG_BYTES)
             except UnicodeDecodeError as err:
                 raise ValueError(f"config file {path} is not UTF-8 text ({err.reason} at byte {err.start}): give --config "
                                  "a YAML file.") from None
@@ -207,7 +205,7 @@ class YamlConfig:
                 raise ValueError(f"{path} must hold a mapping of config keys, got {type(loaded).__name__}.")
             unknown = sorted(set(loaded) - set(data), key=str)
             if unknown:
-                raise ValueError(f"{path}: unknown config key(s) {unknown}; known keys: {sorted(data)}.{_near(unknown, data)}")
+                raise ValueError(f"{path}: unknown config key(s) {unknown}; known keys: {sorted(data)}.{near_misses(unknown, data)}")
             merge_sections(data, loaded)
         for item in overrides:
             key, sep, raw = item.partition("=")
@@ -232,7 +230,7 @@ class YamlConfig:
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - known, key=str)
         if unknown:
-            raise ValueError(f"unknown config key(s) {unknown}; known keys: {sorted(known)}.{_near(unknown, known)}")
+            raise ValueError(f"unknown config key(s) {unknown}; known keys: {sorted(known)}.{near_misses(unknown, known)}")
         if "plugins" in data and "plugins" in known:  # before the checks: a plugin's method or suite is then known
             from .plugins import absolute, load_plugins
 
@@ -240,13 +238,16 @@ class YamlConfig:
             data = {**data, "plugins": absolute(load_plugins(data["plugins"]))}
         cls.check_types(data)
         config = cls(**data)
-        config.validate()
+        config.validate()  # first: its messages give the range ("ppo.lr must be a finite number > 0, got nan.")
+        for name, value in data.items():
+            check_finite(name, value)  # then nan and inf nowhere else: .nan was a raw conversion error, .inf a late one
         return config
 
     @classmethod
     def check_types(cls, data: dict[str, Any]) -> None:
         """Raise ``ValueError`` naming the key where a value does not fit its field's type,
-        or (in a section with defaults, such as ``optimizer``) its default's kind."""
+        or (in a section with defaults, such as ``optimizer``) its default's kind (``from_dict``
+        then refuses a NaN or infinite number anywhere, after ``validate``)."""
         hints = typing.get_type_hints(cls)
         defaults = None
         for f in dataclasses.fields(cls):

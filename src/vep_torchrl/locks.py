@@ -14,19 +14,26 @@ import errno
 import json
 import os
 import socket
+import stat
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from .errors import RunLockedError
+from .files import file_kind, read_bytes_bounded
 
 try:
     import fcntl
 except ImportError:  # Windows: the pid rule alone
     fcntl = None
 
-__all__ = ["LOCK_FILE", "FolderLock", "exclusive_over_readers", "hold_shared"]
+__all__ = ["LOCK_FILE", "FolderLock", "claim", "exclusive_over_readers", "folder_entries", "hold_shared", "other_files"]
 
 LOCK_FILE = ".lock"
+#: the most a lock file may hold (it holds a pid, a host and a time)
+MAX_LOCK_BYTES = 64 << 10
+#: how lock and metadata files are opened: never blocking (a named pipe), never a terminal
+_OPEN = os.O_NONBLOCK | getattr(os, "O_NOCTTY", 0) | getattr(os, "O_CLOEXEC", 0)
 
 
 def _alive(pid: int) -> bool:
@@ -60,8 +67,9 @@ class FolderLock:
 
     def _holder(self) -> dict:
         try:
-            holder = json.loads((self.folder / LOCK_FILE).read_text() or "{}")
-        except (OSError, ValueError):
+            text = read_bytes_bounded(self.folder / LOCK_FILE, what="lock file", max_bytes=MAX_LOCK_BYTES)
+            holder = json.loads(text or b"{}")
+        except (OSError, ValueError, RecursionError):
             return {}
         return holder if isinstance(holder, dict) else {}
 
@@ -79,7 +87,7 @@ class FolderLock:
         if self.held:
             return
         try:
-            fd = os.open(self.folder / LOCK_FILE, os.O_RDONLY)
+            fd = os.open(self.folder / LOCK_FILE, os.O_RDONLY | _OPEN)
         except OSError:
             return  # no lock file: no one holds it
         try:
@@ -99,10 +107,23 @@ class FolderLock:
     def acquire(self) -> FolderLock:
         if self.held:
             return self
-        self.created = not self.folder.exists()
+        created = not self.folder.exists()
         self.folder.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.folder / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o666)  # the umask's mode, like open()
+        lock_file = self.folder / LOCK_FILE
+        try:  # never through a link: truncating it would empty the file it leads to
+            fd = os.open(lock_file, os.O_RDWR | os.O_CREAT | _OPEN | getattr(os, "O_NOFOLLOW", 0), 0o666)  # the umask's mode
+        except OSError as err:
+            if created:
+                self.folder.rmdir()
+            if lock_file.is_symlink():
+                raise FileExistsError(f"{lock_file} is a symbolic link (to {os.readlink(lock_file)}): vep-torchrl writes its "
+                                      "lock only into a file of its own; remove the link (nothing was changed).") from None
+            raise err
         try:
+            mode = os.fstat(fd).st_mode
+            if not stat.S_ISREG(mode):
+                raise FileExistsError(f"{lock_file} is {file_kind(mode)}, not the lock file vep-torchrl writes: remove it "
+                                      "(nothing was changed).")
             locked = False
             if fcntl is not None:
                 try:
@@ -120,8 +141,12 @@ class FolderLock:
             os.pwrite(fd, json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "started": time.time()}).encode(), 0)
         except BaseException:
             os.close(fd)
+            if created:
+                lock_file.unlink(missing_ok=True)
+                self.folder.rmdir()
             raise
         self._fd = fd
+        self.created = created
         return self
 
     def release(self) -> None:
@@ -132,6 +157,14 @@ class FolderLock:
             os.ftruncate(fd, 0)  # no holder named: a reader of the file sees it free
         os.close(fd)  # closing the descriptor drops the flock
 
+    def give_back(self) -> None:
+        """Release the lock of a command that was refused or failed before writing: the
+        lock, its file, and the folder itself if :meth:`acquire` made it and it is empty."""
+        self.release()
+        (self.folder / LOCK_FILE).unlink(missing_ok=True)
+        if self.created and self.folder.is_dir() and not any(self.folder.iterdir()):
+            self.folder.rmdir()
+
     def __enter__(self) -> FolderLock:
         return self.acquire()
 
@@ -140,6 +173,36 @@ class FolderLock:
 
     def __del__(self) -> None:
         self.release()
+
+
+def folder_entries(folder: str | os.PathLike) -> list[str]:
+    """The names in ``folder`` other than its lock file, sorted; ``[]`` for a folder that
+    does not exist."""
+    folder = Path(folder)
+    return sorted(p.name for p in folder.iterdir() if p.name != LOCK_FILE) if folder.is_dir() else []
+
+
+def other_files(entries: list[str]) -> str:
+    """``"other files (a, b, c, d, ...)"``: what a folder holds, for a refusal."""
+    return f"other files ({', '.join(entries[:4])}{', ...' if len(entries) > 4 else ''})"
+
+
+def claim(folder: str | os.PathLike, what: str, check: Callable[[], None]) -> FolderLock:
+    """Lock ``folder`` for a writer (creating it) once ``check()`` allows it: a folder
+    another process holds is refused as in use first, then ``check()`` runs before anything
+    is made, and again under the lock (no one else can change the folder then). On a
+    refusal the folder is left as it was found: no lock file, and no folder where there
+    was none. Returns the held lock. What run and dataset folders share
+    (:func:`vep_torchrl.runs.open_run_dir`, :class:`vep_torchrl.data.OfflineDatasetWriter`)."""
+    FolderLock(folder, what).check_free()
+    check()
+    lock = FolderLock(folder, what).acquire()
+    try:
+        check()
+    except BaseException:
+        lock.give_back()
+        raise
+    return lock
 
 
 #: this process's shared locks on files that readers hold, by (device, inode): [fd, readers]
@@ -169,8 +232,11 @@ def hold_shared(file: str | os.PathLike, *, wait: float = 60.0):
     if fcntl is None:
         return None
     try:
-        fd = os.open(file, os.O_RDONLY)
+        fd = os.open(file, os.O_RDONLY | _OPEN)
     except OSError:
+        return None
+    if not stat.S_ISREG(os.fstat(fd).st_mode):  # a named pipe or a device: the reader refuses it
+        os.close(fd)
         return None
     key = (os.fstat(fd).st_dev, os.fstat(fd).st_ino)
     if key in _READERS:
@@ -212,7 +278,7 @@ def exclusive_over_readers(file: str | os.PathLike, what: str):
         yield
         return
     try:
-        fd = os.open(file, os.O_RDONLY)
+        fd = os.open(file, os.O_RDONLY | _OPEN)
     except OSError:
         yield
         return

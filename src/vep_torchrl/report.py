@@ -21,7 +21,6 @@ point.
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 from typing import Any
@@ -29,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from .data.schema import write_json_atomic
+from .files import read_json
 from .suite import get_suite
 
 __all__ = ["BASELINES", "PROBE_FIGURES", "bootstrap_interval", "confidence_interval", "learning_figures", "make_report",
@@ -250,10 +250,68 @@ def _frames_to_reach(frames: np.ndarray, returns: np.ndarray, threshold: float) 
     return float(frames[hit[0]]) if hit.size else math.nan
 
 
-def _fmt(mean: float, half: float) -> str:
-    if math.isnan(mean):
+def _fmt(mean: float | None, half: float | None) -> str:
+    if mean is None or math.isnan(mean):
         return "n/a"
-    return f"{mean:.1f}" if math.isnan(half) else f"{mean:.1f} ± {half:.1f}"
+    return f"{mean:.1f}" if half is None or math.isnan(half) else f"{mean:.1f} ± {half:.1f}"
+
+
+def _number(value: Any, missing: float = math.nan) -> float:
+    """``value`` as a float; ``missing`` for a null (a NaN in a file written as JSON's null) or a non-number."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or math.isnan(value):
+        return missing
+    return float(value)
+
+
+def _f(value: Any, spec: str) -> str:
+    """``value`` formatted with ``spec``; ``n/a`` for a null or NaN (diagnostics and
+    summaries write NaN as null)."""
+    number = _number(value)
+    return "n/a" if math.isnan(number) else format(number, spec)
+
+
+def _threads(config: dict[str, Any]) -> dict[str, Any]:
+    """The torch threads each stage's jobs ran with, under either executor: their
+    ``ray.resources.<stage>.cpus`` (1 by default; ``jobs.Resources.threads``)."""
+    resources = (config.get("ray") or {}).get("resources") or {}
+    stages = {stage: max(1, int(spec.get("cpus", 1))) for stage, spec in resources.items() if isinstance(spec, dict)}
+    return {"default": 1, **stages, "note": "a job's torch and OpenMP threads are its ray.resources cpus, under either executor"}
+
+
+def _checked_metrics(path: Path, metrics: Any) -> dict[str, Any]:
+    """``metrics`` (a PPO run's ``metrics.json``) with the numbers the report reads checked:
+    ``ValueError`` naming the file and the field where one is not a finite number (``true``
+    or ``Infinity`` were read as numbers); a null mean return (no episode finished) is NaN."""
+    if not isinstance(metrics, dict):
+        raise ValueError(f"{path}: must hold a mapping (a PPO run's metrics), got {type(metrics).__name__}.")
+
+    def number(field: str, value: Any, null: bool = False) -> float:
+        if null and (value is None or (isinstance(value, float) and math.isnan(value))):  # NaN: files before null
+            return math.nan
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise ValueError(f"{path}: {field} must be a finite number{' or null' if null else ''}, got {value!r}: the "
+                             "file is not a PPO run's metrics (rerun that run, or move it away).")
+        return value
+
+    def entries(key: str) -> list[dict[str, Any]]:
+        items = metrics.get(key) or []
+        if not isinstance(items, list) or not all(isinstance(c, dict) for c in items):
+            raise ValueError(f"{path}: {key} must be a list of mappings, got {items!r:.80}.")
+        return [{**c, "frames": number(f"{key}[{i}].frames", c.get("frames")),
+                 "mean_return": number(f"{key}[{i}].mean_return", c.get("mean_return"), null=True)}
+                for i, c in enumerate(items)]
+
+    out = {**metrics, "curve": entries("curve"), "evaluations": entries("evaluations")}
+    if out.get("episode_returns"):
+        number("frames", metrics.get("frames"))
+        stack = [("episode_returns", metrics["episode_returns"])]
+        while stack:
+            field, value = stack.pop()
+            if isinstance(value, list):
+                stack.extend((f"{field}[{i}]", v) for i, v in enumerate(value))
+            else:
+                number(field, value)
+    return out
 
 
 def make_report(run_dir: str | Path, *, fraction: float = 0.8, grid_points: int = 50) -> dict[str, Any]:
@@ -261,7 +319,7 @@ def make_report(run_dir: str | Path, *, fraction: float = 0.8, grid_points: int 
     root = Path(run_dir)
     if not (root / "experiment.json").exists():
         raise FileNotFoundError(f"{root} is not an experiment run: it has no experiment.json (run vep experiment first).")
-    config = json.loads((root / "experiment.json").read_text())["config"]
+    config = read_json(root / "experiment.json", what="experiment record")["config"]
     suite = get_suite(config.get("benchmark", "atari"))
     canonical = suite.task_name
     train_games = {canonical(g) for g in config["train_games"]}
@@ -269,7 +327,8 @@ def make_report(run_dir: str | Path, *, fraction: float = 0.8, grid_points: int 
     for path in sorted((root / "train").glob("*/*/seed_*/metrics.json")):
         method, game = path.parts[-4], path.parts[-3]
         seed = path.parts[-2].removeprefix("seed_")
-        runs.setdefault((method, game), []).append({**json.loads(path.read_text()), "seed": int(seed) if seed.isdigit() else seed})
+        metrics = _checked_metrics(path, read_json(path, what="PPO metrics"))
+        runs.setdefault((method, game), []).append({**metrics, "seed": int(seed) if seed.isdigit() else seed})
     if not runs:
         raise FileNotFoundError(f"{root / 'train'} holds no finished PPO run (metrics.json).")
     methods = [m for m in config["methods"] if any(k[0] == m for k in runs)]
@@ -282,10 +341,13 @@ def make_report(run_dir: str | Path, *, fraction: float = 0.8, grid_points: int 
         reference = suite.reference_score(game)
         cells[f"{method}/{game}"] = {
             "method": method, "game": game, "split": "in-distribution" if game in train_games else "out-of-distribution",
-            "seeds": n, "finals": finals, "mean": mean, "ci95": half,
+            "seeds": n, "finals": finals, "mean": mean, "ci95": None if math.isnan(half) else half,
             "normalized": mean / reference if reference else None,
             "normalized_ci95": half / reference if reference and not math.isnan(half) else None,
         }
+        if math.isnan(half):  # JSON has no NaN: the interval is null, and why
+            cells[f"{method}/{game}"]["ci95_note"] = (f"{n} finished seed(s): a 95% interval needs two or more" if n < 2
+                                                      else "no interval")
     for game in games:
         best = max((cells[f"{m}/{game}"]["mean"] for m in methods if f"{m}/{game}" in cells), default=math.nan)
         for method in methods:
@@ -304,12 +366,12 @@ def make_report(run_dir: str | Path, *, fraction: float = 0.8, grid_points: int 
     curves = _plot_curves(runs, methods, games, out / "curves.png", grid_points, suite.reference_score)
     _plot_finals(cells, methods, games, out / "finals.png")
     report = {"run_dir": str(root), "scale": config.get("scale", "smoke"), "methods": methods, "games": games, "cells": cells,
-              "curves": curves, "runs": records}
+              "curves": curves, "runs": records, "threads": _threads(config)}
     if (root / "diagnostics" / "diagnostics.json").exists():
-        report["diagnostics"] = json.loads((root / "diagnostics" / "diagnostics.json").read_text())
+        report["diagnostics"] = read_json(root / "diagnostics" / "diagnostics.json", what="diagnostics")
     pretraining = {}
     for name, summary_file in _pretrain_summaries(root / "pretrain"):
-        summary = json.loads(summary_file.read_text())
+        summary = read_json(summary_file, what="pretraining summary")
         probe = summary.get("probe") or {}
         pretraining[name] = {"collapse": summary.get("collapse"), "probe_last": probe.get("last"),
                              "probe_first": (probe.get("curve") or [None])[0]}
@@ -393,14 +455,15 @@ def _markdown(report: dict, config: dict, train_games: set[str]) -> str:
             first, last = r.get("probe_first") or {}, r.get("probe_last") or {}
 
             def span(key, first=first, last=last):
-                return f"{first[key]:.3f} -> {last[key]:.3f}" if key in first and key in last else "off"
+                return f"{_f(first[key], '.3f')} -> {_f(last[key], '.3f')}" if key in first and key in last else "off"
 
             if "probe_state_ceiling" not in last:
                 ceiling = "no state"
-            elif last["probe_state_ceiling"] > 0:
-                ceiling = f"{last['probe_r2_of_ceiling']:.2f} of {last['probe_state_ceiling']:.3f}"
+            elif _number(last["probe_state_ceiling"]) > 0:
+                ceiling = f"{_f(last.get('probe_r2_of_ceiling'), '.2f')} of {_f(last['probe_state_ceiling'], '.3f')}"
             else:  # trees read nothing on the held-out episodes: no fraction to give
-                ceiling = f"none: the ceiling is {last['probe_state_ceiling']:.3f} (too few episodes to read value even from the state)"
+                ceiling = (f"none: the ceiling is {_f(last['probe_state_ceiling'], '.3f')} (too few episodes to read value even "
+                           "from the state)")
             lines.append(f"| {name} | {collapsed} | {span('probe_r2')} | {ceiling} | {span('probe_triplet_acc')} | {span('probe_nn_ratio')} |")
         lines.append("")
     diag = report.get("diagnostics")
@@ -408,18 +471,20 @@ def _markdown(report: dict, config: dict, train_games: set[str]) -> str:
         lines += ["## Encoder diagnostics (held-out data)", "",
                   f"Value probe fit on {', '.join(diag['fit_tasks'])}; see docs/evaluation.md. t-SNE: `../diagnostics/tsne.png`.", ""]
         ceiling = diag.get("state_ceiling") or {"available": False, "reason": "not measured (diagnostics from an older version)"}
-        lines += [f"State ceiling (trees on the simulator state, the probe's held-out frames): R² {ceiling['r2']:.3f}." if ceiling["available"]
+        lines += [f"State ceiling (trees on the simulator state, the probe's held-out frames): R² {_f(ceiling['r2'], '.3f')}." if ceiling["available"]
                   else f"State ceiling: none ({ceiling['reason']})", "",
                   "| encoder | probe R² fit (range over episode splits) / unseen | of ceiling | triplet accuracy (cosine) | NN value error ratio "
                   "| task accuracy (chance) | smoothness |", "|---|---|---|---|---|---|---|"]
         for name, r in diag["encoders"].items():
             p, a, t, s = r["value_probe"], r["cross_task_alignment"], r["task_identifiability"], r["temporal_smoothness"]
-            acc = r.get("triplet_accuracy") or {"euclidean": float("nan"), "cosine": float("nan")}
-            splits = p.get("r2_fit_tasks_splits")  # absent from diagnostics of older versions
+            acc = r.get("triplet_accuracy") or {"euclidean": None, "cosine": None}
+            # absent from diagnostics of older versions; a null (NaN) split is left out
+            splits = [x for x in p.get("r2_fit_tasks_splits") or [] if not math.isnan(_number(x))]
             spread = f" ({min(splits):.3f}..{max(splits):.3f})" if splits else ""
-            lines.append(f"| {name} | {p['r2_fit_tasks']:.3f}{spread} / {p['r2_unseen_tasks']:.3f} | {p.get('r2_of_ceiling', float('nan')):.2f} | "
-                         f"{acc['euclidean']:.3f} ({acc['cosine']:.3f}) | {a['mean_ratio']:.3f} | "
-                         f"{t['accuracy']:.3f} ({t['chance']:.2f}) | {s['ratio']:.3f} |")
+            lines.append(f"| {name} | {_f(p['r2_fit_tasks'], '.3f')}{spread} / {_f(p['r2_unseen_tasks'], '.3f')} | "
+                         f"{_f(p.get('r2_of_ceiling'), '.2f')} | {_f(acc['euclidean'], '.3f')} ({_f(acc['cosine'], '.3f')}) | "
+                         f"{_f(a['mean_ratio'], '.3f')} | {_f(t['accuracy'], '.3f')} ({_f(t['chance'], '.2f')}) | "
+                         f"{_f(s['ratio'], '.3f')} |")
         lines += ["", *_probe_ranking(diag["encoders"])]
     lines += ["Plots: `curves.png` (learning curves, 95% bands), `finals.png` (final returns). Data: `report.json`."]
     return "\n".join(lines) + "\n"
@@ -462,10 +527,12 @@ def _probe_ranking(encoders: dict) -> list[str]:
     """Whether the held-out probe ranks the encoders: the best one's R² range over the
     episode splits against the others' (a few long held-out episodes make the figure
     mostly the draw of the scored ones)."""
-    splits = {n: r["value_probe"]["r2_fit_tasks_splits"] for n, r in encoders.items() if r["value_probe"].get("r2_fit_tasks_splits")}
+    splits = {n: [x for x in r["value_probe"].get("r2_fit_tasks_splits") or [] if not math.isnan(_number(x))]
+              for n, r in encoders.items()}
+    splits = {n: v for n, v in splits.items() if v}
     if len(splits) < 2:
         return []
-    best = max(splits, key=lambda n: encoders[n]["value_probe"]["r2_fit_tasks"])
+    best = max(splits, key=lambda n: _number(encoders[n]["value_probe"]["r2_fit_tasks"], -math.inf))
     overlapping = [n for n in splits if n != best and max(splits[n]) >= min(splits[best])]
     count = len(splits[best])
     if overlapping:
@@ -532,7 +599,7 @@ def _plot_finals(cells, methods, games, path: Path) -> None:
             if cell is not None:
                 xs.append(j + i * width)
                 means.append(cell["mean"])
-                halves.append(0.0 if math.isnan(cell["ci95"]) else cell["ci95"])
+                halves.append(0.0 if cell["ci95"] is None or math.isnan(cell["ci95"]) else cell["ci95"])
         ax.bar(xs, means, width, yerr=halves, capsize=3, label=method)
     ax.set_xticks([j + width * (len(methods) - 1) / 2 for j in range(len(games))], games)
     ax.set_ylabel("final return")

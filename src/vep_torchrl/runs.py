@@ -29,7 +29,8 @@ import torch
 
 from .data.memmap_io import write_atomic
 from .errors import CheckpointError
-from .locks import LOCK_FILE, FolderLock
+from .files import read_json, read_text_bounded
+from .locks import LOCK_FILE, FolderLock, claim, folder_entries, other_files
 
 __all__ = [
     "available_memory",
@@ -52,6 +53,8 @@ __all__ = [
 ]
 
 COMPLETE = "COMPLETE"
+#: the largest CSV log a resumed run reads back (a run logs a few MB)
+_MAX_LOG_BYTES = 1 << 30
 #: the file that marks each kind of run finished
 FINISHED = {"pretrain": "summary.json", "train": "metrics.json", "experiment": "report"}
 
@@ -63,7 +66,7 @@ def run_kind(run_dir: str | os.PathLike) -> str | None:
     if (run_dir / "experiment.json").exists():
         return "experiment"
     try:
-        saved = json.loads((run_dir / "config.json").read_text())
+        saved = read_json(run_dir / "config.json", what="run config")
     except (OSError, ValueError):
         return None
     if not isinstance(saved, dict):
@@ -85,7 +88,7 @@ def check_run_dir(run_dir: str | os.PathLike, kind: str, *, resume: bool, in_use
         raise FileExistsError(f"run_dir {run_dir} is a file; choose a folder.")
     if in_use:
         FolderLock(run_dir, "run_dir").check_free()
-    entries = sorted(p.name for p in run_dir.iterdir() if p.name != LOCK_FILE) if run_dir.exists() else []
+    entries = folder_entries(run_dir)
     held = run_kind(run_dir)
     if (not entries and not resume) or (held == kind and resume):
         return
@@ -95,7 +98,7 @@ def check_run_dir(run_dir: str | os.PathLike, kind: str, *, resume: bool, in_use
         raise FileExistsError(f"{run_dir} holds an unfinished {kind} run: pass --resume to continue it, or choose a new run_dir.")
     if not entries:
         raise FileNotFoundError(f"--resume: {run_dir} holds no {kind} run to continue; drop --resume to start one.")
-    what = f"a {held} run" if held else f"other files ({', '.join(entries[:4])}{', ...' if len(entries) > 4 else ''})"
+    what = f"a {held} run" if held else other_files(entries)
     raise FileExistsError(f"{run_dir} holds {what}, not a {kind} run: choose a new or empty run_dir; nothing in it was changed.")
 
 
@@ -103,14 +106,8 @@ def open_run_dir(run_dir: str | os.PathLike, kind: str, *, resume: bool) -> Fold
     """Lock ``run_dir`` (creating it) and check it with :func:`check_run_dir`; returns
     the held lock (release it when the run ends). On an error nothing in the folder is
     changed and the lock is released."""
-    check_run_dir(run_dir, kind, resume=resume)  # before the folder is created
-    lock = FolderLock(run_dir, "run_dir").acquire()
-    try:
-        check_run_dir(run_dir, kind, resume=resume, in_use=False)  # again, now that no one else can write it
-    except BaseException:
-        lock.release()
-        raise
-    return lock
+    # before the folder is created, and again, under the lock, now that no one else can write it
+    return claim(run_dir, "run_dir", lambda: check_run_dir(run_dir, kind, resume=resume, in_use=False))
 
 
 def available_memory() -> int | None:
@@ -163,10 +160,7 @@ def forget_unstarted(lock: FolderLock, kind: str) -> None:
 def give_back(lock: FolderLock) -> None:
     """Release a run folder claimed by a command that failed before writing to it: the lock,
     its file, and the folder itself if the command made it and it is empty."""
-    lock.release()
-    (lock.folder / LOCK_FILE).unlink(missing_ok=True)
-    if lock.created and not any(lock.folder.iterdir()):
-        lock.folder.rmdir()
+    lock.give_back()
 
 
 def checkpoint_dir(run_dir: str | os.PathLike, step: int) -> Path:
@@ -307,7 +301,7 @@ def make_logger(kind: str, run_dir: str | os.PathLike, config: dict[str, Any] | 
             import uuid
 
             id_file.write_text(uuid.uuid4().hex[:16])
-        logger = loggers.WandbLogger(exp_name=str(run_dir), save_dir=str(logs), id=id_file.read_text().strip(),
+        logger = loggers.WandbLogger(exp_name=str(run_dir), save_dir=str(logs), id=read_text_bounded(id_file, what="W&B run id", max_bytes=4096).strip(),
                                      project=os.environ.get("WANDB_PROJECT", "vep-torchrl"),
                                      offline=os.environ.get("WANDB_MODE") in ("offline", "dryrun"))
     else:
@@ -330,7 +324,7 @@ def _resumed_step(run_dir: Path) -> int | None:
 def _drop_cut_rows(scalars: Path) -> None:
     """Drop a CSV's last row where a kill cut it short: the resumed run appends after it."""
     for file in scalars.rglob("*.csv") if scalars.is_dir() else ():
-        text = file.read_text()
+        text = read_text_bounded(file, what="CSV log", max_bytes=_MAX_LOG_BYTES)
         if text and not text.endswith("\n"):
             write_atomic(file, text[: text.rfind("\n") + 1].encode())
 
@@ -341,7 +335,7 @@ def _write_csv_settings(logger, texts: Path, settings: dict[str, Any]) -> None:
     from the newest, none for a resume with the same settings."""
     found = {int(m.group(1)): p for p in texts.glob("hparams*.txt") if (m := re.fullmatch(r"hparams(\d+)\.txt", p.name))}
     text = "\n".join(f"{key}: {value}" for key, value in sorted(settings.items()))
-    if not found or found[max(found)].read_text() != text:
+    if not found or read_text_bounded(found[max(found)], what="settings log") != text:
         logger.experiment.add_text("hparams", text, global_step=max(found, default=-1) + 1)
 
 
@@ -363,7 +357,7 @@ def _mlflow_logger(run_dir: Path, logs: Path):
 
     class ResumedMLFlowLogger(MLFlowLogger):
         def _create_experiment(self):
-            saved = id_file.read_text().strip() if id_file.exists() else ""
+            saved = read_text_bounded(id_file, what="MLflow run id", max_bytes=4096).strip() if id_file.exists() else ""
             if saved:
                 try:
                     run = mlflow.start_run(run_id=saved)

@@ -78,17 +78,56 @@ def _os_message(err: OSError) -> str:
     return _message(err)
 
 
+class _QuietPipe:
+    """``sys.stdout`` or ``sys.stderr`` for the length of a command, made quiet once its
+    reader has gone (``vep inspect D | head``): the first ``BrokenPipeError`` points the
+    descriptor at ``/dev/null`` (what Python's documentation of ``SIGPIPE`` recommends)
+    and later writes go nowhere, so that the command finishes its work and exits with its
+    own status, without ``[Errno 32]`` or a traceback at exit."""
+
+    def __init__(self, stream):
+        self._stream = stream
+        self.broken = False
+
+    def _quiet(self) -> None:
+        self.broken = True
+        with contextlib.suppress(Exception):
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, self._stream.fileno())
+            os.close(devnull)
+
+    def write(self, text):
+        if not self.broken:
+            try:
+                return self._stream.write(text)
+            except BrokenPipeError:
+                self._quiet()
+        return len(text)
+
+    def flush(self) -> None:
+        if not self.broken:
+            try:
+                self._stream.flush()
+            except BrokenPipeError:
+                self._quiet()
+
+    def __getattr__(self, name):
+        return getattr(self._stream, name)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the ``vep`` command; returns the exit status.
 
     Every error is one line on stderr, ``error: <what is wrong and what to do>``: exit 2 for
     bad arguments or config (argparse errors, ``ValueError``, ``KeyError``, ``TypeError``,
-    ``FileNotFoundError``, ``FileExistsError``, YAML errors), 1 for failures while running
-    (:mod:`vep_torchrl.errors`, other ``OSError`` and ``RuntimeError``, and anything
-    unexpected), 130 on Ctrl-C and 143 on SIGTERM (both end the run the same way, keeping
-    what was committed). ``--debug`` (before or after the subcommand) or ``VEP_DEBUG=1``
-    (``true``, ``yes``) re-raises instead, showing the traceback. ``--help`` prints the
-    help and exits through argparse (``SystemExit(0)``).
+    ``FileNotFoundError``, ``FileExistsError``, ``NotADirectoryError``, YAML errors), 1 for
+    failures while running (:mod:`vep_torchrl.errors`, other ``OSError`` and
+    ``RuntimeError``, and anything unexpected), 130 on Ctrl-C and 143 on SIGTERM (both end
+    the run the same way, keeping what was committed). ``--debug`` (before or after the
+    subcommand) or ``VEP_DEBUG=1`` (``true``, ``yes``) re-raises instead, showing the
+    traceback. ``--help`` prints the help and exits through argparse (``SystemExit(0)``).
+    Output into a pipe whose reader has gone (``vep inspect D | head``) is dropped quietly:
+    the command finishes and exits with its own status.
 
     Args:
         argv: the arguments after ``vep`` (default: ``sys.argv[1:]``).
@@ -122,6 +161,17 @@ def main(argv: list[str] | None = None) -> int:
         >>> main(["inspect", str(data.path), "--bins", "many"])
         2
     """
+    out, err = sys.stdout, sys.stderr
+    sys.stdout, sys.stderr = _QuietPipe(out), _QuietPipe(err)
+    try:
+        return _main(argv)
+    finally:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        sys.stdout, sys.stderr = out, err
+
+
+def _main(argv: list[str] | None) -> int:
     import yaml
 
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -148,7 +198,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {how}; what was committed is kept: pretrain, train and collect continue with "
               "--resume, experiment by running it again", file=sys.stderr)
         return 128 + signal.SIGTERM if isinstance(err, _Terminated) else 130
-    except (FileNotFoundError, FileExistsError, ValueError, KeyError, TypeError, yaml.YAMLError) as err:
+    except (FileNotFoundError, FileExistsError, NotADirectoryError, IsADirectoryError, ValueError, KeyError, TypeError,
+            yaml.YAMLError) as err:
         if debug:
             raise
         _end_progress_bars()

@@ -68,7 +68,9 @@ def cmd_inspect(args) -> int:
         report = {"path": str(ds.path), "summary": summary, "values": ds.value_config,
                   "problems": [{"key": p.key, "cause": p.cause} for p in problems], "files": files}
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(report, indent=2))
+        from ..data.schema import strict_json
+
+        Path(args.json).write_text(strict_json(report, indent=2))
         print(f"summary written to {args.json}")
     if problems or files:
         print(f"\n{len(problems) + len(files)} problem(s):", file=sys.stderr)

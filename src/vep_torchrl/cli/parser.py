@@ -7,6 +7,7 @@ import argparse
 import importlib
 import json
 
+from ..config_checks import MAX_COUNT, MAX_SEED, number_arg
 from . import commands
 
 __all__ = ["DEBUG_ENV", "UsageError", "build_parser", "parse_args"]
@@ -106,7 +107,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("values", help="compute Monte Carlo values (paper Eq. 3) into a dataset")
     p.add_argument("path")
-    p.add_argument("--gamma", type=float, default=0.95)
+    p.add_argument("--gamma", type=number_arg(low=0, high=1), default=0.95)
     p.add_argument("--reset-on-reward", action="store_true",
                    help="stop each return at the next rewarded frame (the authors' Atari values)")
     p.add_argument("--raw-rewards", action="store_true", help="use raw rewards instead of binarised ones")
@@ -145,7 +146,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--games", "--cities", "--mazes", "--tasks", dest="tasks", nargs="+",
                    help="one task each: suite games (default SpaceInvaders DemonAttack), cities (default WallStreet "
                         "UnionSquare) or ant mazes (default empty7x7 medium7x7a)")
-    p.add_argument("--frames", type=int, default=20_000, help="frames per task (whole episodes)")
+    p.add_argument("--frames", type=number_arg(low=1, high=MAX_COUNT, integer=True), default=20_000,
+                   help="frames per task (whole episodes)")
     p.add_argument("--policy",
                    help="behaviour policy as YAML. Atari: {kind: random} (default), {kind: sticky, repeat: 0.8}, "
                         "{kind: epsilon_greedy, run: DIR}, {kind: planner, horizon: 12, rollouts: 1, epsilon: 0.0}, {kind: mixture, components: [...], weights: [...]}. "
@@ -153,12 +155,14 @@ def build_parser() -> argparse.ArgumentParser:
                         "or {kind: random}. ant: {kind: trot} (default; options detour, noise) or {kind: random}")
     p.add_argument("--env-kwargs",
                    help="nav: StreetNavEnv settings as YAML, e.g. '{start_radius: 5}'; ant: AntMaze settings, e.g. '{style: 3}'")
-    p.add_argument("--envs", type=int, help="Atari: envs stepped together (default 8)")
-    p.add_argument("--workers", type=int, default=1, help="processes playing (Atari: each with envs / workers envs)")
-    p.add_argument("--sticky-actions", type=float, help="Atari: ALE's repeat-action probability (default 0)")
-    p.add_argument("--chunk-frames", type=int, default=20_000, help="frames per atomically committed chunk")
-    p.add_argument("--gamma", type=float, default=0.95, help="for the Monte Carlo values added at the end")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--envs", type=number_arg(low=1, high=4096, integer=True), help="Atari: envs stepped together (default 8)")
+    p.add_argument("--workers", type=number_arg(low=1, high=256, integer=True), default=1,
+                   help="processes playing (Atari: each with envs / workers envs)")
+    p.add_argument("--sticky-actions", type=number_arg(low=0, high=1), help="Atari: ALE's repeat-action probability (default 0)")
+    p.add_argument("--chunk-frames", type=number_arg(low=1, high=MAX_COUNT, integer=True), default=20_000,
+                   help="frames per atomically committed chunk")
+    p.add_argument("--gamma", type=number_arg(low=0, high=1), default=0.95, help="for the Monte Carlo values added at the end")
+    p.add_argument("--seed", type=number_arg(low=0, high=MAX_SEED, integer=True), default=0)
     p.add_argument("--resume", action="store_true", help="continue an interrupted collection in PATH")
     p.set_defaults(func=commands.cmd_collect)
 
@@ -167,12 +171,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dataset", help="a dataset with values (held-out data, ideally)")
     p.add_argument("--compare", nargs="*", default=[], help="more encoders, measured and mapped side by side")
     p.add_argument("--fit-tasks", nargs="*", help="tasks the value probe is fit on (default all); the others are unseen")
-    p.add_argument("--frames-per-task", type=int, default=2000)
-    p.add_argument("--triplets", type=int, default=2048,
+    p.add_argument("--frames-per-task", type=number_arg(low=10, high=10**7, integer=True), default=2000,
+                   help="valued frames embedded per task (at least 10: the probe's fit)")
+    p.add_argument("--triplets", type=number_arg(low=0, high=10**7, integer=True), default=2048,
                    help="value-matched triplets of the dataset scored for the triplet accuracy (0: none)")
-    p.add_argument("--v-thresh", type=float, default=0.1, help="their value window (the VEP sampler's v_thresh)")
+    p.add_argument("--v-thresh", type=number_arg(low=0, high=1, low_open=True, high_open=True), default=0.1,
+                   help="their value window (the VEP sampler's v_thresh)")
     p.add_argument("--out", default="runs/evaluate")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=number_arg(low=0, high=MAX_SEED, integer=True), default=0)
     p.add_argument("--device", default="auto",
                    help="where the encoders embed: auto (CUDA when present, else cpu), cpu, cuda, cuda:N or mps")
     p.set_defaults(func=commands.cmd_evaluate)
@@ -220,7 +226,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("report", help="tables and plots of an experiment's PPO runs")
     p.add_argument("run_dir")
-    p.add_argument("--fraction", type=float, default=0.8, help="sample efficiency: fraction of the best final return")
+    p.add_argument("--fraction", type=number_arg(low=0, high=1, low_open=True), default=0.8, help="sample efficiency: fraction of the best final return")
     p.set_defaults(func=commands.cmd_report)
     for p in sub.choices.values():  # --debug after the subcommand too; SUPPRESS keeps one given before it
         p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show the traceback of an error")

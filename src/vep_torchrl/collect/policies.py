@@ -28,6 +28,7 @@ last ``num_frames`` embeddings concatenated, repeated at an episode's first fram
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -38,6 +39,10 @@ from ..devices import check_device, to_device
 from ..envs import SHOOTER_ACTIONS, AtariShooterPlayer, shooter_game
 
 __all__ = ["BehaviourPolicy", "make_policy"]
+
+#: the longest look-ahead and the most rollouts of a planner (each action costs their
+#: product in emulator steps: a horizon of 10^9 stalled the collection)
+MAX_HORIZON, MAX_ROLLOUTS = 10_000, 1_000
 
 
 class BehaviourPolicy:
@@ -119,9 +124,14 @@ class _Sticky(BehaviourPolicy):
 class _Mixture(BehaviourPolicy):
     def __init__(self, num_envs: int, rng: np.random.Generator, components: list[BehaviourPolicy], weights: Sequence[float]):
         super().__init__(num_envs, rng)
-        w = np.asarray(weights, dtype=np.float64)
-        if len(w) != len(components) or not len(w) or (w < 0).any() or w.sum() <= 0:
-            raise ValueError(f"a mixture needs one non-negative weight per component (not all 0), got {list(weights)}.")
+        ok = isinstance(weights, (list, tuple)) and all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in weights)
+        w = np.asarray(weights if ok else [], dtype=np.float64)
+        with np.errstate(over="ignore"):
+            total = w.sum()
+        if not ok or len(w) != len(components) or not len(w) or (w < 0).any() or not 0 < total < math.inf:
+            raise ValueError(f"a mixture needs one finite, non-negative weight per component (not all 0, with a finite "
+                             f"sum), got {weights!r}.")
         self.components, self.p = components, w / w.sum()
         self.which = np.zeros(num_envs, dtype=np.int64)
 
@@ -290,10 +300,11 @@ def make_policy(spec: dict[str, Any], num_envs: int, rng: np.random.Generator, g
                       spec.get("device", "auto"))
     if kind == "planner" and set(spec) <= {"horizon", "rollouts", "epsilon"}:
         horizon, rollouts, epsilon = spec.get("horizon", 12), spec.get("rollouts", 1), spec.get("epsilon", 0.0)
-        for name, value in (("horizon", horizon), ("rollouts", rollouts)):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"a planner's {name} is a whole number of agent steps >= 1 (e.g. {name}: "
-                                 f"{12 if name == 'horizon' else 1}), got {value!r}.")
+        for name, value, high in (("horizon", horizon, MAX_HORIZON), ("rollouts", rollouts, MAX_ROLLOUTS)):
+            if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= high:
+                raise ValueError(f"a planner's {name} is a whole number of agent steps from 1 to {high:,} (e.g. {name}: "
+                                 f"{12 if name == 'horizon' else 1}; each action costs horizon x rollouts emulator "
+                                 f"steps), got {value!r}.")
         if isinstance(epsilon, bool) or not isinstance(epsilon, (int, float)) or not 0.0 <= epsilon <= 1.0:
             raise ValueError(f"a planner's epsilon is a probability in [0, 1] (e.g. epsilon: 0.1), got {epsilon!r}.")
         return _Planner(num_envs, rng, horizon, rollouts, float(epsilon))

@@ -26,7 +26,6 @@ maps nothing (docs/design.md, Performance targets).
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 import shutil
 import weakref
@@ -43,12 +42,13 @@ from torchrl.data import (
 )
 
 from ..errors import DatasetError
+from ..files import BadFileError, file_kind, read_bytes_bounded, read_json
 from ..locks import LOCK_FILE, FolderLock, exclusive_over_readers, hold_shared
 from .memmap_io import MANIFEST, check_inside, read_memmap, verify_manifest, write_memmap
 from .rows import DatasetStorage, read_rows
 from .schema import EPISODE, METADATA_FILE, PIXELS, TASK, VALUE, DatasetMetadata, TaskInfo
 from .values import MonteCarloValue
-from .writer import CHUNKS_DIR, DATA_DIR, OfflineDatasetWriter
+from .writer import CHUNKS_DIR, DATA_DIR, OfflineDatasetWriter, claim_dataset_dir
 
 __all__ = ["DatasetStorage", "OfflineDataset", "check_fingerprint", "read_rows"]
 
@@ -63,9 +63,11 @@ def _manifest_digest(folder: Path) -> str | None:
     that changes whenever a byte of the folder does; ``None`` for a folder from before
     manifests."""
     try:
-        return hashlib.sha256((folder / MANIFEST).read_bytes()).hexdigest()
+        return hashlib.sha256(read_bytes_bounded(folder / MANIFEST, what="manifest")).hexdigest()
     except FileNotFoundError:
         return None
+    except BadFileError as err:
+        raise DatasetError(str(err)) from None
 
 
 def check_fingerprint(before: Mapping[str, Any] | None, now: Mapping[str, Any] | None, what: str, fix: str) -> None:
@@ -224,6 +226,9 @@ class OfflineDataset:
         path = Path(path)
         if not path.exists():
             raise FileNotFoundError(f"no dataset at {path}.")
+        if not path.is_dir():
+            raise NotADirectoryError(f"{path} is {file_kind(path.stat().st_mode)}, not a dataset folder: give the folder "
+                                     "that vep collect, vep toy or vep import wrote.")
         if not (path / METADATA_FILE).exists() and (path / CHUNKS_DIR).exists():
             raise ValueError(
                 f"{path} is an unfinished dataset (chunks only). Finish it with "
@@ -263,7 +268,14 @@ class OfflineDataset:
             try:
                 values_digest = _manifest_digest(values_dir)
                 values = read_memmap(values_dir, root=path)
-                value_config = json.loads(check_inside(values_dir / VALUES_CONFIG, path).read_text())
+                try:
+                    value_config = read_json(check_inside(values_dir / VALUES_CONFIG, path), what="values config",
+                                             fix="recompute the values with `vep values`")
+                except BadFileError as err:
+                    raise DatasetError(str(err)) from None
+                if not isinstance(value_config, dict):
+                    raise DatasetError(f"{values_dir / VALUES_CONFIG} holds a JSON {type(value_config).__name__}, not the "
+                                       "values' settings: recompute the values with `vep values`.")
             except (DatasetError, FileNotFoundError):
                 if values_dir.exists():
                     raise
@@ -283,6 +295,18 @@ class OfflineDataset:
         dataset.fingerprint = {"frames": _manifest_digest(data_dir), "values": values_digest}
         return dataset
 
+    def check_other_than(self, source: OfflineDataset, what: str) -> OfflineDataset:
+        """Raise ``ValueError`` when this dataset is ``source`` (the same folder, or a copy
+        of its frames: the same frames fingerprint): what ``what`` (``"probe.unseen"``)
+        needs is another dataset. Returns this dataset."""
+        same = self.path is not None and source.path is not None and os.path.samefile(self.path, source.path)
+        frames = (self.fingerprint or {}).get("frames")
+        if same or (frames is not None and frames == (source.fingerprint or {}).get("frames")):
+            how = "is the pretraining dataset itself" if same else f"holds the pretraining dataset's frames (a copy: frames fingerprint {frames[:12]})"
+            raise ValueError(f"{what} {self.path} {how}: {what} scores the encoder on tasks it was not trained on, so give it "
+                             "another dataset (of other tasks), or '' for none.")
+        return self
+
     def verify(self, *, checksums: bool = True) -> list[str]:
         """Compare the dataset's files with the manifests written beside them: one line per
         missing, resized or (with ``checksums``, reading every byte) altered file."""
@@ -296,12 +320,18 @@ class OfflineDataset:
         path = Path(path)
         if (path / METADATA_FILE).exists() or (path / DATA_DIR).exists():
             raise FileExistsError(f"{path} already holds a dataset; choose another path.")
-        path.mkdir(parents=True, exist_ok=True)
-        frames = self.data.exclude(VALUE)
-        write_memmap([frames], path / DATA_DIR)
-        if self.has_values:
-            self._write_values(path, self.data.get(VALUE), self.value_config)
-        self.metadata.save(path)
+        lock = claim_dataset_dir(path)  # a new or empty folder (the writer's rule): refused, nothing is made
+        try:
+            path = lock.folder
+            frames = self.data.exclude(VALUE)
+            write_memmap([frames], path / DATA_DIR)
+            if self.has_values:
+                values = self.data.get(VALUE)
+                write_memmap([TensorDict({VALUE: values}, batch_size=values.shape)], path / VALUES_DIR,
+                             files={VALUES_CONFIG: dict(self.value_config or {})})
+            self.metadata.save(path)
+        finally:
+            lock.give_back()
         return OfflineDataset.load(path)
 
     @staticmethod
@@ -355,9 +385,13 @@ class OfflineDataset:
         path = Path(path)
         if (path / METADATA_FILE).exists() or (path / DATA_DIR).exists():
             raise FileExistsError(f"{path} already holds a dataset; choose another path.")
-        path.mkdir(parents=True, exist_ok=True)
-        write_memmap(parts, path / DATA_DIR)
-        metadata.save(path)
+        lock = claim_dataset_dir(path)  # a new or empty folder (the writer's rule): refused, nothing is made
+        try:
+            path = lock.folder
+            write_memmap(parts, path / DATA_DIR)
+            metadata.save(path)
+        finally:
+            lock.give_back()
         return OfflineDataset.load(path)
 
     # -- values ---------------------------------------------------------------------

@@ -31,6 +31,7 @@ import torch
 from tensordict import TensorDict
 
 from ..errors import DatasetError, NoSpaceError, UnsafeFileError
+from ..files import BadFileError, read_json
 
 __all__ = [
     "MANIFEST",
@@ -94,9 +95,9 @@ def _read_meta(directory: Path, root: Path) -> dict[str, Any]:
         raise DatasetError(f"{path} is missing: {directory} is not a complete memmap folder (re-collect or restore it).")
     check_inside(path, root)
     try:
-        meta = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise DatasetError(f"{path} is not valid JSON ({err}); the dataset is damaged.") from None
+        meta = read_json(path, what="memmap folder's meta.json", fix="the dataset is damaged")
+    except BadFileError as err:
+        raise DatasetError(str(err)) from None
     if not isinstance(meta, dict):
         raise DatasetError(f"{path} must hold a JSON object, got {type(meta).__name__}; the dataset is damaged.")
     return meta
@@ -202,13 +203,19 @@ def verify_manifest(directory: str | os.PathLike, *, checksums: bool = True) -> 
     if not path.exists():
         return [f"{directory} has no {MANIFEST} (written by an older vep-torchrl): its checksums cannot be verified"] if checksums else []
     try:
-        files = json.loads(path.read_text())["files"]
-    except (json.JSONDecodeError, KeyError, TypeError) as err:
+        files = read_json(path, what="manifest")["files"]
+        if not isinstance(files, dict) or not all(isinstance(r, dict) for r in files.values()):
+            raise TypeError("'files' is not a mapping of file records")
+    except BadFileError as err:
+        return [str(err)]
+    except (KeyError, TypeError) as err:
         return [f"{path} is damaged ({err})"]
     problems = []
     for name, record in sorted(files.items()):
         file = directory / name
-        if not file.is_file():
+        if not file.resolve().is_relative_to(directory.resolve()):  # never read (hash) a file outside the folder
+            problems.append(f"{path} names {str(name)[:80]!r}, which is outside {directory}")
+        elif not file.is_file():
             problems.append(f"{file} is missing")
         elif file.stat().st_size != record["bytes"]:
             problems.append(f"{file} is {file.stat().st_size} bytes, {record['bytes']} when written")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import numbers
 import os
 from dataclasses import dataclass, field
@@ -64,12 +65,34 @@ def package_versions() -> dict[str, str]:
     return out
 
 
+def finite_json(obj: Any) -> Any:
+    """``obj`` with every NaN or infinite float (numpy's too) made ``None``: what
+    :func:`strict_json` writes as ``null``, since ``NaN`` and ``Infinity`` are not JSON."""
+    if isinstance(obj, float):  # numpy's float64 is one
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: finite_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [finite_json(v) for v in obj]
+    if type(obj).__module__ == "numpy" and hasattr(obj, "item") and getattr(obj, "ndim", 1) == 0:
+        return finite_json(obj.item())
+    return obj
+
+
+def strict_json(obj: Any, **kwargs: Any) -> str:
+    """``json.dumps(obj, **kwargs)`` as standard JSON: non-finite floats written as ``null``
+    (:func:`finite_json`), and ``allow_nan=False``, so that no ``NaN`` or ``Infinity`` reaches
+    a file (every JSON vep-torchrl writes goes through here)."""
+    return json.dumps(finite_json(obj), allow_nan=False, **kwargs)
+
+
 def write_json_atomic(path: str | os.PathLike, obj: Any) -> None:
-    """Write JSON so that a crash leaves either the old file or the new one, never half
+    """Write standard JSON (:func:`strict_json`: a NaN is ``null``) so that a crash leaves
+    either the old file or the new one, never half
     (:func:`~vep_torchrl.data.memmap_io.write_atomic`: the umask's mode, a full disk is one line)."""
     from .memmap_io import write_atomic
 
-    write_atomic(path, json.dumps(obj, indent=2, sort_keys=True).encode())
+    write_atomic(path, strict_json(obj, indent=2, sort_keys=True).encode())
 
 
 #: the longest task name a dataset may be written with
@@ -269,13 +292,13 @@ class DatasetMetadata:
 
     @classmethod
     def load(cls, directory: str | os.PathLike) -> DatasetMetadata:
+        from ..files import read_json
+
         path = Path(directory) / METADATA_FILE
         try:
-            d = json.loads(path.read_text())
+            d = read_json(path, what="dataset metadata", fix="the dataset metadata is corrupted")
         except FileNotFoundError:
             raise FileNotFoundError(
                 f"{path} does not exist: {directory} is not a finished vep-torchrl dataset."
             ) from None
-        except json.JSONDecodeError as e:
-            raise ValueError(f"{path} is not valid JSON ({e}); the dataset metadata is corrupted.") from None
         return cls.from_dict(d, source=str(path))

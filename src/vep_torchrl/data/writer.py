@@ -15,11 +15,17 @@ tell which ones to redo. ``close()`` consolidates the chunks, in name order, int
 ``PATH/data/`` (one flat memmap TensorDict, copied chunk by chunk so memory stays bounded;
 episode ids renumbered in that order) and writes ``metadata.json``; only then is the
 dataset loadable. The folder is locked while a writer has it open.
+
+A writer writes only into a folder that is new or empty, or, with ``resume=True``, one
+that holds a dataset (finished, or its chunks) and nothing else
+(:func:`check_dataset_dir`); anything else is refused, naming what is there, before
+anything is written. A folder path that is a symbolic link is followed, and the folder it
+leads to must pass the same rule; a link inside the folder is refused, never written
+through.
 """
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import warnings
@@ -30,7 +36,8 @@ from typing import Any
 import torch
 from tensordict import TensorDict
 
-from ..locks import LOCK_FILE, FolderLock
+from ..files import file_kind, read_json
+from ..locks import LOCK_FILE, FolderLock, claim, folder_entries, other_files
 from .frames import as_tensor, frames_to_tensordict
 from .memmap_io import MANIFEST, check_key, read_memmap, verify_manifest, write_memmap
 from .schema import (
@@ -43,12 +50,78 @@ from .schema import (
     check_task_names,
 )
 
-__all__ = ["OfflineDatasetWriter", "frames_to_tensordict"]  # frames_to_tensordict: re-exported from .frames
+__all__ = ["OfflineDatasetWriter", "check_dataset_dir", "claim_dataset_dir", "frames_to_tensordict"]  # frames_to_tensordict: from .frames
 
 CHUNKS_DIR = "chunks"
 DATA_DIR = "data"
 CHUNK_INFO = "chunk.json"
 DAMAGED_DIR = "damaged_chunks"
+#: what ``vep collect`` writes beside the dataset
+COLLECT_SUMMARY = "collect_summary.json"
+#: everything a dataset folder of vep-torchrl's holds: its parts (``values``, and the
+#: folders of a values swap, are named in ``vep_torchrl.data.dataset``) and the hidden
+#: temporary names of writes a kill interrupted
+DATASET_ENTRIES = frozenset((METADATA_FILE, DATA_DIR, "values", ".old_values", ".new_values", CHUNKS_DIR, DAMAGED_DIR,
+                             COLLECT_SUMMARY))
+#: the largest chunk.json read (a chunk records its counts and settings)
+MAX_CHUNK_INFO_BYTES = 16 << 20
+
+
+def _dataset_entry(name: str) -> bool:
+    """Whether ``name`` is an entry of a dataset folder (or a temporary one a kill left)."""
+    if name in DATASET_ENTRIES:
+        return True
+    if name.startswith(".tmp_"):  # write_memmap's temporary folders
+        return name.removeprefix(".tmp_") in DATASET_ENTRIES
+    if name.startswith(".") and name.endswith(".tmp"):  # write_atomic's temporary files
+        return name[1:].split(".json.", 1)[0] + ".json" in DATASET_ENTRIES
+    return False
+
+
+def check_dataset_dir(path: str | os.PathLike, *, resume: bool) -> None:
+    """Raise ``FileExistsError``, naming what is there, unless a dataset may be written to
+    ``path``: a folder that does not exist or is empty, or, with ``resume``, one holding a
+    dataset (``metadata.json`` or ``chunks/`` and only a dataset's entries, none of them a
+    link). Without ``resume`` a folder holding committed chunks or a finished dataset is
+    refused too. Reads only."""
+    path = Path(path)
+    if path.is_symlink() or (path.exists() and not path.is_dir()):
+        kind = "a symbolic link" if path.is_symlink() else file_kind(path.stat().st_mode)
+        raise FileExistsError(f"{path} is {kind}, not a folder: give the dataset a new or empty folder (nothing was changed).")
+    entries = folder_entries(path)
+    if not entries:
+        return
+    links = [e for e in entries if (path / e).is_symlink()]
+    if links:
+        raise FileExistsError(f"{path} holds the symbolic link(s) {', '.join(links[:4])}: a dataset's files are its own, never "
+                              "links a write could follow out of the folder; remove them, or write into a new or empty folder "
+                              "(nothing was changed).")
+    other = [e for e in entries if not _dataset_entry(e)]
+    if other or (METADATA_FILE not in entries and CHUNKS_DIR not in entries):
+        what = other_files(other or entries)  # a dataset's names without its metadata or chunks are not a dataset
+        raise FileExistsError(f"{path} holds {what}, not a vep-torchrl dataset: write the dataset into a new or empty folder "
+                              "(nothing in it was changed).")
+    if resume:
+        return
+    if METADATA_FILE in entries:
+        raise FileExistsError(f"{path} already holds a finished dataset; choose another path or delete it.")
+    chunks = [p for p in (path / CHUNKS_DIR).glob("chunk_*") if (p / CHUNK_INFO).exists()]
+    if chunks:
+        raise FileExistsError(f"{path} holds {len(chunks)} chunk(s) of an unfinished dataset; pass resume=True (vep collect "
+                              "--resume) to continue it, or choose another folder (nothing was changed).")
+
+
+def claim_dataset_dir(path: str | os.PathLike, *, resume: bool = False) -> FolderLock:
+    """Lock ``path`` for a dataset writer once :func:`check_dataset_dir` allows it (the
+    claim of run folders, :func:`vep_torchrl.locks.claim`): refused, nothing is made. A
+    ``path`` that is a symbolic link is followed: the lock's ``folder`` is where it leads."""
+    path = _real_folder(Path(path))
+    return claim(path, "dataset path", lambda: check_dataset_dir(path, resume=resume))
+
+
+def _real_folder(path: Path) -> Path:
+    """``path``, or where it leads when it is a symbolic link (the rule applies there)."""
+    return path.resolve() if path.is_symlink() else path
 
 
 class OfflineDatasetWriter:
@@ -114,7 +187,7 @@ class OfflineDatasetWriter:
             raise ValueError(f"chunk_frames must be >= 1, got {chunk_frames}.")
         self.tasks = [TaskInfo.coerce(t) for t in tasks]
         check_task_names([t.name for t in self.tasks])  # before any frame is collected
-        self.path = Path(path) if path is not None else None
+        self.path = _real_folder(Path(path)) if path is not None else None
         self.chunk_frames = chunk_frames
         self.extra_metadata = dict(extra_metadata or {})
         self._pending: list[TensorDict] = []
@@ -137,12 +210,8 @@ class OfflineDatasetWriter:
 
     def _open_folder(self, resume: bool) -> None:
         assert self.path is not None
+        self._lock = claim_dataset_dir(self.path, resume=resume)  # refused: nothing is made
         finished = (self.path / METADATA_FILE).exists()
-        if finished and not resume:
-            raise FileExistsError(
-                f"{self.path} already holds a finished dataset; choose another path or delete it."
-            )
-        self._lock = FolderLock(self.path, "dataset path").acquire()
         try:
             if finished:  # resumed after close() wrote the metadata: only the chunks' removal was left
                 # ... of the same request: another one must not pass for finished with this one's data
@@ -153,7 +222,7 @@ class OfflineDatasetWriter:
                 return
             self._open_chunks(resume)
         except BaseException:
-            self._lock.release()
+            self._lock.give_back()
             raise
 
     def _open_chunks(self, resume: bool) -> None:
@@ -167,7 +236,11 @@ class OfflineDatasetWriter:
         for stale in self._chunk_root.glob(".tmp_*"):
             shutil.rmtree(stale)  # a chunk that was being written when the writer died
         for chunk in chunks:
-            info = json.loads((chunk / CHUNK_INFO).read_text())
+            info = read_json(chunk / CHUNK_INFO, what="chunk record", max_bytes=MAX_CHUNK_INFO_BYTES,
+                             fix="delete this chunk folder to collect its frames again")
+            if not isinstance(info, dict) or not {"tasks", "frames", "last_episode"} <= set(info):
+                raise ValueError(f"{chunk / CHUNK_INFO} is not a chunk record vep-torchrl wrote (it needs tasks, frames and "
+                                 "last_episode): delete this chunk folder to collect its frames again.")
             self._check_request(f"{chunk} was written", info["tasks"], info.get("extra_metadata", self.extra_metadata))
             damage = self._damage(chunk)
             if damage:
@@ -430,7 +503,19 @@ class OfflineDatasetWriter:
         elif exc_type is not None:
             self._pending = []
             if self.path is not None:
-                self._lock.release()
+                self._forget_unstarted()
+
+    def _forget_unstarted(self) -> None:
+        """After an error: a folder where nothing was committed (no chunk, no dataset) is
+        given back as it was found (its empty ``chunks/``, the lock file, the folder if
+        the writer made it), so that the same command starts afresh; committed chunks stay
+        for ``resume=True``."""
+        if not self._finished_chunks() and not (self.path / METADATA_FILE).exists() and self._chunk_root.is_dir() \
+                and not self._chunk_root.is_symlink():
+            shutil.rmtree(self._chunk_root, ignore_errors=True)
+            self._lock.give_back()
+        else:
+            self._lock.release()
 
 
 def _metadata(writer: OfflineDatasetWriter, frame_shape: tuple[int, ...], num_episodes: int) -> DatasetMetadata:

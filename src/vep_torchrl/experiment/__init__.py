@@ -44,3 +44,5 @@ from .config import check_steps as check_steps
 from .graph import _check_unchanged as _check_unchanged
 from .graph import experiment_graph as experiment_graph
 from .graph import run_experiment as run_experiment
+
+__all__ = ["BASELINE_ENCODERS", "STAGES", "ExperimentConfig", "check_steps", "experiment_graph", "run_experiment"]

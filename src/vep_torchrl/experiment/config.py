@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from ..config import YamlConfig
+from ..config_checks import MAX_COUNT, MAX_SEED, check_at_most, check_number, usable_cpus
 from ..jobs import RAY_DEFAULTS, Resources, check_ray_settings
 from ..suite import Suite, get_suite, suite_names
 
@@ -140,9 +141,32 @@ class ExperimentConfig(YamlConfig):
         if self.behaviour and self.benchmark != "atari":
             raise ValueError(f"behaviour agents are trained for Atari; the {self.benchmark} benchmark has demonstrators "
                              "of its own (collect.policy).")
+        for i, seed in enumerate(self.seeds):
+            check_number(f"seeds[{i}]", seed, low=0, high=MAX_SEED, integer=True)
         if self.executor not in ("local", "ray"):
             raise ValueError(f"executor must be 'local' or 'ray', got {self.executor!r}.")
         check_ray_settings(self.ray, STAGES)
+        self._check_numbers()
+
+    def _check_numbers(self) -> None:
+        """The collection's and the diagnostics' numbers, and the jobs' CPUs on this machine:
+        bounded, before a folder is made (a planner's horizon of 10^9 stalled the collection
+        after the folder and its lock were made)."""
+        collect = self.collect_settings
+        for name, low, high in (("frames_per_task", 1, MAX_COUNT), ("num_envs", 1, 4096), ("workers", 1, 256),
+                                ("chunk_frames", 1, MAX_COUNT), ("max_episode_frames", 1, MAX_COUNT), ("seed", 0, MAX_SEED)):
+            if name in collect and collect[name] is not None:
+                check_number(f"collect.{name}", collect[name], low=low, high=high, integer=True)
+        if collect.get("sticky_actions") is not None:
+            check_number("collect.sticky_actions", collect["sticky_actions"], low=0, high=1)
+        for name in ("frames_per_game", "frames_per_task"):
+            if name in self.diagnostics:
+                check_number(f"diagnostics.{name}", self.diagnostics[name], low=10, high=MAX_COUNT, integer=True)
+        if self.executor == "local" or {**RAY_DEFAULTS, **self.ray}["address"] is None:
+            cpus = usable_cpus()  # each job's threads are its CPUs (jobs.Resources.threads), on this machine
+            for stage in STAGES:
+                check_at_most(f"ray.resources.{stage}.cpus", self.resources(stage).cpus, cpus,
+                              f"a job's threads are its CPUs, and this process may use {cpus}")
 
     def resources(self, stage: str) -> Resources:
         """What each job of ``stage`` asks Ray for (``ray.resources.<stage>``; one CPU by default)."""
@@ -296,6 +320,16 @@ def check_steps(config: ExperimentConfig, root: Path) -> None:
     from ..data import OfflineDataset
 
     config.suite.check_collect(config.collect_settings, "collect")
+    policy = config.collect_settings.get("policy")
+    if config.benchmark == "atari" and isinstance(policy, dict) and "run" not in repr(policy):
+        import numpy as np
+
+        from ..collect import make_policy
+
+        try:  # a planner's horizon, a mixture's weights: before a folder is made (agents are checked by their jobs)
+            make_policy(policy, 1, np.random.default_rng(0), None)
+        except ValueError as err:
+            raise ValueError(f"collect.policy: {err}") from None
     params = inspect.signature(OfflineDataset.add_values).parameters
     unknown = sorted(set(config.values) - (set(params) - {"self"}))
     if unknown:

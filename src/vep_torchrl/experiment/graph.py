@@ -3,12 +3,12 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
 from ..data.schema import package_versions, write_json_atomic
-from ..jobs import RAY_DEFAULTS, JobGraph, LocalExecutor, RayExecutor, raise_for_failures
+from ..files import read_json
+from ..jobs import RAY_DEFAULTS, JobGraph, LocalExecutor, RayExecutor, check_reachable, raise_for_failures
 from ..plugins import check_plugins_unchanged, plugin_records
 from ..runs import give_back, open_run_dir
 from .config import ExperimentConfig, _pretrain_name, _uses_behaviour, check_steps
@@ -49,11 +49,9 @@ def _check_unchanged(root: Path, config: ExperimentConfig) -> None:
     """Refuse to continue a run with other settings for a step that has begun (methods,
     test games, seeds and ``rl_on_train_games`` may grow: their new steps just run; a
     section whose steps have not begun may change)."""
-    import json
-
     if not (root / "experiment.json").exists():
         return
-    before, now = json.loads((root / "experiment.json").read_text())["config"], config.to_dict()
+    before, now = read_json(root / "experiment.json", what="experiment record")["config"], config.to_dict()
     before.setdefault("benchmark", "atari")  # runs from before navigation existed
     before.setdefault("behaviour", {})  # and from before behaviour agents
     before.setdefault("pretrain_per_seed", False)  # and from before per-seed pretraining
@@ -77,7 +75,7 @@ def run_experiment(config: ExperimentConfig) -> dict[str, Any]:
             check_steps(config, root)
             _check_unchanged(root, config)
             if (root / "experiment.json").exists():  # a begun experiment goes on with the plugins it began with
-                check_plugins_unchanged(json.loads((root / "experiment.json").read_text()).get("plugins"), config.plugins,
+                check_plugins_unchanged(read_json(root / "experiment.json", what="experiment record").get("plugins"), config.plugins,
                                         f"the experiment {root}")
             executor = _executor(config, root)
         except Exception:
@@ -97,7 +95,9 @@ def _executor(config: ExperimentConfig, root: Path) -> LocalExecutor | RayExecut
     if settings["address"] is not None and not root.is_absolute():
         raise ValueError(f"run_dir {root} is relative, and the jobs of a Ray cluster (ray.address) run on other nodes, in "
                          "other folders: give run_dir as an absolute path on storage every node sees.")
-    return RayExecutor(root / "logs", **settings)
+    executor = RayExecutor(root / "logs", **settings)
+    check_reachable(settings["address"])  # within seconds, before experiment.json: Ray retries for minutes
+    return executor
 
 
 def experiment_graph(config: ExperimentConfig) -> JobGraph:

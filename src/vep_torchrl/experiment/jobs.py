@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from ..files import read_json
 from .config import (
     ExperimentConfig,
     _architecture,
@@ -84,8 +85,6 @@ def _values_job(config: dict[str, Any], begun: bool) -> None:
 
 
 def _pretrain_job(config: dict[str, Any], method: str, seed: int | None = None) -> None:
-    import json
-
     from ..data import OfflineDataset
     from ..data.dataset import check_fingerprint
     from ..pretrain import Pretrainer
@@ -96,7 +95,7 @@ def _pretrain_job(config: dict[str, Any], method: str, seed: int | None = None) 
     done, started = (run / "summary.json").exists(), (run / "config.json").exists()
     print(f"[pretrain] {method}{'' if seed is None else f', seed {seed}'} -> {run}: {_status(done, started)}")
     if done:  # reused only on the frames and values it was trained on
-        check_fingerprint(json.loads((run / "summary.json").read_text()).get("dataset_fingerprint"),
+        check_fingerprint(read_json(run / "summary.json", what="pretraining summary").get("dataset_fingerprint"),
                           OfflineDataset.load(root / "data").fingerprint,
                           f"{run} is finished", "restore the values it trained on, or use a new run_dir")
     else:
@@ -137,10 +136,8 @@ def _diagnosed_names(config: ExperimentConfig) -> list[str]:
 def _undiagnosed(config: ExperimentConfig, root: Path) -> list[str]:
     """The encoders that ``RUN/diagnostics`` lacks: all of them before it is written, then
     those of the methods and seeds added to the run since."""
-    import json
-
     file = root / "diagnostics" / "diagnostics.json"
-    before = set(json.loads(file.read_text())["encoders"]) if file.exists() else set()
+    before = set(read_json(file, what="diagnostics")["encoders"]) if file.exists() else set()
     return [name for name in _diagnosed_names(config) if name not in before]
 
 

@@ -28,11 +28,32 @@ from .graph import JobResult as JobResult
 from .graph import JobsFailedError as JobsFailedError
 from .graph import LocalExecutor as LocalExecutor
 from .graph import Resources as Resources
+from .graph import job_threads as job_threads
 from .graph import raise_for_failures as raise_for_failures
 from .graph import summary_table as summary_table
 from .ray_executor import RAY_DEFAULTS as RAY_DEFAULTS
 from .ray_executor import MissingExtraError as MissingExtraError
 from .ray_executor import RayExecutor as RayExecutor
 from .ray_executor import check_ray_settings as check_ray_settings
+from .ray_executor import check_reachable as check_reachable
 from .ray_executor import import_ray as import_ray
 from .ray_executor import init_ray as init_ray
+
+__all__ = [
+    "RAY_DEFAULTS",
+    "Job",
+    "JobGraph",
+    "JobResult",
+    "JobsFailedError",
+    "LocalExecutor",
+    "MissingExtraError",
+    "RayExecutor",
+    "Resources",
+    "check_ray_settings",
+    "check_reachable",
+    "import_ray",
+    "init_ray",
+    "job_threads",
+    "raise_for_failures",
+    "summary_table",
+]

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import contextlib
 import gc
-import json
 import os
 import socket
 import sys
@@ -16,9 +15,12 @@ from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any, TextIO
 
-from .graph import Job, JobGraph, JobResult, OnDone, Resources, summary_table
+from ..config_checks import check_at_most
+from ..data.schema import strict_json
+from .graph import MAX_CPUS, Job, JobGraph, JobResult, OnDone, Resources, job_threads, summary_table
 
-__all__ = ["RAY_DEFAULTS", "MissingExtraError", "RayExecutor", "check_ray_settings", "import_ray", "init_ray"]
+__all__ = ["RAY_DEFAULTS", "MissingExtraError", "RayExecutor", "check_ray_settings", "check_reachable", "import_ray",
+           "init_ray"]
 
 #: the ``ray`` section's settings and their defaults (docs/running_at_scale.md)
 RAY_DEFAULTS: dict[str, Any] = {"address": None, "num_cpus": None, "max_parallel": None, "retries": 2, "resources": {}}
@@ -26,11 +28,42 @@ RAY_DEFAULTS: dict[str, Any] = {"address": None, "num_cpus": None, "max_parallel
 
 class MissingExtraError(ImportError, RuntimeError):
     """An optional dependency is not installed; the message names the pip extra (the
-    command exits 1 with it)."""
+    command exits 1 with it).
+
+    An ``ImportError`` (so ``except ImportError`` catches it) and a ``RuntimeError``;
+    :func:`import_ray` raises it where Ray is missing.
+
+    Examples:
+        >>> import sys
+        >>> from vep_torchrl.jobs import MissingExtraError, import_ray
+        >>> saved = sys.modules.pop("ray", None)
+        >>> sys.modules["ray"] = None  # `import ray` now fails, as where Ray is not installed
+        >>> try:
+        ...     import_ray()
+        ... except MissingExtraError as err:
+        ...     print(err)
+        ... finally:
+        ...     del sys.modules["ray"]
+        ...     if saved is not None:
+        ...         sys.modules["ray"] = saved
+        executor: ray needs Ray, which is not installed: pip install 'vep-torchrl[ray]' (or pip install 'ray>=2.40,<3').
+        >>> issubclass(MissingExtraError, ImportError), issubclass(MissingExtraError, RuntimeError)
+        (True, True)
+    """
 
 
 def import_ray():
-    """The ``ray`` module, or a :class:`MissingExtraError` that names the extra to install."""
+    """The ``ray`` module, or a :class:`MissingExtraError` that names the extra to install.
+
+    Returns:
+        The ``ray`` module (imported, not initialised: :func:`init_ray` starts it).
+
+    Examples:
+        >>> from vep_torchrl.jobs import import_ray
+        >>> ray = import_ray()
+        >>> ray.__name__, callable(ray.init)
+        ('ray', True)
+    """
     try:
         import ray
     except ImportError:
@@ -46,16 +79,127 @@ def init_ray(address: str | None = None, num_cpus: int | None = None):
     The embedded Ray runs its jobs at this process's priority: Ray renices its workers to
     15 by default, which on a machine shared with other work starves them (the local
     executor's jobs run at the caller's priority). A cluster keeps the settings its nodes
-    were started with."""
+    were started with.
+
+    Args:
+        address: ``None`` for an embedded Ray on this machine; ``"auto"`` or
+            ``ray://HOST:PORT`` for a cluster.
+        num_cpus: the embedded Ray's CPUs (``None``: all of the machine's).
+
+    Returns:
+        The ``ray`` module, initialised (``ray.shutdown()`` stops it).
+
+    Examples:
+        An embedded Ray of one CPU (a :class:`RayExecutor` made now would run on it):
+
+        >>> from vep_torchrl.jobs import init_ray
+        >>> ray = init_ray(num_cpus=1)
+        >>> ray.is_initialized(), ray.cluster_resources()["CPU"]
+        (True, 1.0)
+        >>> ray.shutdown()
+        >>> ray.is_initialized()
+        False
+    """
     ray = import_ray()
     embedded = {"num_cpus": num_cpus, "_system_config": {"worker_niceness": 0}} if address is None else {}
     ray.init(address=address, include_dashboard=False, log_to_driver=False, logging_level="WARNING", **embedded)
     return ray
 
 
+def _cluster_address(address: str) -> tuple[str, int] | None:
+    """``(host, port)`` that ``address`` leads to: ``ray://HOST:PORT`` (the client server,
+    port 10001 by default), ``HOST:PORT`` (the GCS), ``auto`` (``RAY_ADDRESS``, else the
+    cluster this machine started, ``/tmp/ray/ray_current_cluster``); None for an ``auto``
+    that finds none."""
+    if address == "auto":
+        found = os.environ.get("RAY_ADDRESS", "").strip()
+        if not found or found == "auto":
+            try:
+                found = Path("/tmp/ray/ray_current_cluster").read_text().strip()
+            except OSError:
+                return None
+        address = found
+    client = address.startswith("ray://")
+    hostport = address.removeprefix("ray://").split("/")[0]
+    host, sep, port = hostport.rpartition(":")
+    if not sep:
+        host, port = hostport, "10001" if client else "6379"
+    if not port.isdigit() or not host:
+        raise ValueError(f"ray.address {address!r} is not HOST:PORT, ray://HOST:PORT or auto.")
+    return host.strip("[]"), int(port)
+
+
+def check_reachable(address: str | None, timeout_s: float = 5.0) -> None:
+    """Raise ``ConnectionError`` naming ``address`` unless a Ray cluster answers there
+    within ``timeout_s`` (a short TCP connect to its GCS or client server), so that an
+    experiment refuses within seconds, before it claims its folder (Ray itself retried
+    for minutes); ``None`` (an embedded Ray) needs none.
+
+    Args:
+        address: the ``ray.address`` setting: ``None``, ``auto``, ``HOST:PORT`` (the GCS)
+            or ``ray://HOST:PORT`` (the client server).
+        timeout_s: how long to wait for the connection.
+
+    Raises ``ValueError`` for an address of none of these forms.
+
+    Examples:
+        >>> from vep_torchrl.jobs import check_reachable
+        >>> check_reachable(None) is None  # an embedded Ray: nothing to reach
+        True
+        >>> check_reachable("127.0.0.1:1", timeout_s=1)  # no Ray cluster listens on port 1
+        Traceback (most recent call last):
+        ...
+        ConnectionError: no Ray cluster answers at ray.address '127.0.0.1:1' (127.0.0.1:1: ... within 1 s): start it,
+        or fix the address; nothing was written.
+        >>> check_reachable("ray://head:client")
+        Traceback (most recent call last):
+        ...
+        ValueError: ray.address 'ray://head:client' is not HOST:PORT, ray://HOST:PORT or auto.
+    """
+    if address is None:
+        return
+    target = _cluster_address(address)
+    if target is None:
+        raise ConnectionError("ray.address is auto, and no Ray cluster runs here (no RAY_ADDRESS, no "
+                              "/tmp/ray/ray_current_cluster): start one (ray start --head), give its address, or use "
+                              "ray.address: null for an embedded Ray; nothing was written.")
+    try:
+        with socket.create_connection(target, timeout=timeout_s):
+            pass
+    except OSError as err:
+        raise ConnectionError(f"no Ray cluster answers at ray.address {address!r} ({target[0]}:{target[1]}: "
+                              f"{err.strerror or err} within {timeout_s:g} s): start it, or fix the address; nothing "
+                              "was written.") from None
+
+
 def check_ray_settings(settings: Any, stages: tuple[str, ...] | list[str]) -> None:
     """Raise ``ValueError`` naming the setting where the ``ray`` section (over
-    :data:`RAY_DEFAULTS`) is wrong; ``resources`` may name only ``stages``."""
+    :data:`RAY_DEFAULTS`) is wrong; ``resources`` may name only ``stages``.
+
+    Args:
+        settings: the ``ray`` section (``address``, ``num_cpus``, ``max_parallel``,
+            ``retries``, ``resources``; each optional).
+        stages: the stages ``resources`` may set (each to :class:`Resources` settings).
+
+    Examples:
+        >>> from vep_torchrl.jobs import RAY_DEFAULTS, check_ray_settings
+        >>> sorted(RAY_DEFAULTS)
+        ['address', 'max_parallel', 'num_cpus', 'resources', 'retries']
+        >>> check_ray_settings({"num_cpus": 4, "resources": {"train": {"cpus": 2}}}, ["collect", "train"])
+        >>> check_ray_settings({"retries": -1}, ["train"])
+        Traceback (most recent call last):
+        ...
+        ValueError: ray.retries must be an integer >= 0, got -1.
+        >>> check_ray_settings({"address": "auto", "num_cpus": 4}, ["train"])
+        Traceback (most recent call last):
+        ...
+        ValueError: ray.num_cpus sizes an embedded Ray; a cluster (ray.address) has the CPUs its nodes were started
+        with: drop one of them.
+        >>> check_ray_settings({"resources": {"trian": {"cpus": 2}}}, ["collect", "train"])
+        Traceback (most recent call last):
+        ...
+        ValueError: ray.resources: unknown stage 'trian'; the stages are ['collect', 'train'].
+    """
     if not isinstance(settings, Mapping):
         raise ValueError(f"ray must be a mapping of {sorted(RAY_DEFAULTS)}, got {settings!r}.")
     unknown = sorted(set(settings) - set(RAY_DEFAULTS))
@@ -72,6 +216,9 @@ def check_ray_settings(settings: Any, stages: tuple[str, ...] | list[str]) -> No
             continue
         if isinstance(value, bool) or not isinstance(value, int) or value < low:
             raise ValueError(f"ray.{name} must be an integer >= {low}{'' if name == 'retries' else ' or null'}, got {value!r}.")
+    check_at_most("ray.num_cpus", settings.get("num_cpus"), MAX_CPUS, "the CPUs of an embedded Ray on this machine")
+    check_at_most("ray.max_parallel", settings.get("max_parallel"), 100_000)
+    check_at_most("ray.retries", settings.get("retries"), 100)
     if address is not None and settings.get("num_cpus") is not None:
         raise ValueError("ray.num_cpus sizes an embedded Ray; a cluster (ray.address) has the CPUs its nodes were "
                          "started with: drop one of them.")
@@ -113,13 +260,7 @@ def _output_to(log: Path) -> Iterator[None]:
 def _run_in_worker(job: Job, log: str, attempt: int) -> dict[str, Any]:
     """Run ``job`` in a Ray worker: its output to ``log``, its threads from its CPUs;
     returns its value and how long it took (measured here, not counting the queue)."""
-    import torch
-
-    threads = job.resources.threads
-    # for the child processes a job starts (env workers) and libraries reading them at first use
-    os.environ.update(OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
-    torch.set_num_threads(threads)
-    with _output_to(Path(log)):
+    with job_threads(job.resources) as threads, _output_to(Path(log)):
         print(f"== {job.name}: attempt {attempt}, pid {os.getpid()} on {socket.gethostname()}, {threads} thread(s), "
               f"{time.strftime('%Y-%m-%d %H:%M:%S')} ==", flush=True)
         started, started_at = time.perf_counter(), time.time()
@@ -207,6 +348,25 @@ class RayExecutor:
         retries: how many times a failed or killed job is run again before it fails for good.
         out: where the progress lines and the summary table go.
         poll_s: how often the progress lines are redrawn.
+
+    ``run(graph, on_done=None)`` starts Ray if this process has none (and stops it after),
+    runs the graph and returns ``{name: JobResult}`` in graph order; it raises nothing for
+    failed jobs (:func:`raise_for_failures`). The settings are checked when the executor
+    is made (:func:`check_ray_settings`), and Ray must be installed (:func:`import_ray`).
+
+    Examples:
+        >>> import tempfile
+        >>> from vep_torchrl.jobs import RayExecutor
+        >>> executor = RayExecutor(tempfile.mkdtemp(), num_cpus=2, max_parallel=2, retries=1)
+        >>> executor.num_cpus, executor.max_parallel, executor.retries, executor.ray.__name__
+        (2, 2, 1, 'ray')
+        >>> RayExecutor(tempfile.mkdtemp(), retries=-1)
+        Traceback (most recent call last):
+        ...
+        ValueError: ray.retries must be an integer >= 0, got -1.
+
+        ``executor.run(graph)`` then starts an embedded Ray of two CPUs for the graph (seconds
+        of start-up, so not run here; tests/test_jobs.py runs graphs on a real local Ray).
     """
 
     def __init__(self, log_dir: str | os.PathLike, *, address: str | None = None, num_cpus: int | None = None,
@@ -235,7 +395,7 @@ class RayExecutor:
                 ray.shutdown()
         ordered = {name: results[name] for name in graph.names}
         self.log_dir.mkdir(parents=True, exist_ok=True)
-        (self.log_dir / "summary.json").write_text(json.dumps([r.row() for r in ordered.values()], indent=2))
+        (self.log_dir / "summary.json").write_text(strict_json([r.row() for r in ordered.values()], indent=2))
         print(summary_table(ordered), file=self.out, flush=True)
         return ordered
 

@@ -10,6 +10,7 @@ import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 
+from ..config_checks import check_number
 from ..data.schema import PIXELS, VALUE
 from .base import EmbeddingLoss, in_open_unit
 
@@ -76,6 +77,8 @@ class ContrastiveLoss(EmbeddingLoss):
             raise ValueError(f"match must be 'sample' (the authors' labels) or 'value' (pairs by value), got {match!r}.")
         if match == "value" and not in_open_unit(v_thresh):
             raise ValueError(f"match='value' needs v_thresh in (0, 1) (loss.v_thresh=0.1 in a config), got {v_thresh!r}.")
+        check_number("pos_margin", pos_margin, low=0)
+        check_number("neg_margin", neg_margin, low=0)
         self.pos_margin = float(pos_margin)
         self.neg_margin = float(neg_margin)
         self.match = match

@@ -6,6 +6,7 @@ import torch
 import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 
+from ..config_checks import check_number
 from .base import EmbeddingLoss
 
 __all__ = ["InfoNCELoss"]
@@ -53,8 +54,7 @@ class InfoNCELoss(EmbeddingLoss):
 
     def __init__(self, encoder, *, temperature: float = 0.1, in_batch: bool = True):
         super().__init__(encoder)
-        if temperature <= 0:
-            raise ValueError(f"temperature must be > 0, got {temperature}.")
+        check_number("temperature", temperature, low=0, low_open=True)
         self.temperature = float(temperature)
         self.in_batch = bool(in_batch)
 

@@ -11,6 +11,7 @@ import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 
+from ..config_checks import check_number
 from ..data.schema import EPISODE, PIXELS, STEP, VALUE
 from .base import EmbeddingLoss, in_open_unit
 
@@ -291,8 +292,7 @@ class TripletLoss(EmbeddingLoss):
         normalize: bool = False,
     ):
         super().__init__(encoder)
-        if margin < 0:
-            raise ValueError(f"margin must be >= 0, got {margin}.")
+        check_number("margin", margin, low=0)  # nan or inf was a loss of nan at step 0
         pair_distance(torch.zeros(1, 1), torch.zeros(1, 1), distance)  # validates the name
         if mining not in MINING:
             raise ValueError(f"mining must be one of {MINING}, got {mining!r}.")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDict, TensorDictBase
 
+from ..config_checks import check_number
 from .base import EmbeddingLoss
 
 __all__ = ["VIPLoss"]
@@ -67,6 +68,8 @@ class VIPLoss(EmbeddingLoss):
             raise ValueError(f"gamma must lie in (0, 1), got {gamma}.")
         if num_negatives < 0:
             raise ValueError(f"num_negatives must be >= 0, got {num_negatives}.")
+        for name, value in (("l1", l1), ("l2", l2), ("eps", eps)):
+            check_number(name, value, low=0)
         self.gamma, self.num_negatives, self.l1, self.l2, self.eps = float(gamma), int(num_negatives), float(l1), float(l2), float(eps)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:

@@ -18,7 +18,8 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save
 
 from ..data.memmap_io import umask_mode, write_atomic
-from ..data.schema import package_versions
+from ..data.schema import package_versions, strict_json
+from ..files import read_json
 from .encoders import ENCODERS, ImageEncoder
 
 __all__ = ["CHECKPOINT_FORMAT", "load_encoder", "read_checkpoint_config", "save_encoder"]
@@ -75,7 +76,7 @@ def save_encoder(encoder: ImageEncoder, path: str | os.PathLike, **extra: Any) -
     try:
         os.chmod(tmp, umask_mode(folder=True))  # mkdtemp makes it 0700: readable by its writer alone
         write_atomic(tmp / WEIGHTS_FILE, weights)
-        write_atomic(tmp / CONFIG_FILE, json.dumps(config, indent=2, default=str).encode())
+        write_atomic(tmp / CONFIG_FILE, strict_json(config, indent=2, default=str).encode())
         if path.exists():
             old = path.with_name(f".{path.name}.old")
             shutil.rmtree(old, ignore_errors=True)
@@ -122,7 +123,7 @@ def read_checkpoint_config(path: str | os.PathLike) -> dict[str, Any]:
             "(written by save_encoder or vep pretrain)."
         )
     try:
-        config = json.loads(file.read_text())
+        config = read_json(file, what="encoder config")
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise ValueError(f"{file} is corrupted ({err}); re-export the checkpoint.") from err
     if not isinstance(config, dict):

@@ -8,6 +8,15 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from ..config import YamlConfig
+from ..config_checks import (
+    MAX_COUNT,
+    MAX_SEED,
+    MAX_WIDTH,
+    check_at_most,
+    check_number,
+    check_threads,
+    near_misses,
+)
 from ..devices import check_amp, check_device
 from ..runs import check_logger
 
@@ -17,6 +26,8 @@ __all__ = ["PROBE_DEFAULTS", "PretrainConfig"]
 #: valued frames embedded per task, the split's seed, a dataset of unseen tasks ("": none),
 #: value-matched triplets of held-out episodes scored for the triplet accuracy (0: none)
 PROBE_DEFAULTS: dict[str, Any] = {"every": 0, "held_out": 0.1, "frames_per_task": 1000, "seed": 0, "unseen": "", "triplets": 2048}
+#: the most frames per task or triplets the probe embeds (each is a frame through the encoder)
+MAX_PROBE = 10**7
 
 
 @dataclass
@@ -117,10 +128,15 @@ class PretrainConfig(YamlConfig):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}.")
+        for name, high in (("steps", MAX_COUNT), ("batch_size", 1 << 20), ("checkpoint_every", MAX_COUNT),
+                           ("log_every", MAX_COUNT), ("keep_checkpoints", 1000), ("frame_stack", 64)):
+            check_at_most(name, getattr(self, name), high)
         if self.batch_size < 2:
             raise ValueError(f"batch_size must be >= 2 (the collapse monitor measures the spread of a batch), got {self.batch_size}.")
         if not isinstance(self.prefetch, int) or self.prefetch < 0:
             raise ValueError(f"prefetch must be an integer >= 0, got {self.prefetch!r}.")
+        check_at_most("prefetch", self.prefetch, 64, "batches held ahead in memory")
+        check_number("seed", self.seed, low=0, high=MAX_SEED, integer=True)
         check_logger(self.logger)
         check_device(self.device)
         check_amp(self.amp)
@@ -131,16 +147,20 @@ class PretrainConfig(YamlConfig):
             raise ValueError(f"on_collapse must be 'warn' or 'stop', got {self.on_collapse!r}.")
         unknown = sorted(set(self.probe) - set(PROBE_DEFAULTS))
         if unknown:
-            raise ValueError(f"unknown probe setting(s) {unknown}; known: {sorted(PROBE_DEFAULTS)}.")
+            raise ValueError(f"unknown probe setting(s) {unknown}; known: {sorted(PROBE_DEFAULTS)}."
+                             f"{near_misses(unknown, PROBE_DEFAULTS)}")
         every = self.probe_settings["every"]
         if not isinstance(every, int) or isinstance(every, bool) or every < 0:
             raise ValueError(f"probe.every must be an integer >= 0 (0: no online probe), got {every!r}.")
+        check_at_most("probe.every", every, MAX_COUNT)
         if self.threads is not None and (not _is_int(self.threads) or self.threads < 1):
             raise ValueError(f"threads must be an integer >= 1, or null (torch's default), got {self.threads!r}.")
+        check_threads("threads", self.threads)
         if not _is_number(self.collapse_spread) or not 0.0 < self.collapse_spread < 1.0:
             raise ValueError(f"collapse_spread must be in (0, 1) (a ratio to the starting spread), got {self.collapse_spread!r}.")
         if not _is_int(self.collapse_patience) or self.collapse_patience < 1:
             raise ValueError(f"collapse_patience must be an integer >= 1, got {self.collapse_patience!r}.")
+        check_at_most("collapse_patience", self.collapse_patience, MAX_COUNT)
         self._validate_probe()
         self._validate_optimizer()
         from ..transforms.augment import make_augmentation
@@ -149,6 +169,7 @@ class PretrainConfig(YamlConfig):
         embed_dim = self.encoder.get("embed_dim")
         if embed_dim is not None and (not _is_int(embed_dim) or embed_dim < 1):
             raise ValueError(f"encoder.embed_dim must be an integer >= 1, got {embed_dim!r}.")
+        check_at_most("encoder.embed_dim", embed_dim, MAX_WIDTH)
         self._validate_v_thresh()
         self._validate_keywords()
 
@@ -156,7 +177,7 @@ class PretrainConfig(YamlConfig):
         """The ``sampler``, ``loss`` and ``encoder`` sections' keys against the keyword
         arguments of the method's sampler and loss and of the encoder class (a method
         registered after the config is read is checked when the run builds it)."""
-        from ..config_checks import check_keywords
+        from ..config_checks import check_keywords, check_like_defaults
         from ..models.encoders import ENCODERS
         from .methods import METHODS
 
@@ -166,9 +187,11 @@ class PretrainConfig(YamlConfig):
                 name = getattr(target, "__name__", repr(target))
                 check_keywords(section, getattr(self, section), target, what=f"{name} (method {self.method!r})",
                                skip=("encoder",))
+                check_like_defaults(section, getattr(self, section), target)  # loss.margin=nan: a string, not a number
         cls = ENCODERS.get(self.encoder.get("class"))
         if cls is not None:
             check_keywords("encoder", [k for k in self.encoder if k != "class"], cls, what=cls.__name__)
+            check_like_defaults("encoder", {k: v for k, v in self.encoder.items() if k != "class"}, cls)
 
     def _validate_probe(self) -> None:
         probe = self.probe_settings
@@ -179,12 +202,13 @@ class PretrainConfig(YamlConfig):
             raise ValueError(f"probe.held_out is the share of episodes held out, in (0, 1); got {held_out!r}.")
         if not _is_int(frames) or frames < 10:
             raise ValueError(f"probe.frames_per_task must be an integer >= 10, got {frames!r}.")
-        if not _is_int(seed):
-            raise ValueError(f"probe.seed must be an integer, got {seed!r}.")
+        check_at_most("probe.frames_per_task", frames, MAX_PROBE)
+        check_number("probe.seed", seed, low=0, high=MAX_SEED, integer=True)
         if not isinstance(unseen, str):
             raise ValueError(f"probe.unseen is a dataset folder of unseen tasks ('': none), got {unseen!r}.")
         if not _is_int(probe["triplets"]) or probe["triplets"] < 0:
             raise ValueError(f"probe.triplets is how many held-out triplets to score (0: none), got {probe['triplets']!r}.")
+        check_at_most("probe.triplets", probe["triplets"], MAX_PROBE)
 
     def _validate_optimizer(self) -> None:
         import inspect
@@ -199,7 +223,8 @@ class PretrainConfig(YamlConfig):
         known = set(inspect.signature(classes[name.lower()]).parameters) - {"self", "params"}
         unknown = sorted(set(spec) - known - {"name"}, key=str)
         if unknown:
-            raise ValueError(f"unknown optimizer setting(s) {unknown} for {name}; known: {sorted(known | {'name'})}.")
+            raise ValueError(f"unknown optimizer setting(s) {unknown} for {name}; known: {sorted(known | {'name'})}."
+                             f"{near_misses(unknown, known)}")
         lr = spec.get("lr", 1e-3)
         if not _is_number(lr) or not 0.0 < lr < math.inf:
             raise ValueError(f"optimizer.lr must be a finite number > 0, got {lr!r}.")

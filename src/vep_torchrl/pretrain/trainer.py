@@ -45,6 +45,7 @@ from ..devices import (
     restore_cuda_rng_state,
     to_device,
 )
+from ..files import read_json
 from ..models.checkpoint import save_encoder
 from ..models.encoders import ImageEncoder, build_encoder, encoder_parameters
 from ..plugins import check_plugins_unchanged, plugin_records
@@ -170,7 +171,7 @@ class Pretrainer:
         self.probe, self.probe_curve = None, []
         probe = config.probe_settings
         if probe["every"]:
-            unseen = OfflineDataset.load(probe["unseen"]).check() if probe["unseen"] else None
+            unseen = OfflineDataset.load(probe["unseen"]).check().check_other_than(self.dataset, "probe.unseen") if probe["unseen"] else None
             self.probe = OnlineProbe(self.dataset, held_out=probe["held_out"], frames_per_task=probe["frames_per_task"],
                                      seed=probe["seed"], unseen=unseen, triplets=probe["triplets"], v_thresh=config.triplet_v_thresh)
             drawing = SubsetSampler(drawing, self.probe.train_rows)  # held-out episodes are never drawn
@@ -283,7 +284,7 @@ class Pretrainer:
         file = latest / f"trainer_rank{self.rank}.pt"
         if not file.exists():
             raise FileNotFoundError(f"{latest} has no state for rank {self.rank}: resume with the same number of processes.")
-        provenance = json.loads((latest / "config.json").read_text())
+        provenance = read_json(latest / "config.json", what="checkpoint config")
         check_fingerprint(provenance.get("dataset", {}).get("fingerprint"), self.dataset.fingerprint,
                           f"--resume: {self.run_dir} trained on {self.config.dataset} up to step {provenance.get('step')}",
                           "restore the values it trained on (or recompute them with the same settings), or start a new run_dir")
@@ -410,7 +411,7 @@ class Pretrainer:
         cfg = self.config
         finished = self.run_dir / "summary.json"
         if finished.exists():  # resuming a run that had ended, at its last step or stopped on a collapse
-            summary = json.loads(finished.read_text())
+            summary = read_json(finished, what="pretraining summary")
             if self.step >= cfg.steps or summary.get("stopped"):
                 return summary
         if self.rank == 0:

@@ -6,6 +6,7 @@ import math
 from dataclasses import dataclass, field
 
 from ..config import check_fields
+from ..config_checks import MAX_SEED, MAX_WIDTH, check_at_most, check_number
 
 __all__ = ["PPOConfig"]
 
@@ -111,6 +112,11 @@ class PPOConfig:
                 raise ValueError(f"ppo.{name} must be a finite number >= 0, got {getattr(self, name)!r}.")
         if self.clip_value is not None and not 0.0 < self.clip_value < math.inf:
             raise ValueError(f"ppo.clip_value must be a finite number > 0, or null (no value clipping), got {self.clip_value!r}.")
+        for name, high in (("num_envs", 4096), ("frames_per_batch", 10**8), ("total_frames", 10**12), ("epochs", 1000),
+                           ("minibatch", 10**8), ("num_frames", 64), ("frame_stack", 64), ("hidden", MAX_WIDTH),
+                           ("embedding_norm", 10**8), ("sequence_length", 10**8), ("collector_workers", 4096)):
+            check_at_most(f"ppo.{name}", getattr(self, name), high)
+        check_number("ppo.seed", self.seed, low=0, high=MAX_SEED, integer=True)
         if self.frames_per_batch % self.num_envs:
             raise ValueError(
                 f"ppo.frames_per_batch ({self.frames_per_batch}) must be a multiple of ppo.num_envs ({self.num_envs})."

@@ -27,6 +27,7 @@ import torch
 from tqdm import tqdm
 
 from ..config import YamlConfig
+from ..config_checks import MAX_COUNT, MAX_SEED, MAX_WIDTH, check_at_most, check_number, check_threads
 from ..data.schema import PIXELS, package_versions, write_json_atomic
 from ..devices import (
     check_amp,
@@ -36,6 +37,7 @@ from ..devices import (
     resolve_device,
     restore_cuda_rng_state,
 )
+from ..files import read_json, read_text_bounded
 from ..models import build_encoder, load_encoder
 from ..models.encoders import encoder_parameters
 from ..plugins import check_plugins_unchanged, plugin_records
@@ -151,6 +153,13 @@ class TrainConfig(YamlConfig):
         for name in ("eval_max_steps", "keep_checkpoints"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {getattr(self, name)!r}.")
+        for name, high in (("eval_every", 10**12), ("eval_episodes", 10**6), ("checkpoint_every", 10**12),
+                           ("eval_max_steps", MAX_COUNT), ("keep_checkpoints", 1000)):
+            check_at_most(name, getattr(self, name), high)
+        check_number("seed", self.seed, low=0, high=MAX_SEED, integer=True)
+        check_threads("threads", self.threads)
+        embed_dim = self.encoder_arch.get("embed_dim")
+        check_number("encoder_arch.embed_dim", embed_dim, low=1, high=MAX_WIDTH, integer=True, null=True)
         check_logger(self.logger)
         check_device(self.device)
         check_amp(self.amp)
@@ -416,7 +425,7 @@ def load_trained(run_dir: str | Path, *, frames: int | None = None, device: str 
     if not found:
         raise FileNotFoundError(f"{run_dir} holds no complete checkpoint: train it with checkpoint_every or to its end.")
     if frames is not None:
-        kept = {int((p / COMPLETE).read_text()): p for p in found}
+        kept = {int(read_text_bounded(p / COMPLETE, what="checkpoint marker", max_bytes=4096)): p for p in found}
         if int(frames) not in kept:
             raise FileNotFoundError(f"{run_dir} has no checkpoint at {frames} frames; it keeps {sorted(kept)}.")
         found = [kept[int(frames)]]
@@ -428,9 +437,7 @@ def load_trained(run_dir: str | Path, *, frames: int | None = None, device: str 
 
 
 def _read_json(path: Path) -> dict:
-    import json
-
-    return json.loads(path.read_text())
+    return read_json(path, what="run record")
 
 
 def _resume(config: TrainConfig, ppo: PPO) -> dict[str, Any]:

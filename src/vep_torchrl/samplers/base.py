@@ -22,6 +22,9 @@ from tensordict import TensorDictBase
 from torchrl.data.replay_buffers import Sampler
 from torchrl.data.replay_buffers.storages import Storage, TensorStorage
 
+from ..data.schema import strict_json
+from ..files import read_json
+
 __all__ = ["IndexedSampler"]
 
 _STATE_FILE = "sampler_state.json"
@@ -269,13 +272,13 @@ class IndexedSampler(Sampler):
         path = Path(path)
         path.mkdir(parents=True, exist_ok=True)
         payload = {"class": type(self).__name__, "config": self.config(), "state": self.state_dict()}
-        (path / _STATE_FILE).write_text(json.dumps(payload, indent=2))
+        (path / _STATE_FILE).write_text(strict_json(payload, indent=2))
 
     def loads(self, path) -> None:
         file = Path(path) / _STATE_FILE
         if not file.exists():
             raise FileNotFoundError(f"no sampler state at {file}: was it written by {type(self).__name__}.dumps?")
-        payload = json.loads(file.read_text())
+        payload = read_json(file, what="sampler state")
         if payload.get("class") != type(self).__name__:
             raise ValueError(f"{file} holds the state of a {payload.get('class')}, not of a {type(self).__name__}.")
         if payload.get("config") != json.loads(json.dumps(self.config())):

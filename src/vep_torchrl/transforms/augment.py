@@ -17,12 +17,15 @@ resumed run draws the same shifts as an uninterrupted one.
 
 from __future__ import annotations
 
+import math
+import numbers
 from typing import Any
 
 import torch
 from tensordict import TensorDictBase
 from torchrl.envs.transforms import Transform
 
+from ..config_checks import near_misses
 from ..data.schema import PIXELS
 
 __all__ = ["AUGMENTATIONS", "RandomShift", "make_augmentation"]
@@ -58,8 +61,9 @@ class RandomShift(Transform):
     """
 
     def __init__(self, pad: int = 4, in_keys=(PIXELS,), *, seed: int | None = None):
-        if isinstance(pad, bool) or int(pad) != pad or pad < 1:
-            raise ValueError(f"RandomShift's pad is a whole number of pixels >= 1, got {pad!r}.")
+        if (isinstance(pad, bool) or not isinstance(pad, numbers.Real) or not math.isfinite(pad) or int(pad) != pad
+                or not 1 <= pad <= 1024):
+            raise ValueError(f"RandomShift's pad (augment.pad) is a whole number of pixels from 1 to 1024, got {pad!r}.")
         super().__init__(in_keys=list(in_keys), out_keys=list(in_keys))
         self.pad = int(pad)
         self.generator = None if seed is None else torch.Generator().manual_seed(int(seed))
@@ -101,5 +105,6 @@ def make_augmentation(spec: dict[str, Any], *, seed: int) -> RandomShift | None:
         return None
     if kind == "shift" and set(spec) <= {"pad"}:
         return RandomShift(spec.get("pad", 4), seed=seed)
+    hint = near_misses([kind], ("none", "shift")) if kind not in ("none", "shift") else near_misses(set(spec) - {"pad"}, ("pad",))
     raise ValueError(f"bad augment spec {dict(kind=kind, **spec)!r}: use {{kind: none}} or {{kind: shift, pad: 4}} "
-                     "(DrQ-style random shift by up to pad pixels).")
+                     f"(DrQ-style random shift by up to pad pixels).{hint}")
