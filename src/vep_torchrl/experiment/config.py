@@ -314,7 +314,33 @@ def check_steps(config: ExperimentConfig, root: Path) -> None:
     Where the jobs run on this machine (``executor: local``, or Ray embedded here), each
     section's ``device`` and ``amp`` are resolved here too (:func:`_check_devices`); the
     nodes of a Ray cluster (``ray.address``) are not this machine, so there a job's device
-    is resolved by the job itself."""
+    is resolved by the job itself.
+
+    Args:
+        config: the experiment.
+        root: its folder (``run_dir``), where the steps' outputs would go; nothing is written.
+
+    Raises ``ValueError`` naming the step and the setting.
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> from vep_torchrl.experiment import ExperimentConfig, check_steps
+        >>> root = Path(tempfile.mkdtemp())
+        >>> check_steps(ExperimentConfig.load(None, [f"run_dir={root}"]), root)  # every step's settings build
+        >>> check_steps(ExperimentConfig.load(None, [f"run_dir={root}", "values={gama: 0.9}"]), root)
+        Traceback (most recent call last):
+        ...
+        ValueError: values: unknown setting(s) ['gama']; add_values takes ['allow_open_end', 'binarize',
+        'gamma', 'normalize', 'reset_on_reward'].
+        >>> check_steps(ExperimentConfig.load(None, [f"run_dir={root}", "pretrain.stpes=10"]), root)
+        Traceback (most recent call last):
+        ...
+        ValueError: pretrain (vep): unknown config key(s) ['stpes']; known keys: [...]. Did you mean 'steps'
+        for 'stpes'?
+        >>> list(root.iterdir())
+        []
+    """
     import inspect
 
     from ..data import OfflineDataset

@@ -68,7 +68,30 @@ def run_experiment(config: ExperimentConfig) -> dict[str, Any]:
     Every step's settings are checked first; ``run_dir`` is locked while it runs and must
     be new, empty or an experiment's. With ``executor: ray`` a job that fails for good is
     reported with its log while the jobs that do not depend on it go on; then
-    :class:`~vep_torchrl.jobs.JobsFailedError` names every failed and skipped job."""
+    :class:`~vep_torchrl.jobs.JobsFailedError` names every failed and skipped job.
+
+    Args:
+        config: the experiment; its ``executor`` picks the executor that runs
+            :func:`experiment_graph`'s jobs.
+
+    Returns:
+        The report of the ``report`` job (what ``RUN/report/report.json`` holds).
+
+    Examples:
+        A bad step's setting is refused before anything is written (a real run collects,
+        pretrains and trains PPO: minutes, even at the smallest budgets):
+
+        >>> import os, tempfile
+        >>> from vep_torchrl.experiment import ExperimentConfig, run_experiment
+        >>> run_dir = os.path.join(tempfile.mkdtemp(), "exp")
+        >>> config = ExperimentConfig.load(None, [f"run_dir={run_dir}", "train.ppo.total_frame=4096"])
+        >>> run_experiment(config)
+        Traceback (most recent call last):
+        ...
+        ValueError: train (vep on Phoenix, seed 0): unknown ppo setting(s) ['total_frame']; known: [...].
+        >>> os.path.exists(run_dir)
+        False
+    """
     root = Path(config.run_dir)
     with open_run_dir(root, "experiment", resume=(root / "experiment.json").exists()) as lock:
         try:
@@ -107,7 +130,33 @@ def experiment_graph(config: ExperimentConfig) -> JobGraph:
     seed), the report. Each depends only on what it reads: PPO on the pretraining of its
     encoder (``random`` and ``e2e`` on nothing), the held-out data on the agents that play
     it, the diagnostics on every pretraining, the report on every PPO run and the
-    diagnostics."""
+    diagnostics.
+
+    Args:
+        config: the experiment.
+
+    Returns:
+        The :class:`~vep_torchrl.jobs.JobGraph`; each job's kwargs are plain data (the
+        config's dict and its own method, game and seed), and its resources are the
+        config's for its stage (:meth:`ExperimentConfig.resources`).
+
+    Examples:
+        >>> import tempfile
+        >>> from vep_torchrl.experiment import ExperimentConfig, experiment_graph
+        >>> config = ExperimentConfig.load(None, [f"run_dir={tempfile.mkdtemp()}", "methods=[vep, random]",
+        ...                                       "diagnostics={}", "ray.resources.train.memory_gb=2"])
+        >>> graph = experiment_graph(config)
+        >>> graph.names
+        ['collect', 'values', 'pretrain/vep', 'train/vep/Phoenix/seed_0', 'train/random/Phoenix/seed_0',
+         'report']
+        >>> graph["train/vep/Phoenix/seed_0"].deps, graph["train/random/Phoenix/seed_0"].deps
+        (('pretrain/vep',), ())
+        >>> graph["report"].deps
+        ('train/vep/Phoenix/seed_0', 'train/random/Phoenix/seed_0')
+        >>> job = graph["train/vep/Phoenix/seed_0"]
+        >>> job.kwargs["method"], job.kwargs["seed"], job.resources.memory_gb
+        ('vep', 0, 2)
+    """
     root = Path(config.run_dir)
     spec = {"config": config.to_dict()}
     graph = JobGraph()
