@@ -53,6 +53,9 @@ SETTINGS.update({f"{name}_norm": {**spec, "embedding_norm": 4096} for name, spec
 # EpisodicLifeEnv: what CleanRL, RLlib's Atari wrappers and TorchRL's PPO example train with)
 SETTINGS.update({f"{name}_life": {**SETTINGS[name], "env_kwargs": {"episodic_life": True}}
                  for name in ("cleanrl_norm", "cleanrl_lr1e-3_norm")})
+# and with two hidden layers of 256 in each head (ppo.hidden) instead of one linear layer: RLlib's
+# default model for a vector observation, which the authors' PPO on frozen embeddings would get
+SETTINGS.update({f"{name}_mlp": {**SETTINGS[name], "hidden": 256} for name in ("cleanrl_norm_life", "cleanrl_lr1e-3_norm_life")})
 #: what every run shares: one worker thread, no collector processes (two runs share the 2 cores)
 COMMON = {"threads": 1, "eval_episodes": 8, "checkpoint_every": 50_000, "logger": "csv"}
 
