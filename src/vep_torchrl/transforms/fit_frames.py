@@ -13,18 +13,14 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import torch
-from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
-from torchrl.data import Bounded, Composite, Unbounded
-from torchrl.envs.transforms import ObservationTransform
 
-from ..data.schema import PIXELS
-from .frames import GrayFrames, ResizeFrames
+from .frames import GrayFrames, ResizeFrames, _FrameTransform
 
 __all__ = ["FitFrames"]
 
 
-class FitFrames(ObservationTransform):
+class FitFrames(_FrameTransform):
     """Bring frames to ``shape`` (``[C, H, W]``): channels first, RGB to gray, resized.
 
     Args:
@@ -67,21 +63,13 @@ class FitFrames(ObservationTransform):
         shape = tuple(int(v) for v in shape)
         if len(shape) != 3 or min(shape) < 1:
             raise ValueError(f"FitFrames takes the encoder's input shape (C, H, W), got {shape}.")
-        in_keys = [PIXELS] if in_keys is None else list(in_keys)
-        out_keys = list(in_keys) if out_keys is None else list(out_keys)
-        if len(in_keys) != len(out_keys):
-            raise ValueError(f"in_keys {in_keys} and out_keys {out_keys} must pair up one to one.")
-        super().__init__(in_keys=in_keys, out_keys=out_keys)
-        self.shape, self.channels_last, self.mode = shape, channels_last, mode
+        super().__init__(in_keys, out_keys, channels_last)
+        self.shape, self.mode = shape, mode
         # a tuple, not attributes: the steps are helpers, not transforms of this one's parent
         self._ops = (GrayFrames(channels_last=False), ResizeFrames(height=shape[1], width=shape[2], mode=mode,
                                                                    channels_last=False))
 
-    def _is_channels_last(self, frames: Sequence[int]) -> bool:
-        if len(frames) < 3:
-            raise ValueError(f"FitFrames takes frames of at least 3 dimensions, got shape {tuple(frames)}.")
-        if self.channels_last is not None:
-            return self.channels_last
+    def _guess_channels_last(self, frames: Sequence[int]) -> bool:
         first, last, c = frames[-3], frames[-1], self.shape[0]
         if first in (1, 3, c):
             return False
@@ -94,7 +82,7 @@ class FitFrames(ObservationTransform):
 
     def steps(self, frames: Sequence[int]) -> list[str]:
         """What frames of shape ``frames`` go through, in order (empty: they fit already)."""
-        channels_last = self._is_channels_last(frames)
+        channels_last = self._channel_dim(frames) == -1
         c, h, w = self.shape
         n, size = (frames[-1], tuple(frames[-3:-1])) if channels_last else (frames[-3], tuple(frames[-2:]))
         if n != c and not (n == 3 and c == 1):
@@ -119,32 +107,9 @@ class FitFrames(ObservationTransform):
             frames = resize._apply_transform(frames)
         return frames.contiguous()
 
-    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        tolerant = self.missing_tolerance
-        self.set_missing_tolerance(True)  # a partial reset may carry no frames
-        try:
-            return self._call(tensordict_reset)
-        finally:
-            self.set_missing_tolerance(tolerant)
-
-    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        for in_key, out_key in zip(self.in_keys, self.out_keys, strict=True):
-            if in_key not in observation_spec.keys(include_nested=True):
-                raise KeyError(f"FitFrames reads {in_key!r}, which the env does not observe; its observations: "
-                               f"{list(observation_spec.keys(True, True))}.")
-            spec = observation_spec[in_key]
-            shape = torch.Size([*spec.shape[:-3], *self.shape])
-            if isinstance(spec, Bounded):
-                # every step maps bounds to bounds (a permutation, non-negative weights, convex resizing)
-                low, high = self._apply_transform(spec.space.low), self._apply_transform(spec.space.high)
-                observation_spec[out_key] = Bounded(low=low, high=high, shape=shape, dtype=spec.dtype, device=spec.device)
-            elif isinstance(spec, Unbounded):
-                self.steps(spec.shape)  # refuses frames no step fits, when the spec is built
-                observation_spec[out_key] = Unbounded(shape=shape, dtype=spec.dtype, device=spec.device)
-            else:
-                raise TypeError(f"FitFrames transforms image specs (Bounded or Unbounded); {in_key!r} is a "
-                                f"{type(spec).__name__}.")
-        return observation_spec
+    def _out_shape(self, shape):
+        self.steps(shape)  # refuses frames no step fits, when the spec is built
+        return torch.Size([*shape[:-3], *self.shape])
 
     def __repr__(self) -> str:
         return (f"{type(self).__name__}(shape={self.shape}, in_keys={self.in_keys}, out_keys={self.out_keys}, "
