@@ -27,7 +27,7 @@ def test_sticky_repeats_and_mixture_weights_over_many_draws():
 
 @pytest.mark.parametrize("spec", [{"kind": "greedy"}, {"kind": "random", "eps": 0.1}, {"kind": "mixture", "components": [{"kind": "random"}], "weights": [-1]}])
 def test_bad_policies_fail_before_anything_is_written(tmp_path, spec):
-    with pytest.raises(ValueError, match=r"bad behaviour policy|one non-negative weight"):
+    with pytest.raises(ValueError, match=r"bad behaviour policy|one (finite, )?non-negative weight"):
         collect_atari(str(tmp_path / "d"), ["SpaceInvaders"], 100, policy=spec)
     assert not (tmp_path / "d").exists()
 

@@ -280,12 +280,10 @@ def test_task_names_read_from_a_file_are_escaped_when_printed(toy, capsys):
 
 # -- settings that imply absurd memory or data are refused before anything is allocated ------------
 @pytest.mark.parametrize("setting, message", [
-    ("encoder.embed_dim=1000000000", r"^error: encoder \{'class': 'ConvEncoder', 'embed_dim': 1000000000\} \(3,137,000,071,840 "
-     r"parameters, 16 bytes each to train\) with batch_size=4 \(3 x \[1, 84, 84\] float frames a sample\) needs at least "
-     r"45\.6 TB of memory, and this machine has [\d.]+ [KMGT]B available: lower encoder\.embed_dim or batch_size\.$"),
+    # bounded where it is declared, before the memory estimate (which tests/test_hostile_settings.py reaches)
+    ("encoder.embed_dim=1000000000", r"^error: encoder\.embed_dim is at most 65,536, got 1000000000\.$"),
     ("batch_size=100000", r"^error: batch_size=100000 is more than the 764 frames of .*: lower batch_size \(at most 764\)"),
-    ("frame_stack=500", r"^error: frame_stack=500 is longer than every episode of .* \(the longest has 100 frames\), so no "
-     r"stack could be drawn: lower frame_stack to at most 100\.$"),
+    ("frame_stack=500", r"^error: frame_stack is at most 64, got 500\.$"),  # bounded where declared
 ])
 def test_settings_the_dataset_or_machine_cannot_hold_are_refused_at_once(toy, tmp_path, capsys, setting, message):
     import time
@@ -578,13 +576,12 @@ def test_a_run_in_use_is_reported_as_in_use_with_or_without_resume(toy, tmp_path
         holder.wait()
 
 
-@pytest.mark.parametrize("setting, named", [("encoder_arch.embed_dim=1000000000", r"\(3,137,000,071,840 parameters"),
-                                            ("ppo.frames_per_batch=1000000000000", r"ppo\.frames_per_batch=1000000000000 ")])
+@pytest.mark.parametrize("setting, named", [("ppo.frames_per_batch=100000000", r"ppo\.frames_per_batch=100000000 ")])
 def test_ppo_settings_the_machine_cannot_hold_are_refused_with_the_estimate(tmp_path, capsys, setting, named):
     run = tmp_path / "ppo"
     assert main(["train", "env=atari:Phoenix", "encoder=random", f"run_dir={run}", setting]) == 2
     err = _one_line_error(capsys)
-    assert re.search(named, err) and re.search(r"needs at least [\d.]+ TB of memory, and this machine has [\d.]+ [KMGT]B available", err)
+    assert re.search(named, err) and re.search(r"needs at least [\d.]+ [GT]B of memory, and this machine has [\d.]+ [KMGT]B available", err)
     assert not run.exists()  # claimed while the env was probed, and given back
 
 

@@ -94,7 +94,8 @@ def test_a_mixture_plans_only_the_episodes_of_its_planner_and_epsilon_skips_the_
 
 
 @pytest.mark.parametrize(("spec", "message"), [
-    ({"kind": "planner", "horizon": 0}, r"a planner's horizon is a whole number of agent steps >= 1 \(e.g. horizon: 12\), got 0"),
+    ({"kind": "planner", "horizon": 0}, r"a planner's horizon is a whole number of agent steps from 1 to 10,000 \(e.g. horizon: 12; each action costs "
+                                         r"horizon x rollouts emulator steps\), got 0"),
     ({"kind": "planner", "rollouts": 1.5}, r"a planner's rollouts is a whole number .* got 1.5"),
     ({"kind": "planner", "epsilon": 2}, r"a planner's epsilon is a probability in \[0, 1\] \(e.g. epsilon: 0.1\), got 2"),
     ({"kind": "planner", "depth": 3}, r"bad behaviour policy .*\{kind: planner, horizon: 12, rollouts: 1, epsilon: 0.0\}"),

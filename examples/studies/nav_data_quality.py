@@ -61,7 +61,8 @@ def main() -> None:
     for ax, city in zip(axes[0], cities, strict=True):
         names = [n for n in results if city in results[n]]
         means = [results[n][city]["mean"] for n in names]
-        errors = [0.0 if np.isnan(results[n][city]["ci95"]) else results[n][city]["ci95"] for n in names]
+        # one seed has no interval: report.json writes null for it
+        errors = [results[n][city]["ci95"] or 0.0 for n in names]
         ax.bar(range(len(names)), means, yerr=errors, color=[f"C{list(results).index(n)}" for n in names], capsize=3)
         ax.set_xticks(range(len(names)), names, rotation=60, ha="right", fontsize=7)
         ax.set_title(city, fontsize=9)
