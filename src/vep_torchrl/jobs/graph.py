@@ -45,8 +45,9 @@ class JobsFailedError(RuntimeError):
         ...     raise_for_failures(results, "runs/x", "the experiment")
         ... except JobsFailedError as err:
         ...     print(err)
-        1 job(s) of runs/x failed for good: collect (ValueError: bad frames; log logs/collect.log); not run, as
-        they depend on them: values. Fix the cause and run the experiment again: the finished jobs are skipped.
+        1 job(s) of runs/x failed for good: collect (ValueError: bad frames; log logs/collect.log); not
+        run, as they depend on them: values. Fix the cause and run the experiment again: the finished
+        jobs are skipped.
         >>> issubclass(JobsFailedError, RuntimeError)
         True
     """
@@ -79,7 +80,8 @@ class Resources:
         >>> Resources.from_dict({"cores": 2}, "ray.resources.train")
         Traceback (most recent call last):
         ...
-        ValueError: ray.resources.train: unknown setting(s) ['cores']; a job's resources are cpus, gpus and memory_gb.
+        ValueError: ray.resources.train: unknown setting(s) ['cores']; a job's resources are cpus, gpus
+        and memory_gb.
     """
 
     cpus: float = 1.0
@@ -240,7 +242,8 @@ class JobResult:
         >>> result.status, result.value
         ('ok', {'frames': 200})
         >>> result.row()
-        {'name': 'values', 'status': 'ok', 'seconds': 1.5, 'started_at': None, 'attempts': 1, 'log': None, 'error': None}
+        {'name': 'values', 'status': 'ok', 'seconds': 1.5, 'started_at': None, 'attempts': 1, 'log': None,
+         'error': None}
     """
 
     name: str
@@ -280,8 +283,8 @@ def raise_for_failures(results: Mapping[str, JobResult], where: str, rerun: str)
         >>> raise_for_failures(failed, "runs/x", "the experiment")
         Traceback (most recent call last):
         ...
-        vep_torchrl.jobs.graph.JobsFailedError: 1 job(s) of runs/x failed for good: values (OSError: disk full; log
-        logs/values.log). Fix the cause and run the experiment again: the finished jobs are skipped.
+        vep_torchrl.jobs.graph.JobsFailedError: 1 job(s) of runs/x failed for good: values (OSError: disk
+        full; log logs/values.log). Fix the cause and run the experiment again: the finished jobs are skipped.
     """
     failed = [r for r in results.values() if r.status == "failed"]
     if not failed:

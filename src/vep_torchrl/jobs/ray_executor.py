@@ -46,7 +46,8 @@ class MissingExtraError(ImportError, RuntimeError):
         ...     del sys.modules["ray"]
         ...     if saved is not None:
         ...         sys.modules["ray"] = saved
-        executor: ray needs Ray, which is not installed: pip install 'vep-torchrl[ray]' (or pip install 'ray>=2.40,<3').
+        executor: ray needs Ray, which is not installed: pip install 'vep-torchrl[ray]' (or pip install
+        'ray>=2.40,<3').
         >>> issubclass(MissingExtraError, ImportError), issubclass(MissingExtraError, RuntimeError)
         (True, True)
     """
@@ -149,8 +150,8 @@ def check_reachable(address: str | None, timeout_s: float = 5.0) -> None:
         >>> check_reachable("127.0.0.1:1", timeout_s=1)  # no Ray cluster listens on port 1
         Traceback (most recent call last):
         ...
-        ConnectionError: no Ray cluster answers at ray.address '127.0.0.1:1' (127.0.0.1:1: ... within 1 s): start it,
-        or fix the address; nothing was written.
+        ConnectionError: no Ray cluster answers at ray.address '127.0.0.1:1' (127.0.0.1:1: ... within 1 s):
+        start it, or fix the address; nothing was written.
         >>> check_reachable("ray://head:client")
         Traceback (most recent call last):
         ...
@@ -193,8 +194,8 @@ def check_ray_settings(settings: Any, stages: tuple[str, ...] | list[str]) -> No
         >>> check_ray_settings({"address": "auto", "num_cpus": 4}, ["train"])
         Traceback (most recent call last):
         ...
-        ValueError: ray.num_cpus sizes an embedded Ray; a cluster (ray.address) has the CPUs its nodes were started
-        with: drop one of them.
+        ValueError: ray.num_cpus sizes an embedded Ray; a cluster (ray.address) has the CPUs its nodes were
+        started with: drop one of them.
         >>> check_ray_settings({"resources": {"trian": {"cpus": 2}}}, ["collect", "train"])
         Traceback (most recent call last):
         ...
