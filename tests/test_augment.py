@@ -1,5 +1,7 @@
 """Random-shift augmentation: exact against padding and cropping, per image, seeded, resumable."""
 
+import re
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -47,7 +49,7 @@ def test_the_transform_shifts_each_triplet_member_and_is_seeded_and_resumable():
 
 
 def test_bad_specs_and_sizes_are_refused_with_the_fix():
-    with pytest.raises(ValueError, match="pad is a whole number of pixels >= 1"):
+    with pytest.raises(ValueError, match=re.escape("pad (augment.pad) is a whole number of pixels from 1 to 1024, got 0.")):
         RandomShift(0)
     with pytest.raises(ValueError, match=r"too far for 6x6 images: use a pad below 3"):
         RandomShift(4)(TensorDict({"pixels": torch.zeros(2, 1, 6, 6, dtype=torch.uint8)}, batch_size=[2]))
