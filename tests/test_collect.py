@@ -142,7 +142,7 @@ def test_a_trained_agent_acts_exactly_as_its_training_pipeline(agent_run):
 def test_softmax_agent_collection_and_agent_errors(tmp_path, agent_run):
     collect_atari(str(tmp_path / "d"), ["Phoenix"], 200, policy={"kind": "softmax", "run": str(agent_run), "temperature": 2.0}, num_envs=2)
     assert OfflineDataset.load(tmp_path / "d").validate() == []
-    with pytest.raises(ValueError, match="epsilon is a probability"):
+    with pytest.raises(ValueError, match=r"an epsilon_greedy policy.s epsilon must be a finite number in \[0.0, 1.0\] \(a probability\), got 2\."):
         make_policy({"kind": "epsilon_greedy", "run": str(agent_run), "epsilon": 2}, 1, np.random.default_rng(0))
     with pytest.raises(FileNotFoundError, match="is not a vep train run"):
         make_policy({"kind": "softmax", "run": str(tmp_path)}, 1, np.random.default_rng(0))

@@ -32,12 +32,19 @@ pretrain:
   probe: {every: 1000, held_out: 0.1, frames_per_task: 2000}
 diagnostics: {frames_per_game: 20000, frames_per_task: 2000}
 train:
-  # PPO's settings are chosen on the baselines (e2e, random) by examples/studies/ppo_search.py
-  # and are not chosen yet: at 250k agent steps on SpaceInvaders no candidate learned
-  # (docs/study_transfer.md). Until they are, this section holds the budget floor and the
-  # authors' RLlib settings (PPOConfig's defaults), and no PPO run of this config is a result.
+  # PPO's setting, chosen on the baselines only (e2e and the frozen random encoder, on the
+  # in-distribution DemonAttack; examples/studies/ppo_search.py, docs/study_transfer.md):
+  # CleanRL's PPO for Atari (8 envs x 128 steps, 4 epochs of 4 minibatches, Adam 2.5e-4,
+  # gamma 0.99) on 64-step sequences, the frozen stack standardised over random play, and a
+  # lost life ending the training episode; the budget is 250k agent steps (1M frames), at
+  # which the end-to-end agent has parted from the frozen random encoder
   threads: 1
-  ppo: {total_frames: 250000, collector_workers: 0}
+  env_kwargs: {episodic_life: true}
+  ppo: {total_frames: 250000, collector_workers: 0, lr: 2.5e-4, gamma: 0.99, epochs: 4, frames_per_batch: 1024,
+        minibatch: 256, sequence_length: 64, embedding_norm: 4096}
   eval_every: 0
   eval_episodes: 8
   checkpoint_every: 50000
+# two jobs side by side, one thread each: twice the work of one job on both cores
+executor: ray
+ray: {num_cpus: 2, max_parallel: 2}

@@ -83,7 +83,8 @@ class _QuietPipe:
     reader has gone (``vep inspect D | head``): the first ``BrokenPipeError`` points the
     descriptor at ``/dev/null`` (what Python's documentation of ``SIGPIPE`` recommends)
     and later writes go nowhere, so that the command finishes its work and exits with its
-    own status, without ``[Errno 32]`` or a traceback at exit."""
+    own status, without ``[Errno 32]`` or a traceback at exit. Text the stream cannot encode
+    (a lone surrogate that a config's ``"\\ud800"`` escape made) goes out as its escape."""
 
     def __init__(self, stream):
         self._stream = stream
@@ -99,7 +100,11 @@ class _QuietPipe:
     def write(self, text):
         if not self.broken:
             try:
-                return self._stream.write(text)
+                try:
+                    return self._stream.write(text)
+                except UnicodeEncodeError:  # a lone surrogate a config's YAML escape made: shown as its escape
+                    encoding = getattr(self._stream, "encoding", None) or "utf-8"
+                    return self._stream.write(text.encode(encoding, "backslashreplace").decode(encoding))
             except BrokenPipeError:
                 self._quiet()
         return len(text)

@@ -29,17 +29,22 @@ last ``num_frames`` embeddings concatenated, repeated at an episode's first fram
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 import torch
 
+from ..config_checks import check_number
 from ..devices import check_device, to_device
 from ..envs import SHOOTER_ACTIONS, AtariShooterPlayer, shooter_game
 
 __all__ = ["BehaviourPolicy", "make_policy"]
 
+#: what a bad spec's message lists
+_USAGE = ("use {kind: random}, {kind: sticky, repeat: 0.8}, {kind: epsilon_greedy, run: DIR, epsilon: 0.1, checkpoint: "
+          "FRAMES, device: auto}, {kind: softmax, run: DIR, temperature: 1.0}, {kind: planner, horizon: 12, rollouts: 1, "
+          "epsilon: 0.0} or {kind: mixture, components: [...], weights: [...]}; DIR may hold {task}, the game played.")
 #: the longest look-ahead and the most rollouts of a planner (each action costs their
 #: product in emulator steps: a horizon of 10^9 stalled the collection)
 MAX_HORIZON, MAX_ROLLOUTS = 10_000, 1_000
@@ -106,8 +111,6 @@ class _Random(BehaviourPolicy):
 class _Sticky(BehaviourPolicy):
     def __init__(self, num_envs: int, rng: np.random.Generator, repeat: float):
         super().__init__(num_envs, rng)
-        if not 0.0 <= repeat < 1.0:
-            raise ValueError(f"a sticky policy's repeat is a probability in [0, 1), got {repeat}.")
         self.repeat = repeat
         self.last = self.rng.integers(0, len(SHOOTER_ACTIONS), num_envs)
 
@@ -214,10 +217,6 @@ class _Agent(BehaviourPolicy):
 
         super().__init__(num_envs, rng)
         check_device(device, "a trained agent's device")  # before the run is read
-        if epsilon is not None and not 0.0 <= epsilon <= 1.0:
-            raise ValueError(f"epsilon is a probability in [0, 1], got {epsilon}.")
-        if temperature is not None and temperature <= 0:
-            raise ValueError(f"a softmax temperature must be > 0, got {temperature}.")
         if "{task}" in run:
             if game is None:
                 raise ValueError(f"the agent run {run!r} names {{task}}, but no game is being played here.")
@@ -286,18 +285,32 @@ def make_policy(spec: dict[str, Any], num_envs: int, rng: np.random.Generator, g
         ...
         ValueError: bad behaviour policy {'kind': 'greedy'}: use {kind: random}, ...
     """
+    if not isinstance(spec, Mapping) or not all(isinstance(k, str) for k in spec):
+        raise ValueError(f"a behaviour policy is a mapping of named settings, got {spec!r}: {_USAGE}")
     spec = dict(spec)
     kind = spec.pop("kind", None)
     if kind == "random" and not spec:
         return _Random(num_envs, rng)
     if kind == "sticky" and set(spec) <= {"repeat"}:
-        return _Sticky(num_envs, rng, float(spec.get("repeat", 0.8)))
-    if kind == "epsilon_greedy" and "run" in spec and set(spec) <= {"run", "epsilon", "checkpoint", "device"}:
-        return _Agent(num_envs, rng, str(spec["run"]), float(spec.get("epsilon", 0.1)), None, spec.get("checkpoint"), game,
-                      spec.get("device", "auto"))
-    if kind == "softmax" and "run" in spec and set(spec) <= {"run", "temperature", "checkpoint", "device"}:
-        return _Agent(num_envs, rng, str(spec["run"]), None, float(spec.get("temperature", 1.0)), spec.get("checkpoint"), game,
-                      spec.get("device", "auto"))
+        repeat = spec.get("repeat", 0.8)
+        check_number("a sticky policy's repeat", repeat, low=0.0, high=1.0, high_open=True, note=" (a probability)")
+        return _Sticky(num_envs, rng, float(repeat))
+    agent = {"epsilon_greedy": "epsilon", "softmax": "temperature"}.get(kind) if isinstance(kind, str) else None
+    if agent and "run" in spec and set(spec) <= {"run", agent, "checkpoint", "device"}:
+        run, checkpoint, device = spec["run"], spec.get("checkpoint"), spec.get("device", "auto")
+        if not isinstance(run, str) or not run:
+            raise ValueError(f"an agent policy's run is the folder of a `vep train` run (e.g. runs/agents/{{task}}), got {run!r}.")
+        check_number("an agent policy's checkpoint", checkpoint, low=0, integer=True, null=True,
+                     note=" (the frames of a kept snapshot; null: the newest)")
+        if not isinstance(device, str):
+            raise ValueError(f"an agent policy's device is auto, cpu, cuda, cuda:N or mps, got {device!r}.")
+        if agent == "epsilon":
+            epsilon = spec.get("epsilon", 0.1)
+            check_number("an epsilon_greedy policy's epsilon", epsilon, low=0.0, high=1.0, note=" (a probability)")
+            return _Agent(num_envs, rng, run, float(epsilon), None, checkpoint, game, device)
+        temperature = spec.get("temperature", 1.0)
+        check_number("a softmax policy's temperature", temperature, low=0.0, low_open=True)
+        return _Agent(num_envs, rng, run, None, float(temperature), checkpoint, game, device)
     if kind == "planner" and set(spec) <= {"horizon", "rollouts", "epsilon"}:
         horizon, rollouts, epsilon = spec.get("horizon", 12), spec.get("rollouts", 1), spec.get("epsilon", 0.0)
         for name, value, high in (("horizon", horizon, MAX_HORIZON), ("rollouts", rollouts, MAX_ROLLOUTS)):
@@ -309,10 +322,8 @@ def make_policy(spec: dict[str, Any], num_envs: int, rng: np.random.Generator, g
             raise ValueError(f"a planner's epsilon is a probability in [0, 1] (e.g. epsilon: 0.1), got {epsilon!r}.")
         return _Planner(num_envs, rng, horizon, rollouts, float(epsilon))
     if kind == "mixture" and set(spec) == {"components", "weights"}:
-        return _Mixture(num_envs, rng, [make_policy(c, num_envs, rng, game) for c in spec["components"]], spec["weights"])
-    raise ValueError(
-        f"bad behaviour policy {dict(kind=kind, **spec)!r}: use {{kind: random}}, {{kind: sticky, repeat: 0.8}}, "
-        "{kind: epsilon_greedy, run: DIR, epsilon: 0.1, checkpoint: FRAMES, device: auto}, {kind: softmax, run: DIR, temperature: 1.0}, "
-        "{kind: planner, horizon: 12, rollouts: 1, epsilon: 0.0} or {kind: mixture, components: [...], weights: [...]}; "
-        "DIR may hold {task}, the game played."
-    )
+        components = spec["components"]
+        if not isinstance(components, list) or not components:
+            raise ValueError(f"a mixture's components are a non-empty list of policies, got {components!r}.")
+        return _Mixture(num_envs, rng, [make_policy(c, num_envs, rng, game) for c in components], spec["weights"])
+    raise ValueError(f"bad behaviour policy {dict(kind=kind, **spec)!r}: {_USAGE}")

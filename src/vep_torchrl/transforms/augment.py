@@ -99,6 +99,9 @@ class RandomShift(Transform):
 
 def make_augmentation(spec: dict[str, Any], *, seed: int) -> RandomShift | None:
     """The transform of an ``augment:`` spec: ``{kind: none}`` (None) or ``{kind: shift, pad: 4}``."""
+    usage = "use {kind: none} or {kind: shift, pad: 4} (DrQ-style random shift by up to pad pixels)"
+    if not isinstance(spec, dict) or not all(isinstance(k, str) for k in spec):
+        raise ValueError(f"augment is a mapping of named settings, got {spec!r}: {usage}.")
     spec = dict(spec)
     kind = spec.pop("kind", None)
     if kind == "none" and not spec:
@@ -106,5 +109,4 @@ def make_augmentation(spec: dict[str, Any], *, seed: int) -> RandomShift | None:
     if kind == "shift" and set(spec) <= {"pad"}:
         return RandomShift(spec.get("pad", 4), seed=seed)
     hint = near_misses([kind], ("none", "shift")) if kind not in ("none", "shift") else near_misses(set(spec) - {"pad"}, ("pad",))
-    raise ValueError(f"bad augment spec {dict(kind=kind, **spec)!r}: use {{kind: none}} or {{kind: shift, pad: 4}} "
-                     f"(DrQ-style random shift by up to pad pixels).{hint}")
+    raise ValueError(f"bad augment spec {dict(kind=kind, **spec)!r}: {usage}.{hint}")
