@@ -154,6 +154,19 @@ def test_every_importer_refuses_a_folder_of_user_files(tmp_path, capsys, importe
     assert _snapshot(user) == before
 
 
+@pytest.mark.parametrize("array", ["observation", "reward", "terminal"])
+def test_the_dqn_importer_refuses_a_named_pipe_for_an_array_at_once_leaving_nothing(tmp_path, capsys, array):
+    logs = _dqn_logs(tmp_path)
+    fifo = logs / f"$store$_{array}_ckpt.0.gz"
+    fifo.unlink()
+    os.mkfifo(fifo)
+    out = tmp_path / "out"
+    assert _within(lambda: main(["import", "dqn-replay", str(logs), str(out), "--task", "T"]), fifos=[fifo]) == 2
+    err = _one_error_line(capsys)
+    assert f"{fifo} is a named pipe (FIFO), not a regular file" in err, err
+    assert not out.exists()
+
+
 @pytest.mark.parametrize("writer", ["OfflineDatasetWriter", "save", "concat", "from_episodes"])
 def test_every_dataset_writer_refuses_a_folder_of_user_files(tmp_path, toy, writer):
     user = _user_folder(tmp_path, **{"notes.txt": "precious", "values": "not a folder"})
@@ -235,6 +248,16 @@ def test_inspect_pretrain_and_the_unseen_probe_never_block_on_a_named_pipe(tmp_p
         err = _one_error_line(capsys)
         assert f"{fifo} is a named pipe (FIFO)" in err, err
         assert not run.exists()
+
+
+@pytest.mark.parametrize("command", ["pretrain", "train", "experiment"])
+def test_a_named_pipe_as_the_config_file_is_refused_at_once_as_a_pipe(tmp_path, capsys, command):
+    fifo = tmp_path / "config.yaml"
+    os.mkfifo(fifo)
+    assert _within(lambda: main([command, "--config", str(fifo)]), fifos=[fifo]) == 2
+    err = _one_error_line(capsys)
+    assert f"{fifo} is a named pipe (FIFO), not a regular file" in err and "does not exist" not in err, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["config.yaml"]  # nothing made beside it
 
 
 def test_a_huge_metadata_file_is_refused_before_it_is_read(tmp_path, toy):

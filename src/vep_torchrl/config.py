@@ -184,7 +184,7 @@ class YamlConfig:
         data = copy.deepcopy(cls().to_dict())
         if path is not None:
             file = Path(path)
-            if not file.is_file():
+            if not file.exists() or file.is_dir():  # a pipe or a device: refused by the bounded reader, as what it is
                 raise FileNotFoundError(
                     f"config file {path} " + ("is a folder" if file.is_dir() else "does not exist")
                     + ": give --config the path of a YAML file."

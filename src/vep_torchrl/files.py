@@ -22,6 +22,7 @@ __all__ = [
     "MAX_JSON_BYTES",
     "MAX_JSON_DEPTH",
     "BadFileError",
+    "check_regular_file",
     "file_kind",
     "read_bytes_bounded",
     "read_json",
@@ -73,6 +74,30 @@ def _fix(fix: str | None) -> str:
     return f": {fix}" if fix else ""
 
 
+def _not_regular(path: Path, mode: int, what: str, fix: str | None) -> BadFileError:
+    return BadFileError(f"{path} is {file_kind(mode)}, not a regular file: vep-torchrl reads its {what} only from a "
+                        f"regular file{_fix(fix)}.")
+
+
+def check_regular_file(path: str | os.PathLike, *, what: str = "file", fix: str | None = None) -> None:
+    """Refuse ``path`` (links followed) unless it is a regular file, before a reader that
+    cannot open it non-blocking (``gzip.open``) blocks on a named pipe or reads a device.
+
+    Examples:
+        >>> import os, tempfile
+        >>> from vep_torchrl.files import check_regular_file
+        >>> folder = tempfile.mkdtemp()
+        >>> os.mkfifo(os.path.join(folder, "reward.gz"))
+        >>> check_regular_file(os.path.join(folder, "reward.gz"), what="replay array")
+        Traceback (most recent call last):
+        ...
+        vep_torchrl.files.BadFileError: /.../reward.gz is a named pipe (FIFO), not a regular file: vep-torchrl reads its replay array only from a regular file.
+    """
+    mode = os.stat(path).st_mode
+    if not stat.S_ISREG(mode):
+        raise _not_regular(Path(path), mode, what, fix)
+
+
 def read_bytes_bounded(path: str | os.PathLike, *, what: str = "file", max_bytes: int = MAX_JSON_BYTES,
                        fix: str | None = None) -> bytes:
     """The bytes of ``path``, a regular file of at most ``max_bytes``; ``what`` names it in
@@ -89,8 +114,7 @@ def read_bytes_bounded(path: str | os.PathLike, *, what: str = "file", max_bytes
     try:
         info = os.fstat(fd)
         if not stat.S_ISREG(info.st_mode):
-            raise BadFileError(f"{path} is {file_kind(info.st_mode)}, not a regular file: vep-torchrl reads its {what} only "
-                               f"from a regular file{_fix(fix)}.")
+            raise _not_regular(path, info.st_mode, what, fix)
         if info.st_size > max_bytes:
             raise BadFileError(f"{path} is {_size(info.st_size)}, more than the {_size(max_bytes)} a {what} may take: it is "
                                f"not one vep-torchrl wrote{_fix(fix)}.")

@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
+from ...files import check_regular_file
 from ..dataset import OfflineDataset
 from ..schema import TaskInfo
 from ..writer import OfflineDatasetWriter
@@ -87,7 +88,16 @@ def iter_gzip_npy_rows(path: str | os.PathLike, rows: int) -> Iterator[np.ndarra
 
 
 def _checkpoint_files(folder: Path) -> list[dict[str, Path]]:
-    """The checkpoints in ``folder``: d4rl-atari names or Dopamine ``$store$`` names."""
+    """The checkpoints in ``folder``: d4rl-atari names or Dopamine ``$store$`` names, each a
+    regular file (``gzip.open`` would block on a named pipe)."""
+    out = _d4rl_or_dopamine(folder)
+    for files in out:
+        for path in files.values():
+            check_regular_file(path, what="replay arrays", fix="import a folder of the downloaded .gz files")
+    return out
+
+
+def _d4rl_or_dopamine(folder: Path) -> list[dict[str, Path]]:
     d4rl = {name: folder / f"{name}.gz" for name in ("observation", "reward", "terminal")}
     if all(p.exists() for p in d4rl.values()):
         return [d4rl]
