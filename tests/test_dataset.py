@@ -130,6 +130,26 @@ def test_writer_keeps_finished_chunks_after_a_crash_and_resumes(tmp_path):
     assert ds.validate() == []
 
 
+def test_a_writer_stopped_between_consolidation_and_metadata_resumes_to_the_same_dataset(tmp_path, monkeypatch):
+    eps = episodes(torch.Generator().manual_seed(2), 12)
+    path = tmp_path / "ds"
+    writer = OfflineDatasetWriter(path, ["t"], chunk_frames=20)
+    for e in eps:
+        writer.add_episode(e["pixels"], e["reward"], terminated=e["terminated"])
+
+    def killed(self, path):
+        raise KeyboardInterrupt  # the kill lands after data/ is renamed into place, before metadata.json
+    with monkeypatch.context() as patch:
+        patch.setattr("vep_torchrl.data.schema.DatasetMetadata.save", killed)
+        with pytest.raises(KeyboardInterrupt):
+            writer.close()
+    writer._lock.release()  # what the killed process's exit does to its flock
+    assert (path / "data").is_dir() and not (path / "metadata.json").exists() and any((path / "chunks").iterdir())
+    ds = OfflineDatasetWriter(path, ["t"], chunk_frames=20, resume=True).close()
+    assert (ds.data == OfflineDataset.from_episodes(eps).data).all() and ds.validate() == []
+    assert sorted(p.name for p in path.iterdir()) == ["data", "metadata.json"]
+
+
 def test_writer_rejects_mismatched_frames_and_unknown_tasks():
     w = OfflineDatasetWriter(None, ["a", "b"])
     w.add_episode(torch.zeros(3, 1, 4, 4, dtype=torch.uint8), torch.zeros(3))

@@ -220,6 +220,10 @@ class OfflineDatasetWriter:
                 self.finished = True
                 shutil.rmtree(self._chunk_root, ignore_errors=True)
                 return
+            if resume and (self.path / DATA_DIR).is_dir() and self._finished_chunks():
+                # stopped between consolidating the chunks and writing the metadata: the chunks
+                # are still whole (they go only after the metadata), so consolidate again
+                shutil.rmtree(self.path / DATA_DIR)
             self._open_chunks(resume)
         except BaseException:
             self._lock.give_back()
