@@ -143,8 +143,11 @@ def _keywords(target) -> list[str]:
     return [p for p in inspect.signature(target).parameters if p not in ("self", "encoder")]
 
 
-LOSS_KEYS = sorted({k for m in METHODS.values() for k in _keywords(m.loss)})
-SAMPLER_KEYS = sorted({k for m in METHODS.values() for k in _keywords(m.sampler)})
+#: the built-in methods (other tests register plugins' methods in the same worker: the draws
+#: would then depend on which tests ran before)
+BUILT_IN = ["som", "tcn", "vep", "vep_eq1", "vep_infonce", "vep_temporal", "vip", "vr"]
+LOSS_KEYS = sorted({k for m in BUILT_IN for k in _keywords(METHODS[m].loss)})
+SAMPLER_KEYS = sorted({k for m in BUILT_IN for k in _keywords(METHODS[m].sampler)})
 PROBE_KEYS = ["every", "held_out", "frames_per_task", "seed", "unseen", "triplets"]
 OPTIMIZER_KEYS = ["name", "lr", "betas", "weight_decay", "eps", "amsgrad"]
 SECTIONS = st.one_of(
@@ -157,7 +160,8 @@ SECTIONS = st.one_of(
 
 
 @FAST
-@given(method=st.sampled_from(sorted(METHODS)), section=SECTIONS)
+@given(method=st.sampled_from(BUILT_IN), section=SECTIONS)
+@example(method="som", section=("probe", {"ever": None, 0: None}))  # found here: sorting text with an integer key
 def test_a_random_pretraining_section_validates_or_is_one_line_naming_it(method, section):
     name, spec = section
     with deadline(10):
@@ -176,7 +180,7 @@ def toy(tmp_path_factory) -> Path:
 
 
 @SLOW
-@given(method=st.sampled_from(sorted(METHODS)), section=SECTIONS)
+@given(method=st.sampled_from(BUILT_IN), section=SECTIONS)
 @example(method="vep", section=("augment", {"kind": "shift", "pad": 2}))  # and runs that go through, every time
 @example(method="tcn", section=("optimizer", {"name": "adamw", "lr": 3e-4}))
 @example(method="vr", section=("probe", {"every": 1, "frames_per_task": 10}))

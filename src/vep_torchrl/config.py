@@ -11,7 +11,7 @@ from typing import Any
 
 import yaml
 
-from .config_checks import check_fields, check_finite, check_like, check_type, near_misses
+from .config_checks import check_fields, check_finite, check_like, check_string_keys, check_type, near_misses
 from .config_help import HELP_TITLE, config_help, config_help_text, merge_sections
 from .files import read_text_bounded
 
@@ -236,6 +236,8 @@ class YamlConfig:
 
             # a .py file by its absolute path: the run records where it was, and a job elsewhere finds it
             data = {**data, "plugins": absolute(load_plugins(data["plugins"]))}
+        for name, value in data.items():
+            check_string_keys(name, value)  # before anything sorts or compares them with text
         cls.check_types(data)
         config = cls(**data)
         config.validate()  # first: its messages give the range ("ppo.lr must be a finite number > 0, got nan.")

@@ -30,6 +30,7 @@ __all__ = [
     "check_like",
     "check_like_defaults",
     "check_number",
+    "check_string_keys",
     "check_threads",
     "check_type",
     "closest",
@@ -264,6 +265,23 @@ def check_finite(key: str, value: Any) -> None:
             raise ValueError(f"{where} must be a finite number, got {item!r}.")
         if isinstance(item, dict):
             stack.extend((f"{where}.{k}" if where else str(k), v) for k, v in item.items())
+        elif isinstance(item, (list, tuple)):
+            stack.extend((f"{where}[{i}]", v) for i, v in enumerate(item))
+
+
+def check_string_keys(key: str, value: Any) -> None:
+    """Raise ``ValueError("<key> has the key 0 (int): ...")`` where a mapping inside
+    ``value`` (walked like :func:`check_finite`) has a key that is not text: YAML reads
+    ``{0: 1}`` as an integer key, and settings are named by text."""
+    stack = [(key, value)]
+    while stack:
+        where, item = stack.pop()
+        if isinstance(item, dict):
+            for k, v in item.items():
+                if not isinstance(k, str):
+                    raise ValueError(f"{where} has the key {k!r} ({type(k).__name__}): settings are named by text; write "
+                                     f"it as a quoted name or remove it.")
+                stack.append((f"{where}.{k}" if where else k, v))
         elif isinstance(item, (list, tuple)):
             stack.extend((f"{where}[{i}]", v) for i, v in enumerate(item))
 

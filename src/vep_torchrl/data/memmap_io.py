@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import errno
 import hashlib
-import json
 import math
 import os
 import shutil
@@ -32,6 +31,7 @@ from tensordict import TensorDict
 
 from ..errors import DatasetError, NoSpaceError, UnsafeFileError
 from ..files import BadFileError, read_json
+from .schema import strict_json
 
 __all__ = [
     "MANIFEST",
@@ -344,9 +344,9 @@ def write_memmap(
             start += p.numel()
         del out
         for name, obj in (files or {}).items():
-            (tmp / name).write_text(json.dumps(obj, indent=2, sort_keys=True))
+            (tmp / name).write_text(strict_json(obj, indent=2, sort_keys=True))
         records = {str(f.relative_to(tmp)): {"bytes": f.stat().st_size, "sha256": file_digest(f)} for f in _manifest_files(tmp)}
-        (tmp / MANIFEST).write_text(json.dumps({"files": records}, indent=2, sort_keys=True))
+        (tmp / MANIFEST).write_text(strict_json({"files": records}, indent=2, sort_keys=True))
     except OSError as err:
         shutil.rmtree(tmp, ignore_errors=True)
         if err.errno == errno.ENOSPC:
