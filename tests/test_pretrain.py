@@ -635,7 +635,7 @@ def test_vep_aligns_tasks_by_value_and_tcn_does_not(tmp_path):
         config = PretrainConfig.load(None, [
             f"dataset={ds.path}", f"run_dir={run_dir}", f"method={method}", "steps=200", "batch_size=32",
             "optimizer.lr=0.001", "optimizer.betas=[0.5, 0.999]", "seed=0", "checkpoint_every=200",
-            "logger=none", "threads=2",
+            "logger=none", "threads=1",
         ])
         Pretrainer(config).run()
         ratios[method] = _alignment_ratio(load_encoder(run_dir / "encoder"), ds)
