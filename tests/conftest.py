@@ -1,6 +1,7 @@
 """Shared test fixtures."""
 
 import os
+from pathlib import Path
 
 import pytest
 import torch
@@ -44,3 +45,15 @@ def crash_on_game(monkeypatch):
         monkeypatch.setattr(atari_ale.AtariShooterPlayer, "__init__", init if game_to_crash else original)
 
     return crash
+
+
+@pytest.fixture(scope="module")
+def small_toy(tmp_path_factory) -> Path:
+    """A two-task toy dataset of 36x36 frames with Monte Carlo values (gamma 0.95, reset on
+    reward), made once per test module; tests read it and never write to it."""
+    from vep_torchrl import make_toy_dataset
+
+    path = tmp_path_factory.mktemp("data") / "toy"
+    make_toy_dataset(num_tasks=2, episodes_per_task=4, max_steps=40, track=8, size=36, seed=0, path=path).add_values(
+        0.95, reset_on_reward=True)
+    return path

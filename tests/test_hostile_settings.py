@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from vep_torchrl import ExperimentConfig, PretrainConfig, TrainConfig, make_toy_dataset
+from vep_torchrl import ExperimentConfig, PretrainConfig, TrainConfig
 from vep_torchrl.cli import main
 from vep_torchrl.data.schema import write_json_atomic
 from vep_torchrl.experiment import check_steps, run_experiment
@@ -36,14 +36,6 @@ def _strict(text: str):
     return json.loads(text, parse_constant=refuse)
 
 
-@pytest.fixture(scope="module")
-def toy(tmp_path_factory) -> Path:
-    path = tmp_path_factory.mktemp("data") / "toy"
-    make_toy_dataset(num_tasks=2, episodes_per_task=4, max_steps=40, track=8, size=36, seed=0, path=path).add_values(
-        0.95, reset_on_reward=True)
-    return path
-
-
 # -- 1. every number bounded, naming the setting ------------------------------------------------
 
 
@@ -60,9 +52,9 @@ def toy(tmp_path_factory) -> Path:
     ("probe={every: 5, triplets: 1000000000000}", "probe.triplets is at most 10,000,000"),
     ("collapse_spread=.nan", "collapse_spread must be in (0, 1) (a ratio to the starting spread), got nan."),
 ])
-def test_pretraining_numbers_are_bounded_and_refused_before_the_folder(toy, tmp_path, capsys, override, message):
+def test_pretraining_numbers_are_bounded_and_refused_before_the_folder(small_toy, tmp_path, capsys, override, message):
     run = tmp_path / "run"
-    assert main(["pretrain", f"dataset={toy}", f"run_dir={run}", "steps=2", "batch_size=8", "device=cpu", override]) == 2
+    assert main(["pretrain", f"dataset={small_toy}", f"run_dir={run}", "steps=2", "batch_size=8", "device=cpu", override]) == 2
     err = capsys.readouterr().err
     assert message in err and err.count("\n") == 1
     assert not run.exists() and _listing(tmp_path) == []
@@ -123,9 +115,9 @@ def test_a_planner_horizon_of_a_billion_is_refused_by_vep_collect_before_the_fol
     (["--seed", "inf"], "argument --seed: invalid int value: 'inf'"),
     (["--seed", "-1"], "argument --seed: must be an integer in [0, "),
 ])
-def test_vep_evaluate_numbers_are_bounded(toy, tmp_path, capsys, args, message):
+def test_vep_evaluate_numbers_are_bounded(small_toy, tmp_path, capsys, args, message):
     out = tmp_path / "out"
-    assert main(["evaluate", str(tmp_path / "enc"), str(toy), "--out", str(out), *args]) == 2
+    assert main(["evaluate", str(tmp_path / "enc"), str(small_toy), "--out", str(out), *args]) == 2
     err = capsys.readouterr().err
     assert message in err and err.count("\n") == 1
     assert not out.exists()

@@ -14,15 +14,13 @@ import contextlib
 import json
 import math
 import signal
-from pathlib import Path
 
 import numpy as np
-import pytest
 import torch
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
-from vep_torchrl import PretrainConfig, make_toy_dataset
+from vep_torchrl import PretrainConfig
 from vep_torchrl.cli import main
 from vep_torchrl.collect import make_policy
 from vep_torchrl.pretrain import METHODS
@@ -171,26 +169,18 @@ def test_a_random_pretraining_section_validates_or_is_one_line_naming_it(method,
             assert_one_line(err, name, method)
 
 
-@pytest.fixture(scope="module")
-def toy(tmp_path_factory) -> Path:
-    path = tmp_path_factory.mktemp("data") / "toy"
-    make_toy_dataset(num_tasks=2, episodes_per_task=4, max_steps=40, track=8, size=36, seed=0, path=path).add_values(
-        0.95, reset_on_reward=True)
-    return path
-
-
 @SLOW
 @given(method=st.sampled_from(BUILT_IN), section=SECTIONS)
 @example(method="vep", section=("augment", {"kind": "shift", "pad": 2}))  # and runs that go through, every time
 @example(method="tcn", section=("optimizer", {"name": "adamw", "lr": 3e-4}))
 @example(method="vr", section=("probe", {"every": 1, "frames_per_task": 10}))
-def test_vep_pretrain_with_a_random_section_runs_or_refuses_in_one_line_leaving_nothing(method, section, toy, tmp_path,
+def test_vep_pretrain_with_a_random_section_runs_or_refuses_in_one_line_leaving_nothing(method, section, small_toy, tmp_path,
                                                                                        capsys):
     name, spec = section
     run = tmp_path / "run"
     override = f"{name}={json.dumps(spec, default=str)}"  # JSON is YAML; NaN and Infinity arrive as strings
     with deadline(60):
-        rc = main(["pretrain", f"dataset={toy}", f"run_dir={run}", f"method={method}", "steps=1", "batch_size=8",
+        rc = main(["pretrain", f"dataset={small_toy}", f"run_dir={run}", f"method={method}", "steps=1", "batch_size=8",
                    "device=cpu", "threads=1", "probe.every=0", override])
     err = capsys.readouterr().err
     if rc == 0:
