@@ -233,3 +233,16 @@ def test_report_json_is_the_same_byte_for_byte_under_local_and_ray(tmp_path, cap
     remote = (run / "report" / "report.json").read_bytes()
     assert _strict(remote.decode())["threads"]["default"] == 1
     assert remote == local
+
+
+def test_a_frame_stack_longer_than_every_episode_is_refused_naming_the_longest(small_toy, tmp_path, capsys):
+    from vep_torchrl import OfflineDataset
+
+    longest = int(OfflineDataset.load(small_toy).data["episode"].bincount().max())
+    assert longest < 64  # the bound of frame_stack: this stack is allowed, and longer than every episode
+    run = tmp_path / "run"
+    argv = ["pretrain", f"dataset={small_toy}", f"run_dir={run}", "steps=1", "batch_size=8", "device=cpu", "threads=1"]
+    assert main([*argv, f"frame_stack={longest + 1}"]) == 2
+    err = capsys.readouterr().err
+    assert f"frame_stack={longest + 1} is longer than every episode of {small_toy} (the longest has {longest} frames)" in err
+    assert err.count("\n") == 1 and not run.exists()
