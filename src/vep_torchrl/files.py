@@ -13,6 +13,7 @@ and what it should have been.
 from __future__ import annotations
 
 import json
+import math
 import os
 import stat
 from pathlib import Path
@@ -24,9 +25,11 @@ __all__ = [
     "BadFileError",
     "check_regular_file",
     "file_kind",
+    "finite_json",
     "read_bytes_bounded",
     "read_json",
     "read_text_bounded",
+    "strict_json",
 ]
 
 #: the largest JSON file read (the project's own are a few kB to a few MB)
@@ -188,3 +191,24 @@ def read_json(path: str | os.PathLike, *, what: str = "JSON file", max_bytes: in
     if _depth(value, max_depth) > max_depth:
         raise BadFileError(f"{path} nests deeper than {max_depth} levels, so not a {what}{_fix(fix)}.")
     return value
+
+
+def finite_json(obj: Any) -> Any:
+    """``obj`` with every NaN or infinite float (numpy's too) made ``None``: what
+    :func:`strict_json` writes as ``null``, since ``NaN`` and ``Infinity`` are not JSON."""
+    if isinstance(obj, float):  # numpy's float64 is one
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: finite_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [finite_json(v) for v in obj]
+    if type(obj).__module__ == "numpy" and hasattr(obj, "item") and getattr(obj, "ndim", 1) == 0:
+        return finite_json(obj.item())
+    return obj
+
+
+def strict_json(obj: Any, **kwargs: Any) -> str:
+    """``json.dumps(obj, **kwargs)`` as standard JSON: non-finite floats written as ``null``
+    (:func:`finite_json`), and ``allow_nan=False``, so that no ``NaN`` or ``Infinity`` reaches
+    a file (every JSON vep-torchrl writes goes through here)."""
+    return json.dumps(finite_json(obj), allow_nan=False, **kwargs)

@@ -30,8 +30,7 @@ import torch
 from tensordict import TensorDict
 
 from ..errors import DatasetError, NoSpaceError, UnsafeFileError
-from ..files import BadFileError, read_json
-from .schema import strict_json
+from ..files import BadFileError, read_json, strict_json
 
 __all__ = [
     "MANIFEST",

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import json
-import math
 import numbers
 import os
 from dataclasses import dataclass, field
@@ -13,6 +11,8 @@ from pathlib import Path
 from typing import Any
 
 import torch
+
+from ..files import read_json, strict_json
 
 PIXELS = "pixels"
 REWARD = ("next", "reward")
@@ -63,27 +63,6 @@ def package_versions() -> dict[str, str]:
         except PackageNotFoundError:
             continue
     return out
-
-
-def finite_json(obj: Any) -> Any:
-    """``obj`` with every NaN or infinite float (numpy's too) made ``None``: what
-    :func:`strict_json` writes as ``null``, since ``NaN`` and ``Infinity`` are not JSON."""
-    if isinstance(obj, float):  # numpy's float64 is one
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: finite_json(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [finite_json(v) for v in obj]
-    if type(obj).__module__ == "numpy" and hasattr(obj, "item") and getattr(obj, "ndim", 1) == 0:
-        return finite_json(obj.item())
-    return obj
-
-
-def strict_json(obj: Any, **kwargs: Any) -> str:
-    """``json.dumps(obj, **kwargs)`` as standard JSON: non-finite floats written as ``null``
-    (:func:`finite_json`), and ``allow_nan=False``, so that no ``NaN`` or ``Infinity`` reaches
-    a file (every JSON vep-torchrl writes goes through here)."""
-    return json.dumps(finite_json(obj), allow_nan=False, **kwargs)
 
 
 def write_json_atomic(path: str | os.PathLike, obj: Any) -> None:
@@ -292,7 +271,6 @@ class DatasetMetadata:
 
     @classmethod
     def load(cls, directory: str | os.PathLike) -> DatasetMetadata:
-        from ..files import read_json
 
         path = Path(directory) / METADATA_FILE
         try:
