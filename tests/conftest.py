@@ -13,8 +13,9 @@ def pytest_configure(config):
     and two workers on two cores oversubscribe them."""
     workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "0"))
     if workers > 1:
-        cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-        threads = max(1, cpus // workers)
+        from vep_torchrl.config_checks import usable_cpus
+
+        threads = max(1, usable_cpus() // workers)
         os.environ.setdefault("OMP_NUM_THREADS", str(threads))
         torch.set_num_threads(threads)
 

@@ -29,6 +29,7 @@ __all__ = [
     "check_keywords",
     "check_like",
     "check_like_defaults",
+    "check_named_mapping",
     "check_number",
     "check_string_keys",
     "check_threads",
@@ -254,36 +255,45 @@ def usable_cpus() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def check_finite(key: str, value: Any) -> None:
-    """Raise ``ValueError("<key> must be a finite number, got nan.")`` where ``value``, or any
-    number inside it (mappings and lists are walked, the element's key named:
-    ``loss.margin``, ``collect.policy.weights[1]``), is NaN or infinite."""
+def _nested(key: str, value: Any):
+    """``(where, item)`` for ``value`` and everything inside its mappings and lists, named
+    as a setting (``loss.margin``, ``collect.policy.weights[1]``), depth-first without
+    recursion; a mapping comes before its entries."""
     stack = [(key, value)]
     while stack:
         where, item = stack.pop()
-        if isinstance(item, float) and not math.isfinite(item):
-            raise ValueError(f"{where} must be a finite number, got {item!r}.")
+        yield where, item
         if isinstance(item, dict):
             stack.extend((f"{where}.{k}" if where else str(k), v) for k, v in item.items())
         elif isinstance(item, (list, tuple)):
             stack.extend((f"{where}[{i}]", v) for i, v in enumerate(item))
 
 
+def check_finite(key: str, value: Any) -> None:
+    """Raise ``ValueError("<key> must be a finite number, got nan.")`` where ``value``, or any
+    number inside it (mappings and lists are walked, the element's key named:
+    ``loss.margin``, ``collect.policy.weights[1]``), is NaN or infinite."""
+    for where, item in _nested(key, value):
+        if isinstance(item, float) and not math.isfinite(item):
+            raise ValueError(f"{where} must be a finite number, got {item!r}.")
+
+
 def check_string_keys(key: str, value: Any) -> None:
     """Raise ``ValueError("<key> has the key 0 (int): ...")`` where a mapping inside
     ``value`` (walked like :func:`check_finite`) has a key that is not text: YAML reads
     ``{0: 1}`` as an integer key, and settings are named by text."""
-    stack = [(key, value)]
-    while stack:
-        where, item = stack.pop()
-        if isinstance(item, dict):
-            for k, v in item.items():
-                if not isinstance(k, str):
-                    raise ValueError(f"{where} has the key {k!r} ({type(k).__name__}): settings are named by text; write "
-                                     f"it as a quoted name or remove it.")
-                stack.append((f"{where}.{k}" if where else k, v))
-        elif isinstance(item, (list, tuple)):
-            stack.extend((f"{where}[{i}]", v) for i, v in enumerate(item))
+    for where, item in _nested(key, value):
+        bad = [k for k in item if not isinstance(k, str)] if isinstance(item, dict) else []
+        if bad:
+            raise ValueError(f"{where} has the key {bad[0]!r} ({type(bad[0]).__name__}): settings are named by text; "
+                             "write it as a quoted name or remove it.")
+
+
+def check_named_mapping(what: str, spec: Any, usage: str) -> None:
+    """Raise ``ValueError("<what> is a mapping of named settings, got <spec>: <usage>")``
+    unless ``spec`` is a mapping whose keys are all text (a spec's ``kind`` and options)."""
+    if not isinstance(spec, collections.abc.Mapping) or not all(isinstance(k, str) for k in spec):
+        raise ValueError(f"{what} is a mapping of named settings, got {spec!r}: {usage}")
 
 
 def _is_int(value: Any) -> bool:

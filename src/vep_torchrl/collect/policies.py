@@ -29,13 +29,13 @@ last ``num_frames`` embeddings concatenated, repeated at an episode's first fram
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 import torch
 
-from ..config_checks import check_number
+from ..config_checks import check_named_mapping, check_number
 from ..devices import check_device, to_device
 from ..envs import SHOOTER_ACTIONS, AtariShooterPlayer, shooter_game
 
@@ -285,8 +285,7 @@ def make_policy(spec: dict[str, Any], num_envs: int, rng: np.random.Generator, g
         ...
         ValueError: bad behaviour policy {'kind': 'greedy'}: use {kind: random}, ...
     """
-    if not isinstance(spec, Mapping) or not all(isinstance(k, str) for k in spec):
-        raise ValueError(f"a behaviour policy is a mapping of named settings, got {spec!r}: {_USAGE}")
+    check_named_mapping("a behaviour policy", spec, _USAGE)
     spec = dict(spec)
     kind = spec.pop("kind", None)
     if kind == "random" and not spec:

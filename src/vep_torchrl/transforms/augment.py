@@ -25,7 +25,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs.transforms import Transform
 
-from ..config_checks import near_misses
+from ..config_checks import check_named_mapping, near_misses
 from ..data.schema import PIXELS
 
 __all__ = ["AUGMENTATIONS", "RandomShift", "make_augmentation"]
@@ -100,8 +100,7 @@ class RandomShift(Transform):
 def make_augmentation(spec: dict[str, Any], *, seed: int) -> RandomShift | None:
     """The transform of an ``augment:`` spec: ``{kind: none}`` (None) or ``{kind: shift, pad: 4}``."""
     usage = "use {kind: none} or {kind: shift, pad: 4} (DrQ-style random shift by up to pad pixels)"
-    if not isinstance(spec, dict) or not all(isinstance(k, str) for k in spec):
-        raise ValueError(f"augment is a mapping of named settings, got {spec!r}: {usage}.")
+    check_named_mapping("augment", spec, usage + ".")
     spec = dict(spec)
     kind = spec.pop("kind", None)
     if kind == "none" and not spec:
